@@ -1,0 +1,745 @@
+"""MTL to MILP on HiGHS: the lower-bound encoding, cost linearisations and a small model builder.
+
+The controller solves, every step, a mixed-integer linear program whose constraints say "the
+robustness of φ is at least a margin at every start time of the horizon" (DESIGN D5, THEORY §7
+and §8). This module builds that program.
+
+**Model builder.** :class:`MILP` collects columns (bounds, cost, integrality) and rows (bounds and
+a sparse matrix) in arrays and hands them to HiGHS once, through the matrix API (``passModel``
+with a column-wise ``HighsLp``): the expression API is about 60× slower. :func:`solve` runs a
+built ``highspy.Highs`` and returns a :class:`SolveResult`. Every model runs with ``threads=1``,
+a fixed ``random_seed`` and no output, so the same model gives the same answer (DESIGN D2).
+
+**Lower-bound encoding** (:func:`encode`). The formula is put in negation normal form
+(:meth:`Formula.nnf`); every (subformula, absolute time) gets one variable z in [0, 1], shared by
+all start times, and the root at every start is constrained to z ≥ 1. z = 1 means "this
+subformula holds with the required margin"; z = 0 leaves it free.
+
+* predicate leaf ``a·x <= b`` at time k with margin r: ``a·x(k) + M z <= b − r‖a‖ + M``, i.e.
+  the face holds with signed distance ≥ r when z = 1 and the row is slack when z = 0;
+* conjunctions (``&``, ``G``, the inside of an until option): ``z <= z_i`` for every operand;
+* disjunctions (``|``, ``F``, the options of ``U``, the per-instant choice of ``R``):
+  ``z <= Σ z_i``.
+
+*Which variables are binary, and why.* A disjunction at z = 1 only forces Σ z_i ≥ 1; if its
+operands were continuous, two halves would satisfy it while enforcing neither. So **the operands
+of every disjunction with at least two live operands are binary** — for ``F[a,b) in(R)`` that is
+the leaf's z at each time of the window, one binary per (leaf, absolute time), shared by every
+start. Everything else is continuous: by induction every z = 1 node holds (a conjunction at 1
+forces its operands to 1; a disjunction at 1 forces some binary operand to 1), so the encoding is
+**sound**; setting every z to the truth value of its subformula satisfies every row, so it is
+**complete**. Hence, for linear predicates and signal columns within their bounds, the model is
+feasible iff ``robustness(φ, signal, j) >= margin`` at every start j (property-tested through
+:func:`check_feasible`). Constants fold (``true`` is a column fixed at 1, ``false`` at 0; a
+disjunction or conjunction with one live operand is that operand; ``F``/``U``/``R`` with a
+one-sample window need no binary).
+
+*Regions.* ``in(Box)`` is the conjunction of the box's finite faces, each with depth ≥ r; the
+minimum over faces equals the Euclidean depth inside, so this is exact for r ≥ 0 (for r < 0 it
+accepts the min-over-faces robustness, which has the same sign as Dist but a smaller magnitude
+outside, so it is looser than Euclidean there). ``notin(Box)`` is the disjunction of the
+complements of its faces (one binary per face and time): exact for r ≤ 0, and for r > 0
+conservative near the corners, where the Euclidean distance to the box exceeds every single
+face's distance. A :class:`HalfPlane` region is one face, exact for every r.
+
+**Margins.** ``margin`` is a float or a callable ``margin(leaf_index, abs_time)``, where
+``leaf_index`` is the leaf's pre-order index in ``formula.nnf().leaves()`` (the same order as
+``formula.leaves()``: NNF keeps the leaves in place). Sharing one variable per (node, absolute
+time) is valid because margins depend on (leaf, absolute time) only. A margin of ``+inf`` means
+"this leaf cannot be used at that time": its z is fixed to 0 and its rows are made free instead of
+relying on a huge M. :meth:`FormulaEncoding.set_margin` changes all margins of a built
+``highspy.Highs`` in place (row bounds, big-M coefficients, pruned leaves' bounds).
+
+**Big-M.** Each predicate row gets its own M from the bounds of its columns, taken when
+:func:`encode` runs: ``M = max(max_box(a·x) − (b − r‖a‖), 1)`` (the floor of 1 keeps the
+coefficient in the matrix; any M at least the bound is valid). If a needed bound is infinite, M
+falls back to :data:`BIG_M_FALLBACK` = 1e4: still sound, but complete only while
+``a·x − b + r‖a‖ <= 1e4`` on the chosen trajectory. The columns' bounds may be tightened after
+encoding (M stays valid) but not widened.
+
+**Costs.** HiGHS cannot solve MIQP (FIELD_NOTES), so Σu² is replaced by tangent cuts
+(:func:`quadratic_cost`, THEORY §7: grid g_j = −U + j·h, w ≥ 2 g_j u − g_j², error at most
+h²/4 per scalar); :func:`l1_cost` gives Σ|u|.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Union
+
+import highspy
+import numpy as np
+import scipy.sparse as sp
+
+from .mtl import (
+    Always,
+    And,
+    Eventually,
+    FalseF,
+    Formula,
+    InRegion,
+    Or,
+    Predicate,
+    Release,
+    TrueF,
+    Until,
+)
+
+__all__ = [
+    "BIG_M_FALLBACK",
+    "MILP",
+    "SolveResult",
+    "solve",
+    "encode",
+    "FormulaEncoding",
+    "quadratic_cost",
+    "l1_cost",
+    "check_feasible",
+]
+
+#: M used for a predicate row when a bound it needs is infinite (module docstring).
+BIG_M_FALLBACK = 1e4
+
+#: Options set on every model: deterministic and silent (DESIGN D2).
+BASE_OPTIONS: Mapping[str, object] = {"output_flag": False, "threads": 1, "random_seed": 0}
+
+Margin = Union[float, Callable[[int, int], float]]
+
+
+# --------------------------------------------------------------------------------------------
+# Model builder
+# --------------------------------------------------------------------------------------------
+
+
+def _column(value, n: int, field: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{field} must be a scalar or have {n} entries, got shape {arr.shape}")
+    if np.isnan(arr).any():
+        raise ValueError(f"{field} contains NaN")
+    return arr
+
+
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    view = arr.view()
+    view.flags.writeable = False
+    return view
+
+
+class MILP:
+    """A mixed-integer linear program under construction: min cost·x, lower <= A x <= upper,
+    lb <= x <= ub, some columns integer."""
+
+    def __init__(self) -> None:
+        self._lb = np.zeros(0)
+        self._ub = np.zeros(0)
+        self._cost = np.zeros(0)
+        self._integer = np.zeros(0, dtype=bool)
+        self._row_lower = np.zeros(0)
+        self._row_upper = np.zeros(0)
+        self._entries: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (row, col, value) blocks
+
+    @property
+    def num_cols(self) -> int:
+        return self._lb.size
+
+    @property
+    def num_rows(self) -> int:
+        return self._row_lower.size
+
+    @property
+    def lb(self) -> np.ndarray:
+        """Column lower bounds (read-only; change them with :meth:`set_bounds`)."""
+        return _read_only(self._lb)
+
+    @property
+    def ub(self) -> np.ndarray:
+        """Column upper bounds (read-only)."""
+        return _read_only(self._ub)
+
+    @property
+    def integer(self) -> np.ndarray:
+        """Boolean mask of the integer columns (read-only)."""
+        return _read_only(self._integer)
+
+    def add_vars(self, n: int, lb, ub, integer: bool = False, cost=0.0) -> np.ndarray:
+        """Add ``n`` columns; ``lb``, ``ub``, ``cost`` are scalars or length-n arrays. Returns
+        their indices."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative integer, got {n!r}")
+        lo, hi = _column(lb, n, "lb"), _column(ub, n, "ub")
+        if (lo > hi).any():
+            raise ValueError(f"lb exceeds ub for column {int(np.argmax(lo > hi)) + self.num_cols}")
+        c = _column(cost, n, "cost")
+        if not np.isfinite(c).all():
+            raise ValueError("cost must be finite")
+        cols = np.arange(self.num_cols, self.num_cols + n)
+        self._lb = np.concatenate([self._lb, lo])
+        self._ub = np.concatenate([self._ub, hi])
+        self._cost = np.concatenate([self._cost, c])
+        self._integer = np.concatenate([self._integer, np.full(n, bool(integer))])
+        return cols
+
+    def set_bounds(self, cols, lb, ub) -> None:
+        """Change the bounds of existing columns (before :meth:`build`)."""
+        cols = self._check_cols(cols)
+        lo, hi = _column(lb, cols.size, "lb"), _column(ub, cols.size, "ub")
+        if (lo > hi).any():
+            raise ValueError("lb exceeds ub")
+        self._lb[cols] = lo
+        self._ub[cols] = hi
+
+    def set_integer(self, cols) -> None:
+        """Make existing columns integer."""
+        self._integer[self._check_cols(cols)] = True
+
+    def add_rows(self, lower, upper, A) -> np.ndarray:
+        """Add rows ``lower <= A x <= upper``. ``A`` is a scipy.sparse matrix over the columns so
+        far (it may have fewer columns) or COO triplets ``(rows, cols, values)`` with rows
+        numbered from 0; ``lower``/``upper`` are scalars or one entry per row (with triplets and
+        scalar bounds, the rows are 0 … max(rows)). Returns the row indices."""
+        if sp.issparse(A):
+            coo = sp.coo_array(A)
+            m = coo.shape[0]
+            if coo.shape[1] > self.num_cols:
+                raise ValueError(f"A has {coo.shape[1]} columns but the model has {self.num_cols}")
+            r, c, v = coo.row, coo.col, coo.data
+        else:
+            try:
+                r, c, v = (np.asarray(part) for part in A)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    "A must be a scipy.sparse matrix or a (rows, cols, values) triplet"
+                ) from None
+            if np.ndim(lower) or np.ndim(upper):
+                m = max(np.size(lower), np.size(upper))
+            else:  # scalar bounds: as many rows as the triplets name
+                m = int(np.max(r)) + 1 if np.size(r) else 1
+            if r.shape != c.shape or r.shape != v.shape or r.ndim != 1:
+                raise ValueError("A's rows, cols and values must be 1-D arrays of one length")
+            if r.size and (r.min() < 0 or r.max() >= m):
+                raise ValueError(f"A's row indices must lie in [0, {m})")
+            self._check_cols(c)
+        lo, hi = _column(lower, m, "lower"), _column(upper, m, "upper")
+        if (lo > hi).any():
+            raise ValueError(f"lower exceeds upper for row {int(np.argmax(lo > hi))}")
+        v = np.asarray(v, dtype=float)
+        if not np.isfinite(v).all():
+            raise ValueError("A has non-finite entries")
+        rows = np.arange(self.num_rows, self.num_rows + m)
+        self._entries.append((np.asarray(r, np.int64) + self.num_rows, np.asarray(c, np.int64), v))
+        self._row_lower = np.concatenate([self._row_lower, lo])
+        self._row_upper = np.concatenate([self._row_upper, hi])
+        return rows
+
+    def _check_cols(self, cols) -> np.ndarray:
+        cols = np.asarray(cols)
+        if cols.size and (cols.dtype.kind not in "iu" or cols.min() < 0 or cols.max() >= self.num_cols):
+            raise ValueError(f"column indices must be integers in [0, {self.num_cols})")
+        return cols.astype(np.int64).ravel()
+
+    def matrix(self) -> sp.csc_array:
+        """The constraint matrix (duplicate entries summed)."""
+        if self._entries:
+            r, c, v = (np.concatenate(p) for p in zip(*self._entries))
+        else:
+            r = c = np.zeros(0, np.int64)
+            v = np.zeros(0)
+        return sp.csc_array((v, (r, c)), shape=(self.num_rows, self.num_cols))
+
+    def build(
+        self, time_limit: float | None = None, options: Mapping[str, object] | None = None
+    ) -> highspy.Highs:
+        """A ``highspy.Highs`` holding this model, passed in one ``passModel`` call."""
+        A = self.matrix()
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = self.num_cols, self.num_rows
+        lp.col_cost_ = self._cost
+        lp.col_lower_, lp.col_upper_ = self._lb, self._ub
+        lp.row_lower_, lp.row_upper_ = self._row_lower, self._row_upper
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = A.indptr.astype(np.int32)
+        lp.a_matrix_.index_ = A.indices.astype(np.int32)
+        lp.a_matrix_.value_ = A.data
+        if self._integer.any():
+            kinds = (highspy.HighsVarType.kContinuous, highspy.HighsVarType.kInteger)
+            lp.integrality_ = [kinds[int(flag)] for flag in self._integer]
+        highs = highspy.Highs()
+        settings = dict(BASE_OPTIONS)
+        if time_limit is not None:
+            if not time_limit > 0:
+                raise ValueError(f"time_limit must be positive, got {time_limit}")
+            settings["time_limit"] = float(time_limit)
+        settings.update(options or {})
+        for name, value in settings.items():
+            if highs.setOptionValue(name, value) != highspy.HighsStatus.kOk:
+                raise ValueError(f"HiGHS rejected option {name}={value!r}")
+        if highs.passModel(lp) == highspy.HighsStatus.kError:
+            raise RuntimeError("HiGHS rejected the model")
+        return highs
+
+    def solve(
+        self, time_limit: float | None = None, options: Mapping[str, object] | None = None
+    ) -> SolveResult:
+        """Build and solve once."""
+        return solve(self.build(time_limit, options))
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """The outcome of one solve.
+
+    ``status`` is "optimal", "infeasible", "time_limit", "unbounded", "infeasible_or_unbounded",
+    ... ; ``x`` and ``objective`` are set whenever HiGHS holds a feasible primal solution
+    (``primal_status == "feasible"``), which under a time limit is the incumbent.
+    """
+
+    status: str
+    primal_status: str
+    objective: float | None
+    x: np.ndarray | None
+    solve_ms: float
+    mip_gap: float | None
+
+    @property
+    def has_solution(self) -> bool:
+        return self.x is not None
+
+
+_STATUS = {
+    highspy.HighsModelStatus.kOptimal: "optimal",
+    highspy.HighsModelStatus.kModelEmpty: "optimal",  # no columns: trivially optimal
+    highspy.HighsModelStatus.kInfeasible: "infeasible",
+    highspy.HighsModelStatus.kUnboundedOrInfeasible: "infeasible_or_unbounded",
+    highspy.HighsModelStatus.kUnbounded: "unbounded",
+    highspy.HighsModelStatus.kTimeLimit: "time_limit",
+    highspy.HighsModelStatus.kIterationLimit: "iteration_limit",
+    highspy.HighsModelStatus.kSolutionLimit: "solution_limit",
+    highspy.HighsModelStatus.kInterrupt: "interrupted",
+}
+_PRIMAL = {0: "none", 1: "infeasible", 2: "feasible"}
+
+
+def solve(highs: highspy.Highs) -> SolveResult:
+    """Run a built model and collect status, incumbent and wall time."""
+    start = time.perf_counter()
+    highs.run()
+    solve_ms = (time.perf_counter() - start) * 1e3
+    model_status = highs.getModelStatus()
+    status = _STATUS.get(model_status, "error: " + highs.modelStatusToString(model_status))
+    info = highs.getInfo()
+    primal = _PRIMAL.get(int(info.primal_solution_status), "none")
+    if model_status == highspy.HighsModelStatus.kModelEmpty:
+        primal = "feasible"
+    x = objective = gap = None
+    if primal == "feasible":
+        x = np.array(highs.getSolution().col_value)
+        objective = float(info.objective_function_value)
+        gap = float(info.mip_gap) if math.isfinite(info.mip_gap) else None
+    return SolveResult(status, primal, objective, x, solve_ms, gap)
+
+
+# --------------------------------------------------------------------------------------------
+# Formula encoding
+# --------------------------------------------------------------------------------------------
+
+
+def _margin_function(margin: Margin) -> Callable[[int, int], float]:
+    """Validate ``margin`` and return it as a function of (leaf index, absolute time)."""
+    if callable(margin):
+        def checked(leaf: int, k: int) -> float:
+            r = float(margin(leaf, k))
+            if math.isnan(r) or r == -math.inf:
+                raise ValueError(f"margin({leaf}, {k}) = {r}: must be finite or +inf")
+            return r
+        return checked
+    r = float(margin)
+    if math.isnan(r) or r == -math.inf:
+        raise ValueError(f"margin must be finite or +inf, got {margin}")
+    return lambda leaf, k: r
+
+
+@dataclass(frozen=True)
+class _FaceRows:
+    """The predicate rows ``a·x + M z <= b − r‖a‖ + M`` of an encoding, as parallel arrays."""
+
+    rows: np.ndarray  # row index
+    z: np.ndarray  # the column multiplied by M
+    leaf: np.ndarray  # index into the encoding's list of (leaf index, time)
+    norm: np.ndarray  # ‖a‖
+    b: np.ndarray
+    xmax: np.ndarray  # max of a·x over the columns' bounds (+inf if a bound is infinite)
+
+    def coefficients(self, margins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, row upper bound) of every row, given the margin of every (leaf, time).
+
+        A margin of +inf frees the row (its leaf's z is fixed to 0; M is then irrelevant, 1)."""
+        r = margins[self.leaf]
+        pruned = np.isinf(r)
+        rhs = self.b - np.where(pruned, 0.0, r) * self.norm
+        big_m = np.where(np.isfinite(self.xmax), np.maximum(self.xmax - rhs, 1.0), BIG_M_FALLBACK)
+        big_m = np.where(pruned, 1.0, big_m)
+        return big_m, np.where(pruned, math.inf, rhs + big_m)
+
+
+@dataclass(eq=False)
+class FormulaEncoding:
+    """What :func:`encode` added for one formula, and the handle to change its margins in place.
+
+    ``formula`` is the NNF that was encoded and ``leaves`` its leaves (the margin's leaf index
+    points here); ``roots`` maps each start to its root column; ``binaries``, ``columns`` and
+    ``rows`` are everything added; ``leaf_columns`` maps (leaf index, absolute time) to its z.
+    """
+
+    formula: Formula
+    leaves: tuple[Formula, ...]
+    starts: tuple[int, ...]
+    roots: dict[int, int]
+    binaries: np.ndarray
+    columns: np.ndarray
+    rows: np.ndarray
+    leaf_columns: dict[tuple[int, int], int]
+    _leaf_upper: np.ndarray = field(repr=False)  # 1, or 0 for a leaf that can never hold
+    _faces: _FaceRows = field(repr=False)
+    _margins: np.ndarray = field(repr=False)  # per entry of leaf_columns, in its order
+
+    @property
+    def num_binaries(self) -> int:
+        return int(self.binaries.size)
+
+    @property
+    def margins(self) -> dict[tuple[int, int], float]:
+        """The current margin of every (leaf index, absolute time) in the model."""
+        return dict(zip(self.leaf_columns, self._margins.tolist()))
+
+    @property
+    def face_rows(self) -> np.ndarray:
+        """The predicate rows, one per (leaf, time, face)."""
+        return self._faces.rows.copy()
+
+    @property
+    def big_m(self) -> np.ndarray:
+        """The current M of every predicate row, in the order of :attr:`face_rows`."""
+        return self._faces.coefficients(self._margins)[0]
+
+    def set_margin(self, highs: highspy.Highs, margin: Margin) -> None:
+        """Change every margin of the model already in ``highs`` in place: predicate row
+        bounds, their big-M coefficients, and the bounds of pruned leaves."""
+        fn = _margin_function(margin)
+        margins = np.array([fn(leaf, k) for leaf, k in self.leaf_columns], dtype=float)
+        faces = self._faces
+        big_m, upper = faces.coefficients(margins)
+        ok = highspy.HighsStatus.kOk
+        n = faces.rows.size
+        if n and highs.changeRowsBounds(n, faces.rows, np.full(n, -math.inf), upper) != ok:
+            raise RuntimeError("HiGHS rejected the new row bounds")
+        for row, col, m in zip(faces.rows.tolist(), faces.z.tolist(), big_m.tolist()):
+            if highs.changeCoeff(row, col, m) != ok:
+                raise RuntimeError(f"HiGHS rejected the coefficient at ({row}, {col})")
+        cols = np.fromiter(self.leaf_columns.values(), dtype=np.int32, count=len(self.leaf_columns))
+        ub = np.where(np.isinf(margins), 0.0, self._leaf_upper)
+        if cols.size and highs.changeColsBounds(cols.size, cols, np.zeros(cols.size), ub) != ok:
+            raise RuntimeError("HiGHS rejected the new column bounds")
+        self._margins = margins
+
+
+class _Encoder:
+    """One pass of :func:`encode`: memoised (node position, absolute time) → column."""
+
+    def __init__(
+        self, milp: MILP, nnf: Formula, signal: np.ndarray, margin: Callable[[int, int], float]
+    ) -> None:
+        self.milp, self.signal, self.margin = milp, signal, margin
+        self.col_lb, self.col_ub = milp.lb.copy(), milp.ub.copy()  # for big-M, taken now
+        # Positions in pre-order; a position, not node equality, identifies a subformula.
+        self.nodes: list[Formula] = []
+        self.kids: list[list[int]] = []
+        self.leaf_index: dict[int, int] = {}
+        self._number(nnf)
+        self.memo: dict[tuple[int, int], int] = {}
+        self.new_lb: list[float] = []
+        self.new_ub: list[float] = []
+        self.binary: dict[int, None] = {}  # ordered set
+        self.rows_r: list[int] = []
+        self.rows_c: list[int] = []
+        self.rows_v: list[float] = []
+        self.row_lower: list[float] = []
+        self.row_upper: list[float] = []
+        self.consts: dict[bool, int] = {}
+        self.leaf_columns: dict[tuple[int, int], int] = {}
+        self.leaf_upper: list[float] = []
+        self.leaf_margin: list[float] = []
+        # One entry per predicate row: (row, z column, leaf key, ‖a‖, b, max a·x over the bounds).
+        self.faces: list[tuple[int, int, int, float, float, float]] = []
+
+    def _number(self, node: Formula) -> int:
+        pos = len(self.nodes)
+        self.nodes.append(node)
+        self.kids.append([])
+        if isinstance(node, (Predicate, InRegion)):
+            self.leaf_index[pos] = len(self.leaf_index)
+        for child in node.children:
+            self.kids[pos].append(self._number(child))
+        return pos
+
+    # -- columns and rows --
+    def var(self, lb: float = 0.0, ub: float = 1.0) -> int:
+        self.new_lb.append(lb)
+        self.new_ub.append(ub)
+        return self.milp.num_cols + len(self.new_lb) - 1
+
+    def row(self, entries: list[tuple[int, float]], lower: float, upper: float) -> int:
+        r = len(self.row_lower)
+        for col, value in entries:
+            self.rows_r.append(r)
+            self.rows_c.append(col)
+            self.rows_v.append(value)
+        self.row_lower.append(lower)
+        self.row_upper.append(upper)
+        return r
+
+    def const(self, value: bool) -> int:
+        if value not in self.consts:
+            self.consts[value] = self.var(float(value), float(value))
+        return self.consts[value]
+
+    def conj(self, cols: list[int]) -> int:
+        """z ≤ every operand (no binary)."""
+        if self.consts.get(False) in cols:
+            return self.const(False)
+        live = list(dict.fromkeys(c for c in cols if c != self.consts.get(True)))
+        if not live:
+            return self.const(True)
+        if len(live) == 1:
+            return live[0]
+        z = self.var()
+        for c in live:
+            self.row([(z, 1.0), (c, -1.0)], -math.inf, 0.0)
+        return z
+
+    def disj(self, cols: list[int]) -> int:
+        """z ≤ Σ operands, with binary operands (module docstring)."""
+        if self.consts.get(True) in cols:
+            return self.const(True)
+        live = list(dict.fromkeys(c for c in cols if c != self.consts.get(False)))
+        if not live:
+            return self.const(False)
+        if len(live) == 1:
+            return live[0]
+        z = self.var()
+        for c in live:
+            self.binary[c] = None
+        self.row([(z, 1.0)] + [(c, -1.0) for c in live], -math.inf, 0.0)
+        return z
+
+    # -- the recursion --
+    def z(self, pos: int, k: int) -> int:
+        key = (pos, k)
+        if key not in self.memo:
+            self.memo[key] = self._encode(pos, k)
+        return self.memo[key]
+
+    def _encode(self, pos: int, k: int) -> int:
+        node, kids = self.nodes[pos], self.kids[pos]
+        if isinstance(node, TrueF):
+            return self.const(True)
+        if isinstance(node, FalseF):
+            return self.const(False)
+        if pos in self.leaf_index:
+            return self.leaf(pos, k)
+        if isinstance(node, And):
+            return self.conj([self.z(c, k) for c in kids])
+        if isinstance(node, Or):
+            return self.disj([self.z(c, k) for c in kids])
+        window = range(k + node.a, k + node.b)
+        if isinstance(node, Eventually):
+            return self.disj([self.z(kids[0], t) for t in window])
+        if isinstance(node, Always):
+            return self.conj([self.z(kids[0], t) for t in window])
+        left, right = kids
+        def lefts(t: int) -> list[int]:  # left at every s in [k+a, t)
+            return [self.z(left, s) for s in range(k + node.a, t)]
+
+        if isinstance(node, Until):  # some t': right at t' and left on [k+a, t')
+            return self.disj([self.conj([self.z(right, t)] + lefts(t)) for t in window])
+        if isinstance(node, Release):  # every t': right at t' or left somewhere on [k+a, t')
+            return self.conj([self.disj([self.z(right, t)] + lefts(t)) for t in window])
+        raise TypeError(f"{type(node).__name__} cannot appear in negation normal form")
+
+    def leaf(self, pos: int, k: int) -> int:
+        node, leaf = self.nodes[pos], self.leaf_index[pos]
+        if isinstance(node, Predicate):
+            faces = [(np.array(node.a), node.b)]
+        elif node.negated:
+            faces = [(-a, -b) for a, b in node.region.halfplanes()]
+        else:
+            faces = node.region.halfplanes()
+        r = self.margin(leaf, k)
+        upper = 0.0 if (isinstance(node, InRegion) and node.negated and not faces) else 1.0
+        z = self.var(0.0, 0.0 if math.isinf(r) else upper)
+        key = len(self.leaf_upper)
+        self.leaf_columns[(leaf, k)] = z
+        self.leaf_upper.append(upper)
+        self.leaf_margin.append(r)
+        # notin(Box) with several faces: z ≤ Σ face indicators (a disjunction of faces).
+        choose = isinstance(node, InRegion) and node.negated and len(faces) > 1
+        indicators = [self.var() for _ in faces] if choose else [z] * len(faces)
+        if choose:
+            self.binary.update(dict.fromkeys(indicators))
+            self.row([(z, 1.0)] + [(y, -1.0) for y in indicators], -math.inf, 0.0)
+        for (a, b), y in zip(faces, indicators):
+            nz = np.flatnonzero(a)
+            cols = self.signal[k, nz]
+            coef = a[nz]
+            xmax = float(np.sum(np.maximum(coef * self.col_lb[cols], coef * self.col_ub[cols])))
+            r_row = self.row([(int(c), float(v)) for c, v in zip(cols, coef)], -math.inf, math.inf)
+            self.faces.append((r_row, y, key, float(np.linalg.norm(a)), float(b), xmax))
+        return z
+
+    def finish(self, nnf: Formula, starts: tuple[int, ...], roots: dict[int, int]) -> FormulaEncoding:
+        """Add the collected columns and rows to the model."""
+        columns = self.milp.add_vars(len(self.new_lb), np.array(self.new_lb), np.array(self.new_ub))
+        binaries = np.array(list(self.binary), dtype=np.int64)
+        self.milp.set_integer(binaries)
+        face = np.array(self.faces, dtype=float).reshape(-1, 6)
+        local_rows = face[:, 0].astype(np.int64)
+        faces = _FaceRows(
+            rows=(self.milp.num_rows + local_rows).astype(np.int32),
+            z=face[:, 1].astype(np.int32),
+            leaf=face[:, 2].astype(np.int64),
+            norm=face[:, 3],
+            b=face[:, 4],
+            xmax=face[:, 5],
+        )
+        margins = np.array(self.leaf_margin, dtype=float)
+        big_m, upper = faces.coefficients(margins)
+        row_upper = np.array(self.row_upper, dtype=float)
+        row_upper[local_rows] = upper
+        entries = (
+            np.concatenate([np.array(self.rows_r, dtype=np.int64), local_rows]),
+            np.concatenate([np.array(self.rows_c, dtype=np.int64), faces.z]),
+            np.concatenate([np.array(self.rows_v, dtype=float), big_m]),
+        )
+        rows = self.milp.add_rows(np.array(self.row_lower, dtype=float), row_upper, entries)
+        return FormulaEncoding(
+            formula=nnf,
+            leaves=nnf.leaves(),
+            starts=starts,
+            roots=roots,
+            binaries=binaries,
+            columns=columns,
+            rows=rows,
+            leaf_columns=self.leaf_columns,
+            _leaf_upper=np.array(self.leaf_upper, dtype=float),
+            _faces=faces,
+            _margins=margins,
+        )
+
+
+def encode(
+    milp: MILP, formula: Formula, signal, starts: Iterable[int], margin: Margin
+) -> FormulaEncoding:
+    """Add to ``milp`` the constraints ``robustness(formula, signal, j) >= margin`` for every
+    start ``j`` (lower-bound encoding; module docstring).
+
+    ``signal`` is an integer array (T, d) of column indices: the state at time k, coordinate i,
+    is column ``signal[k, i]``. ``margin`` is a float or ``margin(leaf_index, abs_time)``.
+    """
+    if not isinstance(formula, Formula):
+        raise ValueError(f"formula must be a Formula, got {type(formula).__name__}")
+    sig = np.asarray(signal)
+    if sig.ndim != 2 or sig.shape[0] == 0 or sig.shape[1] == 0 or sig.dtype.kind not in "iu":
+        raise ValueError(
+            f"signal must be an integer array of column indices of shape (T, d), "
+            f"got {sig.dtype} {sig.shape}"
+        )
+    if sig.min() < 0 or sig.max() >= milp.num_cols:
+        raise ValueError(f"signal holds column indices outside [0, {milp.num_cols})")
+    starts = tuple(dict.fromkeys(int(j) for j in starts))
+    if not starts:
+        raise ValueError("starts is empty")
+    T = sig.shape[0]
+    for j in starts:
+        if j < 0 or j + formula.horizon > T:
+            raise ValueError(
+                f"start {j} needs samples 0..{j + formula.horizon - 1} (horizon {formula.horizon}) "
+                f"but the signal has {T}"
+            )
+    for leaf in formula.leaves():
+        leaf.check_dim(sig.shape[1])
+    nnf = formula.nnf()
+    enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin))
+    roots = {j: enc.z(0, j) for j in starts}
+    for col in dict.fromkeys(roots.values()):
+        if col != enc.consts.get(True):
+            enc.row([(col, 1.0)], 1.0, math.inf)
+    return enc.finish(nnf, starts, roots)
+
+
+# --------------------------------------------------------------------------------------------
+# Costs
+# --------------------------------------------------------------------------------------------
+
+
+def quadratic_cost(milp: MILP, cols, u_max: float, grid: int = 33) -> np.ndarray:
+    """Tangent-cut outer approximation of Σ u² over ``cols``: one column w per u with
+    ``w >= 2 g_j u − g_j²`` at g_j = −u_max + j·h, h = 2·u_max/(grid−1), and cost Σ w.
+
+    At the optimum ``0 <= u² − w <= h²/4`` for ``|u| <= u_max`` (THEORY §7). Returns the w columns.
+    """
+    cols = milp._check_cols(cols)
+    if not (math.isfinite(u_max) and u_max > 0):
+        raise ValueError(f"u_max must be positive and finite, got {u_max}")
+    if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2:
+        raise ValueError(f"grid must be an integer >= 2, got {grid!r}")
+    g = np.linspace(-u_max, u_max, grid)
+    w = milp.add_vars(cols.size, 0.0, math.inf, cost=1.0)  # u² >= 0, so w >= 0 is valid
+    n = cols.size
+    r = np.arange(n * grid)
+    rows = np.concatenate([r, r])
+    entries = np.concatenate([np.repeat(cols, grid), np.repeat(w, grid)])
+    values = np.concatenate([np.tile(2.0 * g, n), np.full(n * grid, -1.0)])
+    milp.add_rows(-math.inf, np.tile(g**2, n), (rows, entries, values))  # 2 g u − w <= g²
+    return w
+
+
+def l1_cost(milp: MILP, cols) -> np.ndarray:
+    """Σ |u| over ``cols``: one column t per u with ``t >= u``, ``t >= −u`` and cost Σ t.
+    Returns the t columns."""
+    cols = milp._check_cols(cols)
+    n = cols.size
+    t = milp.add_vars(n, 0.0, math.inf, cost=1.0)
+    r = np.arange(2 * n)
+    entries = np.concatenate([np.tile(cols, 2), np.tile(t, 2)])
+    values = np.concatenate([np.ones(n), -np.ones(n), -np.ones(2 * n)])
+    milp.add_rows(-math.inf, np.zeros(2 * n), (np.concatenate([r, r]), entries, values))
+    return t
+
+
+# --------------------------------------------------------------------------------------------
+# Feasibility check on a fixed signal
+# --------------------------------------------------------------------------------------------
+
+#: Tolerances for :func:`check_feasible`: tighter than HiGHS' defaults so that a row violated
+#: by 1e-6 is reported infeasible (a relaxed integrality of 1e-6 times M would hide it).
+_EXACT = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
+
+
+def check_feasible(formula: Formula, signal, margin: Margin, t: int = 0) -> bool:
+    """Whether the encoding of ``formula`` at start ``t`` is feasible on the fixed float signal
+    (T, d): the signal is imposed as column bounds and HiGHS decides."""
+    sig = np.asarray(signal, dtype=float)
+    if sig.ndim != 2 or not np.isfinite(sig).all():
+        raise ValueError(f"signal must be a finite array of shape (T, d), got shape {sig.shape}")
+    milp = MILP()
+    cols = milp.add_vars(sig.size, sig.ravel(), sig.ravel()).reshape(sig.shape)
+    encode(milp, formula, cols, [t], margin)
+    result = milp.solve(options=_EXACT)
+    if result.status in ("optimal", "infeasible"):
+        return result.status == "optimal"
+    raise RuntimeError(f"HiGHS returned {result.status!r} on a fixed-signal feasibility check")

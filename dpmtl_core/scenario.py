@@ -1,0 +1,530 @@
+"""Scenarios: one TOML file describes a whole run (DESIGN §5).
+
+``load(name_or_path)`` reads a file (or a scenario shipped in ``dpmtl_core/scenarios/``),
+checks every key and value before anything runs, and returns a frozen :class:`Scenario`.
+Every error is one :class:`ScenarioError` that names the file, the key path and the reason,
+e.g. ``case_study.toml: agents[2].delta: must be in (0, 0.5) for the classic mechanism, got 0.7``.
+
+File layout (every section but ``[scenario]`` is optional and falls back to the documented
+defaults below; unknown keys are errors, so a typo never silently becomes a default)::
+
+    [scenario]    name, description
+    [run]         steps (τ), seed (root of the SeedSequence tree)
+    [environment] dim (|D|), bound (S0: public bound |s_d| ≤ S0 on every coordinate)
+    [regions]     NAME = { lo = [...], hi = [...] }  (box; ±inf sides allowed)
+                  NAME = { a = [...], b = ... }      (half-plane a·x ≤ b)
+    [graph]       edges = [[i, j], ...], gossip = "optimal" | "uniform"
+    [system]      formula (over the centroid η), gamma_min (γ_min)
+    [defaults]    per-agent defaults: a, b, c, u_max, nu (adjacency radius ν), epsilon, delta
+    [[agents]]    id, initial, formula, and any per-agent key of [defaults]
+    [privacy]     mechanism = "classic" | "analytic", noise = "seeded" | "os-entropy"
+    [estimator]   consensus_input = "public" | "true-state", bound = "sound" | "paper",
+                  prior_variance (Σ0 per coordinate), lipschitz = [L1, L2]
+    [controller]  horizon (H; 0 = the longest formula's), r_min, cost = "quadratic" | "l1",
+                  cost_grid, time_limit_s, others = "cooperative" | "zero"
+
+Agent ids are 1..n in order. Windows in formulas are integer steps, half-open ``[a,b)`` as the
+paper's syntax defines (closed ``[a,b]`` is accepted too).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from dpmtl_core import mtl
+
+SHIPPED = "dpmtl_core.scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run; the message names the file, the key path and the reason."""
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent: scalar dynamics s[t+1] = a s[t] + b u[t], output y = c s, |u_d| ≤ u_max."""
+
+    id: int
+    initial: tuple[float, ...]
+    formula_text: str
+    formula: mtl.Formula = field(compare=False, repr=False)
+    a: float
+    b: float
+    c: float
+    u_max: float
+    nu: float
+    epsilon: float
+    delta: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated run description. Build with :func:`load`; change with :meth:`with_run`."""
+
+    name: str
+    description: str
+    source: str
+    steps: int
+    seed: int
+    dim: int
+    bound: float
+    regions: Mapping[str, mtl.Region] = field(repr=False)
+    edges: tuple[tuple[int, int], ...]
+    gossip: str
+    system_text: str
+    system: mtl.Formula = field(compare=False, repr=False)
+    gamma_min: float
+    agents: tuple[AgentSpec, ...]
+    mechanism: str
+    noise: str
+    consensus_input: str
+    bound_variant: str
+    prior_variance: float
+    lipschitz: tuple[float, float]
+    horizon: int
+    r_min: float
+    cost: str
+    cost_grid: int
+    time_limit_s: float
+    others: str
+    raw: Mapping[str, Any] = field(compare=False, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Number of agents |Z|."""
+        return len(self.agents)
+
+    @property
+    def adjacency(self) -> np.ndarray:
+        """0/1 adjacency matrix, agent ids 1..n mapped to rows 0..n-1."""
+        adj = np.zeros((self.n, self.n), dtype=int)
+        for i, j in self.edges:
+            adj[i - 1, j - 1] = adj[j - 1, i - 1] = 1
+        return adj
+
+    def neighbours(self, agent: int) -> tuple[int, ...]:
+        """Ids of ``agent``'s graph neighbours, ascending."""
+        return tuple(sorted({j for i, j in self.edges if i == agent} | {i for i, j in self.edges if j == agent}))
+
+    def with_run(self, steps: int | None = None, seed: int | None = None) -> "Scenario":
+        """The same scenario with another run length or seed (validated like the file)."""
+        raw = {k: dict(v) if isinstance(v, dict) else v for k, v in self.raw.items()}
+        run = dict(raw.get("run", {}))
+        if steps is not None:
+            run["steps"] = steps
+        if seed is not None:
+            run["seed"] = seed
+        raw["run"] = run
+        return from_mapping(raw, self.source)
+
+    def resolved(self) -> dict[str, Any]:
+        """The scenario as a plain mapping (the file's layout) with every default filled in."""
+        return {
+            "scenario": {"name": self.name, "description": self.description},
+            "run": {"steps": self.steps, "seed": self.seed},
+            "environment": {"dim": self.dim, "bound": self.bound},
+            "regions": {k: _region_dict(r) for k, r in self.regions.items()},
+            "graph": {"edges": [list(e) for e in self.edges], "gossip": self.gossip},
+            "system": {"formula": self.system_text, "gamma_min": self.gamma_min},
+            "agents": [
+                {"id": a.id, "initial": list(a.initial), "formula": a.formula_text, "a": a.a, "b": a.b,
+                 "c": a.c, "u_max": a.u_max, "nu": a.nu, "epsilon": a.epsilon, "delta": a.delta}
+                for a in self.agents
+            ],
+            "privacy": {"mechanism": self.mechanism, "noise": self.noise},
+            "estimator": {"consensus_input": self.consensus_input, "bound": self.bound_variant,
+                          "prior_variance": self.prior_variance, "lipschitz": list(self.lipschitz)},
+            "controller": {"horizon": self.horizon, "r_min": self.r_min, "cost": self.cost,
+                           "cost_grid": self.cost_grid, "time_limit_s": self.time_limit_s,
+                           "others": self.others},
+        }
+
+
+def shipped() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    return sorted(p.name[:-5] for p in resources.files(SHIPPED).iterdir() if p.name.endswith(".toml"))
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """Load and validate a scenario file, or a shipped scenario by name (see :func:`shipped`)."""
+    path = Path(name_or_path)
+    if path.suffix not in (".toml", ".json") and str(name_or_path) in shipped():
+        res = resources.files(SHIPPED) / f"{name_or_path}.toml"
+        return from_mapping(_parse_toml(res.read_text(encoding="utf-8"), res.name), res.name)
+    if not path.is_file():
+        known = ", ".join(shipped())
+        raise ScenarioError(f"{name_or_path}: no such scenario file, and not a shipped scenario ({known})")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read the file: {exc}") from None
+    if path.suffix == ".json":
+        import json
+
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(f"{path}: line {exc.lineno}: {exc.msg}") from None
+    else:
+        data = _parse_toml(text, str(path))
+    return from_mapping(data, str(path))
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation. Each section is a table of key -> (checker, default); a checker takes the value and
+# returns it converted or raises _Bad(reason). The key path is added where the error is caught.
+
+
+class _Bad(Exception):
+    """A value's reason for rejection; the caller adds file and key path."""
+
+
+def _number(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False,
+            hi_open: bool = False) -> Callable[[Any], float]:
+    def check(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise _Bad(f"must be a number, got {v!r}")
+        try:
+            v = float(v)
+        except OverflowError:
+            raise _Bad("must be finite, got an integer too large for a float") from None
+        if not math.isfinite(v):
+            raise _Bad(f"must be finite, got {v}")
+        if v < lo or v > hi or (lo_open and v == lo) or (hi_open and v == hi):
+            raise _Bad(f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}, got {v:g}")
+        return v
+    return check
+
+
+def _integer(lo: int = 0) -> Callable[[Any], int]:
+    def check(v: Any) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise _Bad(f"must be an integer, got {v!r}")
+        if v < lo:
+            raise _Bad(f"must be >= {lo}, got {v}")
+        return v
+    return check
+
+
+def _choice(*options: str) -> Callable[[Any], str]:
+    def check(v: Any) -> str:
+        if v not in options:
+            raise _Bad(f"must be one of {', '.join(repr(o) for o in options)}, got {v!r}")
+        return v
+    return check
+
+
+def _text(v: Any) -> str:
+    if not isinstance(v, str):
+        raise _Bad(f"must be a string, got {v!r}")
+    return v
+
+
+def _vector(v: Any, *, allow_inf: bool = False) -> tuple[float, ...]:
+    if not isinstance(v, list) or not v:
+        raise _Bad(f"must be a non-empty list of numbers, got {v!r}")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise _Bad(f"must be a list of numbers, got {v!r}")
+        try:
+            x = float(x)
+        except OverflowError:
+            raise _Bad("must be finite, got an integer too large for a float") from None
+        if math.isnan(x):
+            raise _Bad(f"must be a list of numbers, got {v!r}")
+        if not allow_inf and not math.isfinite(x):
+            raise _Bad(f"must be finite, got {v!r}")
+        out.append(x)
+    return tuple(out)
+
+
+_REQUIRED = object()
+
+_SECTIONS: dict[str, dict[str, tuple[Callable[[Any], Any], Any]]] = {
+    "scenario": {"name": (_text, _REQUIRED), "description": (_text, "")},
+    "run": {"steps": (_integer(1), 500), "seed": (_integer(0), 0)},
+    "environment": {"dim": (_integer(1), 2), "bound": (_number(0, lo_open=True), 100.0)},
+    "graph": {"edges": (lambda v: v, _REQUIRED), "gossip": (_choice("optimal", "uniform"), "optimal")},
+    "system": {"formula": (_text, "true"), "gamma_min": (_number(0, 1, hi_open=True), 0.9)},
+    "defaults": {
+        "a": (_number(), 1.0), "b": (_number(), 1.0), "c": (_number(), 1.0),
+        "u_max": (_number(0, lo_open=True), 1.0), "nu": (_number(0, lo_open=True), 1.0),
+        "epsilon": (_number(0, lo_open=True), 1.0), "delta": (_number(0, 1, lo_open=True, hi_open=True), 0.1),
+    },
+    "privacy": {"mechanism": (_choice("classic", "analytic"), "classic"),
+                "noise": (_choice("seeded", "os-entropy"), "seeded")},
+    "estimator": {"consensus_input": (_choice("public", "true-state"), "public"),
+                  "bound": (_choice("sound", "paper"), "sound"),
+                  "prior_variance": (_number(0, lo_open=True), 1e4),
+                  "lipschitz": (lambda v: v, [1.0, 1.0])},
+    "controller": {"horizon": (_integer(0), 0), "r_min": (_number(0, lo_open=True), 0.1),
+                   "cost": (_choice("quadratic", "l1"), "quadratic"), "cost_grid": (_integer(3), 33),
+                   "time_limit_s": (_number(0, lo_open=True), 5.0),
+                   "others": (_choice("cooperative", "zero"), "cooperative")},
+}
+_AGENT_KEYS = {"id", "initial", "formula"} | set(_SECTIONS["defaults"])
+_TOP = set(_SECTIONS) | {"regions", "agents"}
+
+
+def _section(data: Mapping[str, Any], name: str, err: Callable[[str, str], ScenarioError]) -> dict[str, Any]:
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise err(name, f"must be a table, got {type(table).__name__}")
+    out = {}
+    for key in table:
+        if key not in _SECTIONS[name]:
+            raise err(f"{name}.{key}", f"unknown key; known: {', '.join(_SECTIONS[name])}")
+    for key, (check, default) in _SECTIONS[name].items():
+        if key not in table:
+            if default is _REQUIRED:
+                raise err(f"{name}.{key}", "is required")
+            out[key] = default
+            continue
+        try:
+            out[key] = check(table[key])
+        except _Bad as bad:
+            raise err(f"{name}.{key}", str(bad)) from None
+    return out
+
+
+def from_mapping(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+    """Validate a parsed scenario mapping (the TOML file's layout) into a :class:`Scenario`."""
+
+    def err(path: str, reason: str) -> ScenarioError:
+        return ScenarioError(f"{source}: {path}: {reason}")
+
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"{source}: must be a table of sections")
+    for key in data:
+        if key not in _TOP:
+            raise err(key, f"unknown section; known: {', '.join(sorted(_TOP))}")
+    s = {name: _section(data, name, err) for name in _SECTIONS}
+    dim, bound = s["environment"]["dim"], s["environment"]["bound"]
+
+    regions = _regions(data.get("regions", {}), dim, err)
+    agents = _agents(data.get("agents"), s["defaults"], regions, dim, bound, s["privacy"]["mechanism"], err)
+    n = len(agents)
+    edges = _edges(s["graph"]["edges"], n, err)
+    system = _formula(s["system"]["formula"], regions, dim, "system.formula", err)
+
+    lip = s["estimator"]["lipschitz"]
+    try:
+        lip = _vector(lip)
+        if len(lip) != 2 or min(lip) <= 0:
+            raise _Bad(f"must be [L1, L2] with both > 0, got {list(lip)}")
+    except _Bad as bad:
+        raise err("estimator.lipschitz", str(bad)) from None
+
+    longest = max([a.formula.horizon for a in agents] + [system.horizon])
+    horizon = s["controller"]["horizon"] or longest
+    if horizon < longest:
+        raise err("controller.horizon", f"must be at least the longest formula horizon H(φ) = {longest}, got {horizon}")
+    steps = s["run"]["steps"]
+    if horizon > steps:
+        raise err("run.steps", f"the run ({steps} steps) is shorter than the horizon H = {horizon}")
+
+    return Scenario(
+        name=s["scenario"]["name"], description=s["scenario"]["description"], source=source,
+        steps=steps, seed=s["run"]["seed"], dim=dim, bound=bound, regions=regions, edges=edges,
+        gossip=s["graph"]["gossip"], system_text=s["system"]["formula"], system=system,
+        gamma_min=s["system"]["gamma_min"], agents=agents, mechanism=s["privacy"]["mechanism"],
+        noise=s["privacy"]["noise"], consensus_input=s["estimator"]["consensus_input"],
+        bound_variant=s["estimator"]["bound"], prior_variance=s["estimator"]["prior_variance"],
+        lipschitz=(lip[0], lip[1]), horizon=horizon, r_min=s["controller"]["r_min"],
+        cost=s["controller"]["cost"], cost_grid=s["controller"]["cost_grid"],
+        time_limit_s=s["controller"]["time_limit_s"], others=s["controller"]["others"],
+        raw=_plain(data),
+    )
+
+
+def _plain(data: Any) -> Any:
+    """A deep copy of the parsed mapping, so later edits of the caller's dict change nothing."""
+    if isinstance(data, Mapping):
+        return {k: _plain(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_plain(v) for v in data]
+    return data
+
+
+def _regions(table: Any, dim: int, err: Callable[[str, str], ScenarioError]) -> dict[str, mtl.Region]:
+    if not isinstance(table, dict):
+        raise err("regions", "must be a table of NAME = { lo, hi } or NAME = { a, b }")
+    out: dict[str, mtl.Region] = {}
+    for name, spec in table.items():
+        path = f"regions.{name}"
+        if not name.isidentifier():
+            raise err(path, "a region name must be letters, digits and _ (not starting with a digit)")
+        if not isinstance(spec, dict):
+            raise err(path, "must be a table { lo = [...], hi = [...] } or { a = [...], b = ... }")
+        try:
+            if set(spec) == {"lo", "hi"}:
+                lo, hi = _vector(spec["lo"], allow_inf=True), _vector(spec["hi"], allow_inf=True)
+                region: mtl.Region = mtl.Box(lo, hi)
+            elif set(spec) == {"a", "b"}:
+                region = mtl.HalfPlane(_vector(spec["a"]), _number()(spec["b"]))
+            else:
+                raise _Bad(f"must have keys lo, hi (box) or a, b (half-plane), got {', '.join(spec) or 'none'}")
+        except (_Bad, ValueError) as bad:
+            raise err(path, str(bad)) from None
+        if region.dim != dim:
+            raise err(path, f"has dimension {region.dim}, the environment has dim = {dim}")
+        out[name] = region
+    return out
+
+
+def _formula(text: str, regions: Mapping[str, mtl.Region], dim: int, path: str,
+             err: Callable[[str, str], ScenarioError]) -> mtl.Formula:
+    try:
+        return mtl.parse(text, regions, dim=dim)
+    except ValueError as exc:
+        raise err(path, str(exc)) from None
+
+
+def _agents(table: Any, defaults: dict[str, Any], regions: Mapping[str, mtl.Region], dim: int,
+            bound: float, mechanism: str, err: Callable[[str, str], ScenarioError]) -> tuple[AgentSpec, ...]:
+    if not isinstance(table, list) or not table:
+        raise err("agents", "at least one [[agents]] entry is required")
+    out = []
+    for k, entry in enumerate(table):
+        path = f"agents[{k}]"
+        if not isinstance(entry, dict):
+            raise err(path, "must be a table")
+        for key in entry:
+            if key not in _AGENT_KEYS:
+                raise err(f"{path}.{key}", f"unknown key; known: {', '.join(sorted(_AGENT_KEYS))}")
+        for key in ("id", "initial", "formula"):
+            if key not in entry:
+                raise err(f"{path}.{key}", "is required")
+        if isinstance(entry["id"], bool) or not isinstance(entry["id"], int) or entry["id"] != k + 1:
+            raise err(f"{path}.id", f"agent ids must be 1..n in order; expected {k + 1}, got {entry['id']!r}")
+        values = dict(defaults)
+        for key, (check, _) in _SECTIONS["defaults"].items():
+            if key in entry:
+                try:
+                    values[key] = check(entry[key])
+                except _Bad as bad:
+                    raise err(f"{path}.{key}", str(bad)) from None
+        if mechanism == "classic" and not values["delta"] < 0.5:
+            where, used = (f"{path}.delta", "") if "delta" in entry else ("defaults.delta", f" (used by {path})")
+            raise err(where, f"must be in (0, 0.5) for the classic mechanism, got {values['delta']:g}{used}")
+        try:
+            initial = _vector(entry["initial"])
+        except _Bad as bad:
+            raise err(f"{path}.initial", str(bad)) from None
+        if len(initial) != dim:
+            raise err(f"{path}.initial", f"must have {dim} coordinates (environment.dim), got {len(initial)}")
+        if max(abs(x) for x in initial) > bound:
+            raise err(f"{path}.initial", f"{list(initial)} is outside the environment bound |s_d| <= {bound:g}")
+        if not isinstance(entry["formula"], str):
+            raise err(f"{path}.formula", f"must be a string, got {entry['formula']!r}")
+        formula = _formula(entry["formula"], regions, dim, f"{path}.formula", err)
+        out.append(AgentSpec(id=k + 1, initial=initial, formula_text=entry["formula"], formula=formula, **values))
+    return tuple(out)
+
+
+def _edges(value: Any, n: int, err: Callable[[str, str], ScenarioError]) -> tuple[tuple[int, int], ...]:
+    if not isinstance(value, list):
+        raise err("graph.edges", f"must be a list of [i, j] pairs, got {value!r}")
+    edges: set[tuple[int, int]] = set()
+    for k, e in enumerate(value):
+        path = f"graph.edges[{k}]"
+        if (not isinstance(e, list) or len(e) != 2
+                or any(isinstance(x, bool) or not isinstance(x, int) for x in e)):
+            raise err(path, f"must be a pair of agent ids [i, j], got {e!r}")
+        i, j = e
+        for x in (i, j):
+            if not 1 <= x <= n:
+                raise err(path, f"agent {x} is not defined (ids are 1..{n})")
+        if i == j:
+            raise err(path, f"self-loop on agent {i}")
+        edges.add((min(i, j), max(i, j)))
+    _check_connected(edges, n, err)
+    return tuple(sorted(edges))
+
+
+def _check_connected(edges: set[tuple[int, int]], n: int, err: Callable[[str, str], ScenarioError]) -> None:
+    parent = list(range(n + 1))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i, j in edges:
+        parent[find(i)] = find(j)
+    groups: dict[int, list[int]] = {}
+    for x in range(1, n + 1):
+        groups.setdefault(find(x), []).append(x)
+    if len(groups) > 1:
+        parts = "; ".join("{" + ", ".join(map(str, g)) + "}" for g in groups.values())
+        raise err("graph.edges", f"the graph is not connected: components {parts}")
+
+
+def _region_dict(region: mtl.Region) -> dict[str, Any]:
+    if isinstance(region, mtl.Box):
+        return {"lo": [float(x) for x in region.lo], "hi": [float(x) for x in region.hi]}
+    return {"a": [float(x) for x in region.a], "b": float(region.b)}
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def swarm(n: int, graph: str = "ring", *, steps: int = 50, seed: int = 0) -> Scenario:
+    """A generated scenario of ``n`` agents on a ``"ring"`` or a 2-D ``"grid"`` (n a square).
+
+    Agents are single integrators spread on a circle of radius 40; each must reach the disc's
+    inner ring (box of half-width 12 around its own point's projection) and stay in its own
+    sector's half-plane; the system task asks the centroid to stay in a central box. Every task
+    is reachable from the start, so a run measures the machinery, not luck.
+    """
+    if n < 2:
+        raise ValueError(f"n must be >= 2, got {n}")
+    if graph == "ring":
+        edges = [[i, i % n + 1] for i in range(1, n + 1)] if n > 2 else [[1, 2]]
+    elif graph == "grid":
+        side = int(round(math.sqrt(n)))
+        if side * side != n:
+            raise ValueError(f"a grid needs a square number of agents, got {n}")
+        edges = [[r * side + c + 1, r * side + c + 2] for r in range(side) for c in range(side - 1)]
+        edges += [[r * side + c + 1, (r + 1) * side + c + 1] for r in range(side - 1) for c in range(side)]
+    else:
+        raise ValueError(f"graph must be 'ring' or 'grid', got {graph!r}")
+    regions: dict[str, Any] = {"Centre": {"lo": [-10.0, -10.0], "hi": [10.0, 10.0]}}
+    agents = []
+    for i in range(n):
+        ang = 2 * math.pi * i / n
+        x, y = 40 * math.cos(ang), 40 * math.sin(ang)
+        gx, gy = 20 * math.cos(ang), 20 * math.sin(ang)
+        regions[f"Goal{i + 1}"] = {"lo": [gx - 4, gy - 4], "hi": [gx + 4, gy + 4]}
+        agents.append({"id": i + 1, "initial": [round(x, 6), round(y, 6)],
+                       "formula": f"F[0,12) in(Goal{i + 1})", "epsilon": 1.0 + i % 3 * 0.5, "delta": 0.1})
+    data = {
+        "scenario": {"name": f"swarm-{graph}-{n}", "description": f"generated: {n} agents on a {graph}"},
+        "run": {"steps": steps, "seed": seed},
+        "environment": {"dim": 2, "bound": 100.0},
+        "regions": regions,
+        "graph": {"edges": edges, "gossip": "optimal"},
+        "system": {"formula": "F[0,12) in(Centre)", "gamma_min": 0.9},
+        "defaults": {"a": 1.0, "b": 1.0, "c": 1.0, "u_max": 3.0, "nu": 1.0},
+        "agents": agents,
+    }
+    return from_mapping(data, f"swarm({n}, {graph!r})")
+
+
+__all__ = ["AgentSpec", "Scenario", "ScenarioError", "from_mapping", "load", "shipped", "swarm"]

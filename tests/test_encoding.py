@@ -1,0 +1,408 @@
+"""Tests of dpmtl_core.encoding: model builder, lower-bound MTL encoding, costs."""
+
+from __future__ import annotations
+
+import math
+
+import highspy
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from dpmtl_core.encoding import (
+    BIG_M_FALLBACK,
+    MILP,
+    check_feasible,
+    encode,
+    l1_cost,
+    quadratic_cost,
+    solve,
+)
+from dpmtl_core.mtl import Box, InRegion, parse
+from tests.test_mtl import CASE_STUDY, Q3, REGIONS, formula_and_signal
+
+A_DYN = B_DYN = 0.1
+#: Tolerances under which a row violated by 1e-6 counts as violated (as in check_feasible).
+TIGHT = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
+
+
+def case_study_model(margin=0.1, steps: int = 30, starts=range(15)):
+    """The benchmark's model: agent 1's task at every start, from s[0] = (-100, -100)."""
+    milp = MILP()
+    s = milp.add_vars(steps * 2, -100.0, 100.0).reshape(steps, 2)
+    u = milp.add_vars((steps - 1) * 2, -2.0, 2.0).reshape(steps - 1, 2)
+    milp.set_bounds(s[0], -100.0, -100.0)
+    n = (steps - 1) * 2
+    cols = np.column_stack([s[1:].ravel(), s[:-1].ravel(), u.ravel()]).ravel()
+    milp.add_rows(0.0, 0.0, (np.repeat(np.arange(n), 3), cols, np.tile([1.0, -A_DYN, -B_DYN], n)))
+    enc = encode(milp, parse(CASE_STUDY, REGIONS, dim=2), s, starts, margin)
+    quadratic_cost(milp, u.ravel(), 2.0, 33)
+    return milp, enc, s, u
+
+
+def lp_arrays(highs: highspy.Highs):
+    """Bounds and the dense matrix of the model held by ``highs``."""
+    lp = highs.getLp()
+    m = lp.a_matrix_
+    shape = (lp.num_row_, lp.num_col_)
+    data = (np.array(m.value_), np.array(m.index_), np.array(m.start_))
+    kind = sp.csc_array if m.format_ == highspy.MatrixFormat.kColwise else sp.csr_array
+    return {
+        "col_lower": np.array(lp.col_lower_),
+        "col_upper": np.array(lp.col_upper_),
+        "row_lower": np.array(lp.row_lower_),
+        "row_upper": np.array(lp.row_upper_),
+        "A": kind(data, shape=shape).toarray(),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Model builder
+# --------------------------------------------------------------------------------------------
+
+
+def test_milp_solves_a_small_mip():
+    milp = MILP()
+    x = milp.add_vars(2, 0.0, 10.0, integer=True, cost=[-1.0, -1.0])
+    milp.add_rows(-math.inf, [3.5, 1.0], sp.csr_array(np.array([[1.0, 1.0], [1.0, -1.0]])))
+    result = milp.solve()
+    assert result.status == "optimal"
+    assert result.primal_status == "feasible"
+    assert result.objective == pytest.approx(-3.0)
+    assert result.x[x].sum() == pytest.approx(3.0)
+    assert result.solve_ms > 0
+
+
+def test_milp_reports_infeasible():
+    milp = MILP()
+    x = milp.add_vars(1, 0.0, 1.0)
+    milp.add_rows(2.0, math.inf, ([0], x, [1.0]))
+    result = milp.solve()
+    assert result.status == "infeasible"
+    assert result.x is None and result.objective is None and not result.has_solution
+
+
+def test_milp_options_are_deterministic():
+    highs = MILP().build(time_limit=5.0)
+    value = lambda name: highs.getOptionValue(name)[1]  # noqa: E731  (status, value)
+    assert value("threads") == 1
+    assert value("random_seed") == 0
+    assert value("output_flag") is False
+    assert value("time_limit") == 5.0
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda m: m.add_vars(2, [0.0, 2.0], 1.0), "lb exceeds ub for column 2"),
+        (lambda m: m.add_vars(2, [0.0, 0.0, 0.0], 1.0), "lb must be a scalar or have 2 entries"),
+        (lambda m: m.add_vars(-1, 0.0, 1.0), "n must be a non-negative integer"),
+        (lambda m: m.add_rows(0.0, 1.0, ([0], [5], [1.0])), r"column indices must be .* in \[0, 1\)"),
+        (lambda m: m.add_rows(1.0, 0.0, ([0], [0], [1.0])), "lower exceeds upper for row 0"),
+        (lambda m: m.add_rows([0.0], [1.0], ([1], [0], [1.0])), r"row indices must lie in \[0, 1\)"),
+        (lambda m: m.add_rows(0.0, 1.0, ([0], [0], [math.inf])), "non-finite"),
+        (lambda m: m.add_rows(0.0, 1.0, sp.csr_array(np.ones((1, 3)))), "A has 3 columns but the"),
+        (lambda m: m.add_rows(0.0, 1.0, "A"), "scipy.sparse matrix or a"),
+        (lambda m: m.build(time_limit=0), "time_limit must be positive"),
+        (lambda m: m.build(options={"no_such_option": 1}), "no_such_option"),
+    ],
+)
+def test_milp_rejects_bad_input(call, match):
+    milp = MILP()
+    milp.add_vars(1, 0.0, 1.0)
+    with pytest.raises(ValueError, match=match):
+        call(milp)
+
+
+def test_time_limit_returns_the_incumbent():
+    milp, _, _, _ = case_study_model()
+    reference = milp.solve()
+    assert reference.status == "optimal"
+    highs = milp.build(time_limit=1e-4)
+    highs.setSolution(_solution(reference.x))  # a MIP start: the incumbent
+    result = solve(highs)
+    assert result.status == "time_limit"
+    assert result.primal_status == "feasible"
+    assert result.x is not None and result.objective >= reference.objective - 1e-6
+
+
+def _solution(x: np.ndarray) -> highspy.HighsSolution:
+    sol = highspy.HighsSolution()
+    sol.col_value = list(x)
+    sol.value_valid = True
+    return sol
+
+
+# --------------------------------------------------------------------------------------------
+# The encoding: feasibility equals robustness >= margin
+# --------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(formula_and_signal(with_regions=False), st.integers(-30, 30).map(lambda v: v / 10))
+def test_feasible_iff_robustness_at_least_margin(case, margin):
+    formula, signal, t = case
+    rho = formula.robustness(signal, t)
+    assume(abs(rho - margin) > 1e-6)
+    assert check_feasible(formula, signal, margin, t) == (rho >= margin)
+
+
+@settings(max_examples=150, deadline=None)
+@given(formula_and_signal(with_regions=False))
+def test_feasible_iff_robustness_with_loose_bounds(case):
+    """Same, with the signal pinned by rows inside bounds [-10, 10]: big-M comes from the bounds."""
+    formula, signal, t = case
+    rho = formula.robustness(signal, t)
+    assume(abs(rho - 0.5) > 1e-6)
+    milp = MILP()
+    cols = milp.add_vars(signal.size, -10.0, 10.0).reshape(signal.shape)
+    pin = (np.arange(signal.size), cols.ravel(), np.ones(signal.size))
+    milp.add_rows(signal.ravel(), signal.ravel(), pin)
+    encode(milp, formula, cols, [t], 0.5)
+    result = milp.solve(options=TIGHT)
+    assert result.status in ("optimal", "infeasible")
+    assert (result.status == "optimal") == (rho >= 0.5)
+
+
+@settings(max_examples=150, deadline=None)
+@given(formula_and_signal(with_regions=True, constants=False))
+def test_regions_are_sound_for_nonnegative_margins(case):
+    """With regions and margin >= 0 the encoding never accepts a violating signal; it is exact
+    when the NNF has no notin(Box) leaf with more than one face."""
+    formula, signal, t = case
+    rho = formula.robustness(signal, t)
+    margin = 0.25
+    assume(abs(rho - margin) > 1e-6)
+    feasible = check_feasible(formula, signal, margin, t)
+    if feasible:
+        assert rho >= margin
+    exact = not any(
+        isinstance(leaf, InRegion) and leaf.negated and len(leaf.region.halfplanes()) > 1
+        for leaf in formula.nnf().leaves()
+    )
+    if exact:
+        assert feasible == (rho >= margin)
+
+
+def test_box_margins_known_answers():
+    inside = parse("in(R1)", REGIONS)
+    assert check_feasible(inside, [[3.0, -4.0]], 5.9)  # depth 6
+    assert not check_feasible(inside, [[3.0, -4.0]], 6.1)
+    outside = parse("notin(R1)", REGIONS)
+    # (12, 13): Euclidean distance sqrt(13) = 3.61, largest face excess 3: conservative above 3.
+    assert check_feasible(outside, [[12.0, 13.0]], 2.9)
+    assert not check_feasible(outside, [[12.0, 13.0]], 3.1)
+    assert outside.robustness([[12.0, 13.0]]) > 3.1
+    quadrant = parse("in(Q3)", REGIONS)
+    assert check_feasible(quadrant, [[-0.2, -0.15]], 0.1)
+    assert not check_feasible(quadrant, [[-0.2, -0.05]], 0.1)
+
+
+def test_constant_formulas():
+    s = [[0.0]]
+    assert check_feasible(parse("true"), s, 100.0)
+    assert not check_feasible(parse("false"), s, -100.0)
+    assert not check_feasible(parse("x <= 1 & false"), s, 0.0)
+    assert check_feasible(parse("x >= 1 | true"), s, 0.0)
+    everywhere = {"E": Box([-math.inf], [math.inf])}
+    assert check_feasible(parse("in(E)", everywhere), s, 5.0)
+    assert not check_feasible(parse("notin(E)", everywhere), s, -5.0)
+
+
+def test_encode_rejects_bad_input():
+    milp = MILP()
+    s = milp.add_vars(10, -1.0, 1.0).reshape(5, 2)
+    f = parse("F[0,3) x <= 0")
+    with pytest.raises(ValueError, match=r"start 3 needs samples 0..5 \(horizon 3\) but the signal"):
+        encode(milp, f, s, [3], 0.0)
+    with pytest.raises(ValueError, match="starts is empty"):
+        encode(milp, f, s, [], 0.0)
+    with pytest.raises(ValueError, match="integer array of column indices"):
+        encode(milp, f, s.astype(float), [0], 0.0)
+    with pytest.raises(ValueError, match="outside"):
+        encode(milp, f, s + 100, [0], 0.0)
+    with pytest.raises(ValueError, match="margin must be finite or \\+inf"):
+        encode(milp, f, s, [0], float("nan"))
+    with pytest.raises(ValueError, match=r"margin\(0, 1\) = -inf"):
+        encode(milp, f, s, [0], lambda leaf, k: -math.inf if k == 1 else 0.0)
+    with pytest.raises(ValueError, match="region 'R1' has dim 2 but the signal has 1"):
+        encode(milp, parse("in(R1)", REGIONS), s[:, :1], [0], 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Sharing, binaries, big-M
+# --------------------------------------------------------------------------------------------
+
+
+def test_one_binary_per_leaf_and_time_shared_by_all_starts():
+    milp, enc, _, _ = case_study_model()
+    # F[5,10) in(R1) over starts 0..14 touches R1 at times 5..23: 19 binaries, shared. The
+    # conjunctions (&, G, the faces of in(Q3) and in(R1)) need none.
+    assert enc.num_binaries == 19
+    assert int(milp.integer.sum()) == 19
+    assert sorted(k for (leaf, k) in enc.leaf_columns if leaf == 0) == list(range(5, 24))
+    assert sorted(k for (leaf, k) in enc.leaf_columns if leaf == 1) == list(range(0, 29))
+    # Face rows: 4 per R1 time, 2 per Q3 time (the quadrant's infinite sides have no face).
+    assert enc.face_rows.size == 4 * 19 + 2 * 29
+    # Fifteen separate copies need 5 binaries each.
+    copies = 0
+    for j in range(15):
+        single = MILP()
+        s = single.add_vars(60, -100.0, 100.0).reshape(30, 2)
+        copies += encode(single, parse(CASE_STUDY, REGIONS), s, [j], 0.1).num_binaries
+    assert copies == 75
+
+
+def test_binaries_only_at_choices():
+    milp = MILP()
+    s = milp.add_vars(20, -5.0, 5.0).reshape(10, 2)
+    assert encode(milp, parse("G[0,5) x <= 0 & y <= 1"), s, [0, 1], 0.0).num_binaries == 0
+    assert encode(milp, parse("F[2,3) x <= 0"), s, [0], 0.0).num_binaries == 0  # one sample
+    assert encode(milp, parse("x <= 0 | y <= 0"), s, [0, 1, 2], 0.0).num_binaries == 6
+    assert encode(milp, parse("notin(R1)", REGIONS), s, [0], 0.0).num_binaries == 4
+    assert encode(milp, parse("x <= 0 | true"), s, [0], 0.0).num_binaries == 0
+
+
+def test_big_m_from_bounds_and_fallback():
+    milp = MILP()
+    x = milp.add_vars(3, [-5.0, -5.0, -5.0], [5.0, math.inf, 0.0]).reshape(3, 1)
+    f = parse("x <= 1")
+    tight = encode(milp, f, x[0:1], [0], 0.5)
+    assert tight.big_m == pytest.approx([5.0 - (1.0 - 0.5)])
+    fallback = encode(milp, f, x[1:2], [0], 0.5)
+    assert fallback.big_m == pytest.approx([BIG_M_FALLBACK])
+    floor = encode(milp, f, x[2:3], [0], 0.0)  # the row can never bind: M floors at 1
+    assert floor.big_m == pytest.approx([1.0])
+    scaled = encode(milp, parse("2*x <= 2"), x[0:1], [0], 0.5)  # r scales with ‖a‖ = 2
+    assert scaled.big_m == pytest.approx([10.0 - (2.0 - 1.0)])
+    A = milp.matrix().toarray()
+    assert A[tight.face_rows[0], tight.leaf_columns[(0, 0)]] == pytest.approx(4.5)
+
+
+def test_pruned_leaf_cannot_be_chosen():
+    s = np.array([[1.0], [1.0], [-1.0], [1.0], [-1.0]])
+    f = parse("F[0,5) x <= 0")
+    assert check_feasible(f, s, 0.5)
+    assert check_feasible(f, s, lambda leaf, k: math.inf if k == 2 else 0.5)
+    assert not check_feasible(f, s, lambda leaf, k: math.inf if k in (2, 4) else 0.5)
+    assert not check_feasible(parse("x <= 0"), s[2:], math.inf)
+
+
+# --------------------------------------------------------------------------------------------
+# Updating margins in place
+# --------------------------------------------------------------------------------------------
+
+
+def _case_margin(leaf: int, k: int) -> float:
+    """R1 (leaf 0) unusable before time 8 and 0.5 deep after; Q3 (leaf 1) at 0.1."""
+    if leaf == 0:
+        return math.inf if k < 8 else 0.5
+    return 0.1
+
+
+@pytest.mark.parametrize("margin", [0.2, _case_margin, 11.0, 0.1])
+def test_set_margin_in_place_equals_rebuild(margin):
+    milp, enc, _, _ = case_study_model(margin=0.1)
+    highs = milp.build()
+    assert solve(highs).status == "optimal"
+    enc.set_margin(highs, 11.0)  # an infeasible detour first: deeper than R1 allows
+    enc.set_margin(highs, margin)
+    fresh_milp, fresh_enc, _, _ = case_study_model(margin=margin)
+    fresh = fresh_milp.build()
+    got, want = lp_arrays(highs), lp_arrays(fresh)
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-12, err_msg=key)
+    np.testing.assert_allclose(enc.big_m, fresh_enc.big_m)
+    assert enc.margins == fresh_enc.margins
+    updated, rebuilt = solve(highs), solve(fresh)
+    assert updated.status == rebuilt.status
+    if rebuilt.status == "optimal":
+        assert updated.objective == pytest.approx(rebuilt.objective, rel=1e-6)
+    else:
+        assert rebuilt.status == "infeasible" and margin == 11.0
+
+
+def test_set_margin_prunes_and_restores_leaf_bounds():
+    milp, enc, _, _ = case_study_model()
+    highs = milp.build()
+    enc.set_margin(highs, _case_margin)
+    upper = lp_arrays(highs)["col_upper"]
+    for (leaf, k), col in enc.leaf_columns.items():
+        assert upper[col] == (0.0 if leaf == 0 and k < 8 else 1.0)
+    result = solve(highs)
+    assert result.status == "optimal"
+    enc.set_margin(highs, 0.1)
+    assert lp_arrays(highs)["col_upper"][list(enc.leaf_columns.values())].min() == 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# Costs
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("grid, error", [(5, 0.25), (9, 0.0625), (17, 0.015625), (33, 0.00390625)])
+def test_tangent_cut_error_is_h_squared_over_four(grid, error):
+    h = 4.0 / (grid - 1)
+    midpoints = -2 + h * (np.arange(grid - 1) + 0.5)  # where the cut error peaks
+    u_values = np.unique(np.concatenate([np.linspace(-2, 2, 401), midpoints]))
+    milp = MILP()
+    u = milp.add_vars(u_values.size, u_values, u_values)
+    w = quadratic_cost(milp, u, 2.0, grid)
+    result = milp.solve()
+    assert result.status == "optimal"
+    gap = u_values**2 - result.x[w]
+    assert gap.min() >= -1e-9
+    assert gap.max() == pytest.approx(error, abs=1e-9)
+    assert error == pytest.approx(h**2 / 4)
+
+
+def test_l1_cost():
+    milp = MILP()
+    u = milp.add_vars(3, [-1.5, 0.0, 2.0], [-1.5, 0.0, 2.0])
+    t = l1_cost(milp, u)
+    result = milp.solve()
+    assert result.objective == pytest.approx(3.5)
+    assert result.x[t] == pytest.approx([1.5, 0.0, 2.0])
+
+
+def test_cost_helpers_reject_bad_input():
+    milp = MILP()
+    u = milp.add_vars(2, -1.0, 1.0)
+    with pytest.raises(ValueError, match="u_max must be positive"):
+        quadratic_cost(milp, u, 0.0)
+    with pytest.raises(ValueError, match="grid must be an integer >= 2"):
+        quadratic_cost(milp, u, 1.0, grid=1)
+    with pytest.raises(ValueError, match="column indices"):
+        l1_cost(milp, [7])
+
+
+def test_quadrant_steady_state_minimum_energy():
+    """THEORY §10: holding s in Q3 with r_min = 0.1 under s+ = 0.1 s + 0.1 u costs u = (-0.9, -0.9)."""
+    milp = MILP()
+    s = milp.add_vars(2, -100.0, 100.0)
+    u = milp.add_vars(2, -2.0, 2.0)
+    # steady state: s = 0.1 s + 0.1 u
+    milp.add_rows(0.0, 0.0, ([0, 0, 1, 1], [s[0], u[0], s[1], u[1]], [0.9, -0.1, 0.9, -0.1]))
+    encode(milp, parse("in(Q3)", REGIONS), s.reshape(1, 2), [0], 0.1)
+    quadratic_cost(milp, u, 2.0, 33)
+    result = milp.solve()
+    assert result.status == "optimal"
+    assert result.x[u] == pytest.approx([-0.9, -0.9])
+    assert result.x[s] == pytest.approx([-0.1, -0.1])
+    assert np.sum(result.x[u] ** 2) == pytest.approx(1.62)
+    assert result.objective == pytest.approx(2 * 0.809375)
+
+
+def test_case_study_plan_satisfies_the_formula():
+    milp, _, s, u = case_study_model()
+    result = milp.solve()
+    assert result.status == "optimal"
+    trajectory = result.x[s]
+    rho = parse(CASE_STUDY, REGIONS).robustness_trace(trajectory)
+    assert rho.shape == (16,)
+    assert rho[:15].min() >= 0.1 - 1e-6
+    np.testing.assert_allclose(trajectory[1:], A_DYN * trajectory[:-1] + B_DYN * result.x[u], atol=1e-7)
+    assert np.abs(result.x[u]).max() <= 2.0 + 1e-9
+    assert Q3.signed_distance(trajectory[:29]).min() >= 0.1 - 1e-6
