@@ -407,6 +407,7 @@ class FormulaEncoding:
     _leaf_upper: np.ndarray = field(repr=False)  # 1, or 0 for a leaf that can never hold
     _faces: _FaceRows = field(repr=False)
     _margins: np.ndarray = field(repr=False)  # per entry of leaf_columns, in its order
+    root_rows: dict[int, int] = field(default_factory=dict)  # start -> its row "root z >= 1"
 
     @property
     def num_binaries(self) -> int:
@@ -426,6 +427,20 @@ class FormulaEncoding:
     def big_m(self) -> np.ndarray:
         """The current M of every predicate row, in the order of :attr:`face_rows`."""
         return self._faces.coefficients(self._margins)[0]
+
+    def set_starts(self, highs: highspy.Highs, enforced: Iterable[int]) -> None:
+        """Enforce the formula at the starts in ``enforced`` only (of those given to :func:`encode`);
+        the others' root rows are relaxed in place. The controller uses it to switch on the
+        starts in the past as their absolute time becomes >= 0."""
+        on = set(enforced)
+        unknown = on - set(self.starts)
+        if unknown:
+            raise ValueError(f"starts {sorted(unknown)} were not encoded (encoded: {self.starts})")
+        rows = np.array(list(self.root_rows.values()), dtype=np.int32)
+        if rows.size:
+            lower = np.array([1.0 if j in on else -math.inf for j in self.root_rows], dtype=float)
+            if highs.changeRowsBounds(rows.size, rows, lower, np.full(rows.size, math.inf)) != highspy.HighsStatus.kOk:
+                raise RuntimeError("HiGHS rejected the new root row bounds")
 
     def set_margin(self, highs: highspy.Highs, margin: Margin) -> None:
         """Change every margin of the model already in ``highs`` in place: predicate row
@@ -675,10 +690,13 @@ def encode(
     nnf = formula.nnf()
     enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin))
     roots = {j: enc.z(0, j) for j in starts}
-    for col in dict.fromkeys(roots.values()):
+    root_rows = {}
+    for j, col in roots.items():
         if col != enc.consts.get(True):
-            enc.row([(col, 1.0)], 1.0, math.inf)
-    return enc.finish(nnf, starts, roots)
+            root_rows[j] = enc.row([(col, 1.0)], 1.0, math.inf)
+    result = enc.finish(nnf, starts, roots)
+    result.root_rows = {j: int(result.rows[r]) for j, r in root_rows.items()}
+    return result
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ defaults below; unknown keys are errors, so a typo never silently becomes a defa
     [regions]     NAME = { lo = [...], hi = [...] }  (box; ±inf sides allowed)
                   NAME = { a = [...], b = ... }      (half-plane a·x ≤ b)
     [graph]       edges = [[i, j], ...], gossip = "optimal" | "uniform"
-    [system]      formula (over the centroid η), gamma_min (γ_min)
+    [system]      formula (over the centroid η), gamma_min (γ_min), r_min (robustness the
+                  estimate ζ̂_i must keep; default: controller.r_min)
     [defaults]    per-agent defaults: a, b, c, u_max, nu (adjacency radius ν), epsilon, delta
     [[agents]]    id, initial, formula, and any per-agent key of [defaults]
     [privacy]     mechanism = "classic" | "analytic", noise = "seeded" | "os-entropy"
@@ -81,6 +82,7 @@ class Scenario:
     system_text: str
     system: mtl.Formula = field(compare=False, repr=False)
     gamma_min: float
+    system_r_min: float
     agents: tuple[AgentSpec, ...]
     mechanism: str
     noise: str
@@ -114,7 +116,10 @@ class Scenario:
         return tuple(sorted({j for i, j in self.edges if i == agent} | {i for i, j in self.edges if j == agent}))
 
     def with_run(self, steps: int | None = None, seed: int | None = None) -> "Scenario":
-        """The same scenario with another run length or seed (validated like the file)."""
+        """The same scenario with another run length or seed (validated like the file).
+
+        Unlike a file, an override may ask for fewer steps than the horizon H (a smoke run):
+        the plans still look 2H ahead, and the summary marks the specs as not evaluated."""
         raw = {k: dict(v) if isinstance(v, dict) else v for k, v in self.raw.items()}
         run = dict(raw.get("run", {}))
         if steps is not None:
@@ -122,7 +127,7 @@ class Scenario:
         if seed is not None:
             run["seed"] = seed
         raw["run"] = run
-        return from_mapping(raw, self.source)
+        return from_mapping(raw, self.source, short_run_ok=True)
 
     def resolved(self) -> dict[str, Any]:
         """The scenario as a plain mapping (the file's layout) with every default filled in."""
@@ -132,7 +137,7 @@ class Scenario:
             "environment": {"dim": self.dim, "bound": self.bound},
             "regions": {k: _region_dict(r) for k, r in self.regions.items()},
             "graph": {"edges": [list(e) for e in self.edges], "gossip": self.gossip},
-            "system": {"formula": self.system_text, "gamma_min": self.gamma_min},
+            "system": {"formula": self.system_text, "gamma_min": self.gamma_min, "r_min": self.system_r_min},
             "agents": [
                 {"id": a.id, "initial": list(a.initial), "formula": a.formula_text, "a": a.a, "b": a.b,
                  "c": a.c, "u_max": a.u_max, "nu": a.nu, "epsilon": a.epsilon, "delta": a.delta}
@@ -260,7 +265,8 @@ _SECTIONS: dict[str, dict[str, tuple[Callable[[Any], Any], Any]]] = {
     "run": {"steps": (_integer(1), 500), "seed": (_integer(0), 0)},
     "environment": {"dim": (_integer(1), 2), "bound": (_number(0, lo_open=True), 100.0)},
     "graph": {"edges": (lambda v: v, _REQUIRED), "gossip": (_choice("optimal", "uniform"), "optimal")},
-    "system": {"formula": (_text, "true"), "gamma_min": (_number(0, 1, hi_open=True), 0.9)},
+    "system": {"formula": (_text, "true"), "gamma_min": (_number(0, 1, hi_open=True), 0.9),
+               "r_min": (_number(0, lo_open=True), None)},
     "defaults": {
         "a": (_number(), 1.0), "b": (_number(), 1.0), "c": (_number(), 1.0),
         "u_max": (_number(0, lo_open=True), 1.0), "nu": (_number(0, lo_open=True), 1.0),
@@ -302,8 +308,10 @@ def _section(data: Mapping[str, Any], name: str, err: Callable[[str, str], Scena
     return out
 
 
-def from_mapping(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
-    """Validate a parsed scenario mapping (the TOML file's layout) into a :class:`Scenario`."""
+def from_mapping(data: Mapping[str, Any], source: str = "<scenario>", *, short_run_ok: bool = False) -> Scenario:
+    """Validate a parsed scenario mapping (the TOML file's layout) into a :class:`Scenario`.
+
+    ``short_run_ok`` admits ``run.steps`` < H (see :meth:`Scenario.with_run`)."""
 
     def err(path: str, reason: str) -> ScenarioError:
         return ScenarioError(f"{source}: {path}: {reason}")
@@ -335,14 +343,15 @@ def from_mapping(data: Mapping[str, Any], source: str = "<scenario>") -> Scenari
     if horizon < longest:
         raise err("controller.horizon", f"must be at least the longest formula horizon H(φ) = {longest}, got {horizon}")
     steps = s["run"]["steps"]
-    if horizon > steps:
+    if horizon > steps and not short_run_ok:
         raise err("run.steps", f"the run ({steps} steps) is shorter than the horizon H = {horizon}")
 
     return Scenario(
         name=s["scenario"]["name"], description=s["scenario"]["description"], source=source,
         steps=steps, seed=s["run"]["seed"], dim=dim, bound=bound, regions=regions, edges=edges,
         gossip=s["graph"]["gossip"], system_text=s["system"]["formula"], system=system,
-        gamma_min=s["system"]["gamma_min"], agents=agents, mechanism=s["privacy"]["mechanism"],
+        gamma_min=s["system"]["gamma_min"], agents=agents,
+        system_r_min=s["system"]["r_min"] if s["system"]["r_min"] is not None else s["controller"]["r_min"], mechanism=s["privacy"]["mechanism"],
         noise=s["privacy"]["noise"], consensus_input=s["estimator"]["consensus_input"],
         bound_variant=s["estimator"]["bound"], prior_variance=s["estimator"]["prior_variance"],
         lipschitz=(lip[0], lip[1]), horizon=horizon, r_min=s["controller"]["r_min"],

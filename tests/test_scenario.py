@@ -134,10 +134,14 @@ def test_with_run_returns_a_validated_copy_and_leaves_the_original():
     assert s.with_run() == s
 
 
+def test_with_run_allows_a_smoke_run_shorter_than_the_horizon():
+    short = load("case_study").with_run(steps=3)
+    assert short.steps == 3 and short.horizon == 15
+
+
 @pytest.mark.parametrize(
     "kwargs, key, reason",
     [
-        ({"steps": 10}, "run.steps", "shorter than the horizon H = 15"),
         ({"steps": 0}, "run.steps", "must be >= 1"),
         ({"seed": -1}, "run.seed", "must be >= 0"),
         ({"steps": 2.5}, "run.steps", "must be an integer"),

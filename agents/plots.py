@@ -1,0 +1,422 @@
+"""Plots of a recorded run, drawn from its run log only (DESIGN §2, §7).
+
+Nothing here opens a Zenoh session or needs the run to be alive: every figure is a function of
+``runlog.read_run(run_dir)`` (the header's resolved scenario and the step records), so a finished
+run, a run cut short and a run recorded on another machine all plot the same way. Figures are
+PNG files written with matplotlib's non-interactive Agg backend:
+
+* ``paths.png`` — the agents' paths s_i[t] in the plane, with the scenario's regions (boxes
+  clipped to the environment bound |s_d| <= S0, half-planes as shaded polygons), start and end
+  markers and the true centroid η[t];
+* ``consensus.png`` — the consensus estimates ζ_i[t] and the true centroid η[t] per coordinate
+  (the paper's Fig. 2), one panel per coordinate;
+* ``certificate.png`` — each agent's planned agent-level robustness, and the certified lower
+  bound on P(η satisfies φ_s) against γ_min, with the steps where every agent is certified shaded.
+
+Only the steps for which every agent has a record are drawn (as in the run's summary).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # before pyplot: no display, no GUI toolkit; PNG only
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch, Polygon  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from agents.runlog import RunLog, read_run  # noqa: E402
+from dpmtl_core.messages import StepRecord  # noqa: E402
+from dpmtl_core.metrics import trajectories  # noqa: E402
+
+PATHS = "paths.png"
+CONSENSUS = "consensus.png"
+CERTIFICATE = "certificate.png"
+#: Every file :func:`draw_all` writes, in order.
+FILES = (PATHS, CONSENSUS, CERTIFICATE)
+
+DPI = 150
+_STYLE = {
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "xtick.labelsize": 8,
+    "ytick.labelsize": 8,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "grid.linewidth": 0.5,
+    "savefig.dpi": DPI,
+}
+# Agents: matplotlib's qualitative cycle; regions: muted colours that do not repeat them.
+_REGION_COLOURS = ("#7f7f7f", "#bcbd22", "#17becf", "#8c564b", "#e377c2", "#9467bd",
+                   "#2ca02c", "#d62728", "#1f77b4", "#ff7f0e")
+_CENTROID = dict(color="black", linestyle="--", linewidth=1.4)
+
+
+def _agent_colour(i: int) -> Any:
+    return plt.get_cmap("tab10")(i % 10)
+
+
+def _coord(d: int) -> str:
+    return f"d{d + 1}"
+
+
+class _Run:
+    """What the figures need from a run log: ids, complete-step arrays and per-agent series."""
+
+    def __init__(self, log: RunLog) -> None:
+        self.log = log
+        sc = log.header["scenario"]
+        self.scenario: dict[str, Any] = sc
+        self.name = str(sc.get("scenario", {}).get("name", "run"))
+        self.agents = [int(a["id"]) for a in sc.get("agents", [])] or sorted(log.header["wire"]["agents"])
+        self.n = len(self.agents)
+        self.dim = int(sc.get("environment", {}).get("dim", log.header["wire"]["d"]))
+        self.bound = float(sc.get("environment", {}).get("bound", 0.0)) or None
+        self.tr = trajectories(log.records, self.n)
+        self.t = self.tr["t"]
+        self.steps = len(self.t)
+        last = self.t[-1] if self.steps else -1
+        by_agent: dict[int, list[StepRecord]] = {a: [] for a in self.agents}
+        for r in log.records:
+            if r.t <= last and r.agent in by_agent:
+                by_agent[r.agent].append(r)
+        self.by_agent = {a: sorted(rs, key=lambda r: r.t) for a, rs in by_agent.items()}
+        self.planned = int(sc.get("run", {}).get("steps", self.steps))
+
+    @property
+    def subtitle(self) -> str:
+        note = f"{self.steps} of {self.planned} steps" if self.steps != self.planned else f"{self.steps} steps"
+        if self.log.truncated:
+            note += ", log cut"
+        return f"{self.name}, seed {self.log.header['seed']}, {note}"
+
+
+# ------------------------------------------------------------------------------------ regions
+
+def _clip(poly: list[tuple[float, float]], a: Sequence[float], b: float) -> list[tuple[float, float]]:
+    """Sutherland–Hodgman: the part of convex polygon ``poly`` where a·x <= b."""
+    out: list[tuple[float, float]] = []
+    if not poly:
+        return out
+    def inside(p: tuple[float, float]) -> bool:
+        return a[0] * p[0] + a[1] * p[1] <= b + 1e-12
+    def cross(p: tuple[float, float], q: tuple[float, float]) -> tuple[float, float]:
+        fp, fq = a[0] * p[0] + a[1] * p[1] - b, a[0] * q[0] + a[1] * q[1] - b
+        s = fp / (fp - fq)
+        return (p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1]))
+    prev = poly[-1]
+    for cur in poly:
+        if inside(cur):
+            if not inside(prev):
+                out.append(cross(prev, cur))
+            out.append(cur)
+        elif inside(prev):
+            out.append(cross(prev, cur))
+        prev = cur
+    return out
+
+
+def _region_polygon(spec: dict[str, Any], lim: float) -> list[tuple[float, float]]:
+    """The region (first two coordinates) clipped to the square |x|, |y| <= lim."""
+    square = [(-lim, -lim), (lim, -lim), (lim, lim), (-lim, lim)]
+    if "lo" in spec:
+        lo = [max(float(v), -lim) for v in spec["lo"][:2]]
+        hi = [min(float(v), lim) for v in spec["hi"][:2]]
+        if lo[0] >= hi[0] or lo[1] >= hi[1]:
+            return []
+        return [(lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1])]
+    a = [float(v) for v in spec["a"]]
+    return _clip(square, a[:2], float(spec["b"]))
+
+
+def _num(v: float) -> str:
+    if v == math.inf:
+        return "∞"
+    if v == -math.inf:
+        return "−∞"
+    return f"{v:g}".replace("-", "−")
+
+
+def _region_label(name: str, spec: dict[str, Any]) -> str:
+    """``R1: [−10, 10] × [−10, 10]`` or ``North: −y ≤ −2``."""
+    if "lo" in spec:
+        return f"{name}: " + " × ".join(
+            f"{'(' if float(l) == -math.inf else '['}{_num(float(l))}, {_num(float(h))}{')' if float(h) == math.inf else ']'}"
+            for l, h in zip(spec["lo"], spec["hi"]))
+    text = ""
+    for c, v in zip((float(x) for x in spec["a"]), ("x", "y", "z")):
+        if not c:
+            continue
+        mag = "" if abs(c) == 1 else f"{abs(c):g}·"
+        text += (" − " if c < 0 else " + ") if text else ("−" if c < 0 else "")
+        text += mag + v
+    return f"{name}: {text} ≤ {_num(float(spec['b']))}"
+
+
+def _region_edges(spec: dict[str, Any], lim: float) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+    """The region's own boundary segments inside the square |x|, |y| <= lim (not the parts that
+    lie on the square because a side is infinite or beyond the bound)."""
+    if "lo" in spec:
+        (x0, y0), (x1, y1) = [float(v) for v in spec["lo"][:2]], [float(v) for v in spec["hi"][:2]]
+        cx0, cx1, cy0, cy1 = max(x0, -lim), min(x1, lim), max(y0, -lim), min(y1, lim)
+        if cx0 >= cx1 or cy0 >= cy1:
+            return []
+        edges = []
+        if -lim < x0 < lim:
+            edges.append(((x0, cy0), (x0, cy1)))
+        if -lim < x1 < lim:
+            edges.append(((x1, cy0), (x1, cy1)))
+        if -lim < y0 < lim:
+            edges.append(((cx0, y0), (cx1, y0)))
+        if -lim < y1 < lim:
+            edges.append(((cx0, y1), (cx1, y1)))
+        return edges
+    a, b = [float(v) for v in spec["a"][:2]], float(spec["b"])
+    # The line a·x = b inside the square: clip the square to a·x <= b and to a·x >= b.
+    pts = [p for p in _clip(_clip([(-lim, -lim), (lim, -lim), (lim, lim), (-lim, lim)], a, b + 1e-9),
+                                [-a[0], -a[1]], -b + 1e-9)]
+    if len(pts) < 2:
+        return []
+    pts.sort()
+    return [(pts[0], pts[-1])]
+
+
+# ------------------------------------------------------------------------------------ figures
+
+def _draw_scene(ax: Any, run: _Run, lim: float, scale: float = 1.0) -> list[Any]:
+    """Regions, bound, paths, start/end markers and the centroid on ``ax``; the region handles."""
+    s = run.tr["s"]
+    handles: list[Any] = []
+    if run.dim >= 2:
+        for k, (name, spec) in enumerate(run.scenario.get("regions", {}).items()):
+            poly = _region_polygon(spec, lim)
+            if len(poly) < 3:
+                continue
+            colour = _REGION_COLOURS[k % len(_REGION_COLOURS)]
+            ax.add_patch(Polygon(poly, closed=True, facecolor=colour, alpha=0.10, edgecolor="none", zorder=1))
+            for p, q in _region_edges(spec, lim):
+                ax.plot([p[0], q[0]], [p[1], q[1]], color=colour, linewidth=1.1, linestyle=(0, (4, 2)), zorder=2)
+            handles.append(Patch(facecolor=colour, alpha=0.35, edgecolor=colour, label=_region_label(name, spec)))
+    if run.bound:
+        ax.add_patch(Polygon([(-lim, -lim), (lim, -lim), (lim, lim), (-lim, lim)], closed=True,
+                             facecolor="none", edgecolor="0.3", linewidth=0.8, zorder=2))
+    if run.steps and run.dim >= 2:
+        for idx in range(run.n):
+            c = _agent_colour(idx)
+            xy = s[:, idx, :2]
+            ax.plot(xy[:, 0], xy[:, 1], color=c, linewidth=1.5, marker=".", markersize=3 * scale, zorder=4)
+            ax.plot(*xy[0], marker="o", markersize=7 * scale, color=c, markeredgecolor="black", zorder=5)
+            ax.plot(*xy[-1], marker="s", markersize=6 * scale, color=c, markeredgecolor="black", zorder=5)
+        eta = run.tr["eta"][:, :2]
+        ax.plot(eta[:, 0], eta[:, 1], zorder=4, **_CENTROID)
+        ax.plot(*eta[0], marker="o", markersize=6 * scale, color="white", markeredgecolor="black", zorder=5)
+        ax.plot(*eta[-1], marker="s", markersize=5 * scale, color="white", markeredgecolor="black", zorder=5)
+    return handles
+
+
+def _zoom(ax: Any, run: _Run, lim: float) -> None:
+    """An inset close-up of the last steps when the agents end too close together to be told apart
+    at the scale of the environment; it goes in the corner that the paths cross least."""
+    if run.steps < 2 or run.dim < 2:
+        return
+    s, eta = run.tr["s"][:, :, :2], run.tr["eta"][:, :2]
+    k = max(3, run.steps // 10)
+    tail = np.concatenate([s[-k:].reshape(-1, 2), eta[-k:]])
+    lo, hi = tail.min(axis=0), tail.max(axis=0)
+    half = max(float(np.max(hi - lo)) / 2 * 1.35, 1e-3 * lim)
+    if half > 0.12 * lim:
+        return
+    centre = (lo + hi) / 2
+    points = np.concatenate([s.reshape(-1, 2), eta])
+    size = 0.38
+    best = None
+    for fx, fy in ((1, 0), (0, 0), (1, 1), (0, 1)):  # lower right first, then the other corners
+        x0 = -lim + fx * (1 - size) * 2 * lim
+        y0 = -lim + fy * (1 - size) * 2 * lim
+        inside = np.sum((points[:, 0] >= x0) & (points[:, 0] <= x0 + 2 * size * lim)
+                        & (points[:, 1] >= y0) & (points[:, 1] <= y0 + 2 * size * lim))
+        if best is None or inside < best[0]:
+            best = (inside, fx, fy)
+    _, fx, fy = best
+    margin = 0.04
+    ins = ax.inset_axes([margin + fx * (1 - size - 2 * margin), margin + fy * (1 - size - 2 * margin), size, size])
+    _draw_scene(ins, run, lim, scale=0.8)
+    ins.set_xlim(centre[0] - half, centre[0] + half)
+    ins.set_ylim(centre[1] - half, centre[1] + half)
+    ins.set_aspect("equal")
+    ins.tick_params(labelsize=6.5, length=2, pad=1.5)
+    ins.xaxis.set_major_locator(MaxNLocator(4))
+    ins.yaxis.set_major_locator(MaxNLocator(4))
+    ins.grid(True, alpha=0.3, linewidth=0.5)
+    ins.set_title(f"close-up, t ≥ {int(run.t[-k])}", fontsize=7.5, pad=3)
+    ins.set_facecolor("white")
+    ax.indicate_inset_zoom(ins, edgecolor="0.35", linewidth=0.8)
+
+
+def draw_paths(run: _Run, path: Path) -> Path:
+    """The agents' paths in the plane with the scenario's regions."""
+    s = run.tr["s"]
+    lim = run.bound if run.bound else (float(np.max(np.abs(s))) * 1.1 if s.size else 1.0)
+    pad = 0.06 * lim
+    fig, ax = plt.subplots(figsize=(8.6, 5.6))
+    handles = _draw_scene(ax, run, lim)
+    agent_handles = [Line2D([], [], color=_agent_colour(i), linewidth=1.5, label=f"agent {a}  s$_{{{a}}}$[t]")
+                     for i, a in enumerate(run.agents)]
+    agent_handles += [
+        Line2D([], [], label="centroid η[t]", **_CENTROID),
+        Line2D([], [], linestyle="none", marker="o", markersize=7, color="0.7", markeredgecolor="black",
+               label="start (t = 0)"),
+        Line2D([], [], linestyle="none", marker="s", markersize=6, color="0.7", markeredgecolor="black",
+               label=f"end (t = {int(run.t[-1]) if run.steps else 0})"),
+    ]
+    if run.bound:
+        agent_handles.append(Line2D([], [], color="0.3", linewidth=0.8, label=f"bound |s$_d$| ≤ {run.bound:g}"))
+    leg1 = ax.legend(handles=agent_handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), title="trajectories",
+                     frameon=False, alignment="left")
+    ax.add_artist(leg1)
+    if handles:
+        ax.legend(handles=handles, loc="lower left", bbox_to_anchor=(1.02, 0.0), title="regions",
+                  frameon=False, alignment="left")
+    ax.set_xlim(-lim - pad, lim + pad)
+    ax.set_ylim(-lim - pad, lim + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("coordinate d1 (state units)")
+    ax.set_ylabel("coordinate d2 (state units)")
+    ax.set_title(f"Agent paths — {run.subtitle}")
+    _zoom(ax, run, lim)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def draw_consensus(run: _Run, path: Path) -> Path:
+    """ζ_i[t] and η[t] per coordinate, one panel per coordinate (the paper's Fig. 2)."""
+    dims = max(run.dim, 1)
+    fig, axes = plt.subplots(dims, 1, figsize=(7.4, 2.5 * dims + 0.8), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    zeta, eta, t = run.tr["zeta"], run.tr["eta"], run.t
+    for d, ax in enumerate(axes):
+        if run.steps:
+            for idx, agent in enumerate(run.agents):
+                ax.plot(t, zeta[:, idx, d], color=_agent_colour(idx), linewidth=1.2,
+                        label=f"ζ$_{{{agent}}}$ (agent {agent})")
+            ax.plot(t, eta[:, d], label="η (true centroid)", **_CENTROID)
+        ax.set_ylabel(f"{_coord(d)} (state units)")
+        ax.set_title(f"coordinate {_coord(d)}: consensus estimates ζ$_{{i,{_coord(d)}}}$[t] and centroid "
+                     f"η$_{{{_coord(d)}}}$[t]", loc="left")
+    axes[-1].set_xlabel("time step t")
+    if run.steps:
+        axes[-1].set_xlim(t[0], max(t[-1], t[0] + 1))
+        axes[-1].xaxis.set_major_locator(MaxNLocator(integer=True))
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(f"Consensus on the centroid — {run.subtitle}", fontsize=10)
+    fig.tight_layout(rect=(0, 0.07 if dims == 1 else 0.05, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _certified_spans(t: np.ndarray, flags: np.ndarray) -> list[tuple[float, float]]:
+    """Runs of consecutive True in ``flags`` as [t_start − ½, t_end + ½] spans."""
+    spans, start = [], None
+    for k, f in enumerate(flags):
+        if f and start is None:
+            start = k
+        if (not f or k == len(flags) - 1) and start is not None:
+            end = k if f else k - 1
+            spans.append((t[start] - 0.5, t[end] + 0.5))
+            start = None
+    return spans
+
+
+def draw_certificate(run: _Run, path: Path) -> Path:
+    """Agent-level robustness, and the certified confidence of the system-level spec."""
+    sc = run.scenario
+    r_min = sc.get("controller", {}).get("r_min")
+    gamma = sc.get("system", {}).get("gamma_min")
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.4, 5.8), sharex=True)
+    flags = np.zeros(run.steps, bool)
+    if run.steps:
+        t = run.t
+        cert = np.array([[r.certified for r in run.by_agent[a]] for a in run.agents], dtype=bool)
+        flags = cert.all(axis=0)
+        for x0, x1 in _certified_spans(t, flags):
+            for ax in (top, bottom):
+                ax.axvspan(x0, x1, color="#2ca02c", alpha=0.10, linewidth=0, zorder=0)
+        fell_back = False
+        for idx, agent in enumerate(run.agents):
+            rs = run.by_agent[agent]
+            c = _agent_colour(idx)
+            rob = np.array([r.robustness for r in rs], dtype=float)
+            rob[~np.isfinite(rob)] = np.nan  # no plan (nan), or a spec that holds whatever (±inf)
+            top.plot(t, rob, color=c, linewidth=1.2, marker=".", markersize=3, label=f"agent {agent}")
+            fb = np.array([r.fallback is not None for r in rs], dtype=bool)
+            if fb.any():
+                fell_back = True
+                y = np.where(np.isfinite(rob), rob, float(r_min) if r_min is not None else 0.0)
+                top.plot(t[fb], y[fb], linestyle="none", marker="x", markersize=6, color=c, zorder=5)
+            conf = np.array([r.confidence for r in rs], dtype=float)
+            bottom.step(t, conf, where="mid", color=c, linewidth=1.2, label=f"agent {agent}")
+        if fell_back:
+            top.plot([], [], linestyle="none", marker="x", markersize=6, color="0.3",
+                     label="fallback applied")
+        top.set_xlim(t[0] - 0.5, t[-1] + 0.5)
+        top.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if r_min is not None:
+        top.axhline(float(r_min), color="0.25", linestyle=":", linewidth=1.2, label=f"r$_{{min}}$ = {float(r_min):g}")
+    if gamma is not None:
+        bottom.axhline(float(gamma), color="0.25", linestyle="-.", linewidth=1.0,
+                       label=f"γ$_{{min}}$ = {float(gamma):g}")
+    top.ticklabel_format(axis="y", useOffset=False)
+    lo_y, hi_y = top.get_ylim()
+    span = max(hi_y - lo_y, 0.5 * abs(float(r_min)) if r_min is not None else 0.1, 1e-6)
+    if hi_y - lo_y < span:
+        mid = (hi_y + lo_y) / 2
+        top.set_ylim(mid - span, mid + span)
+    top.set_ylabel("robustness (state units)")
+    top.set_title("agent-level spec φ$_i$: robustness of the planned trajectory at j = 0", loc="left")
+    bottom.set_ylabel("certified P(η ⊨ φ$_s$)")
+    bottom.set_ylim(-0.03, 1.03)
+    bottom.set_xlabel("time step t")
+    bottom.set_title("system-level spec φ$_s$: certified lower bound on its probability", loc="left")
+    handles, labels = top.get_legend_handles_labels()
+    extra = [h for h, l in zip(*bottom.get_legend_handles_labels()) if l.startswith("γ")]
+    handles += extra
+    labels += [h.get_label() for h in extra]
+    if flags.any():
+        handles.append(Patch(facecolor="#2ca02c", alpha=0.25, label="certified (every agent)"))
+        labels.append("certified (every agent)")
+    if labels:
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(f"Specifications and certificate — {run.subtitle}", fontsize=10)
+    rows = math.ceil(len(labels) / 4) if labels else 0
+    fig.tight_layout(rect=(0, 0.035 * rows + 0.01, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def draw_all(run_dir: str | os.PathLike[str]) -> list[Path]:
+    """Read ``run_dir``'s log and write :data:`FILES` into it; returns their paths."""
+    run_dir = Path(run_dir)
+    run = _Run(read_run(run_dir))
+    with plt.rc_context(_STYLE):
+        return [draw_paths(run, run_dir / PATHS), draw_consensus(run, run_dir / CONSENSUS),
+                draw_certificate(run, run_dir / CERTIFICATE)]
+
+
+__all__ = ["CERTIFICATE", "CONSENSUS", "FILES", "PATHS", "draw_all"]

@@ -1,0 +1,95 @@
+"""Run metrics: the summary of a run computed from its step records alone.
+
+The simulator, the Zenoh recorder and ``launch.py report`` all call :func:`summarize`, so a run
+has one summary whichever transport produced it. The estimation error is the paper's metric
+(§VI): the mean over t = 1..τ−1 of |ζ_i,d[t] − η_d[t]| per agent and coordinate, where
+η = (1/n) Σ_i s_i is the true centroid.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from dpmtl_core.messages import Event, StepRecord
+from dpmtl_core.scenario import Scenario
+
+#: The paper's reported estimation errors (§VI, both coordinates), for side-by-side tables.
+PAPER_ESTIMATION_ERROR = {1: 12.3, 2: 12.6, 3: 0.8, 4: 1.1}
+
+
+def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]:
+    """Arrays indexed [t, agent-1, d] of s, u, ζ and the own estimate, and η[t, d] = mean_i s_i[t].
+
+    Only the steps for which every agent has a record are kept (a run cut short, or an agent lost,
+    ends the arrays at the last complete step).
+    """
+    by_t: dict[int, dict[int, StepRecord]] = {}
+    for r in records:
+        by_t.setdefault(r.t, {})[r.agent] = r
+    steps = []
+    for t in sorted(by_t):
+        if len(by_t[t]) != n or (steps and t != steps[-1] + 1):
+            break
+        steps.append(t)
+    rows = [[by_t[t][i] for i in range(1, n + 1)] for t in steps]
+
+    def stack(field: str) -> np.ndarray:
+        return np.array([[getattr(r, field) for r in row] for row in rows], dtype=float)
+
+    s = stack("s") if rows else np.zeros((0, n, 0))
+    return {"t": np.array(steps), "s": s, "u": stack("u") if rows else s, "zeta": stack("zeta") if rows else s,
+            "estimate": stack("estimate") if rows else s, "eta": s.mean(axis=1) if rows else s[:, 0]}
+
+
+def _spec(formula, signal: np.ndarray) -> dict[str, Any]:
+    if len(signal) < formula.horizon:
+        return {"satisfied": None, "min_robustness": None, "starts": 0}
+    trace = formula.robustness_trace(signal)
+    return {"satisfied": bool(np.min(trace) > 0), "min_robustness": float(np.min(trace)), "starts": int(len(trace))}
+
+
+def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event] = (),
+              messages: Mapping[str, int] | None = None, wall_s: float | None = None,
+              seed: int | None = None) -> dict[str, Any]:
+    """The run summary (see the module docstring); plain JSON-able types only."""
+    n = scenario.n
+    tr = trajectories(records, n)
+    steps = len(tr["t"])
+    agent_spec = {}
+    for a in scenario.agents:
+        agent_spec[str(a.id)] = _spec(a.formula, tr["s"][:, a.id - 1]) if steps else {"satisfied": None}
+    system_spec = _spec(scenario.system, tr["eta"]) if steps else {"satisfied": None}
+    err = np.abs(tr["zeta"][1:] - tr["eta"][1:, None, :]) if steps > 1 else None
+    estimation_error = {str(i + 1): [float(x) for x in err[:, i].mean(axis=0)] for i in range(n)} if err is not None else {}
+
+    certified = np.array([[r.certified for r in records if r.t == t] for t in tr["t"]], dtype=bool) \
+        if steps else np.zeros((0, n), bool)
+    all_cert = certified.all(axis=1) if steps else np.zeros(0, bool)
+    certified_from = None
+    for t in range(steps - 1, -1, -1):
+        if not all_cert[t]:
+            break
+        certified_from = int(tr["t"][t])
+    solve = np.array([r.solve_ms for r in records], dtype=float)
+    lost = [{"agent": e.detail.get("neighbour"), "seen_by": e.agent, "t": e.t}
+            for e in events if e.kind == "neighbour_lost"]
+    return {
+        "scenario": scenario.name,
+        "steps": steps,
+        "seed": scenario.seed if seed is None else seed,
+        "agents": n,
+        "agent_spec": agent_spec,
+        "system_spec": system_spec,
+        "estimation_error": estimation_error,
+        "certified_from_step": certified_from,
+        "certified_steps": int(all_cert.sum()),
+        "fallbacks": int(sum(r.fallback is not None for r in records)),
+        "solve_ms": {"median": float(np.median(solve)) if solve.size else None,
+                     "p95": float(np.percentile(solve, 95)) if solve.size else None,
+                     "max": float(solve.max()) if solve.size else None},
+        "messages": dict(messages or {"published": 0, "gossip": 0, "rejected": 0}),
+        "lost_agents": lost,
+        "wall_s": wall_s,
+    }

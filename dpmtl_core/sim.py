@@ -1,0 +1,75 @@
+"""The in-process simulator: every agent's core in one process, messages delivered in memory.
+
+It drives exactly the :class:`~dpmtl_core.agent_core.AgentCore` that the Zenoh runtime drives,
+with the same messages, so for one scenario and seed both give identical step records
+(DESIGN D1). Delivery is a FIFO queue; the cores do not depend on the order of a step's events.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from dpmtl_core.agent_core import AgentCore, Setup
+from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.metrics import summarize
+from dpmtl_core.scenario import Scenario
+
+
+@dataclass
+class RunResult:
+    """What a run produced: the step records (t-major, agent-minor), events and the summary."""
+
+    scenario: Scenario
+    records: list[StepRecord]
+    events: list[Event]
+    summary: dict[str, Any]
+    messages: dict[str, int] = field(default_factory=dict)
+
+
+def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
+             on_step: Callable[[int, list[StepRecord]], None] | None = None) -> RunResult:
+    """Run ``scenario`` (optionally with another length or seed) in this process."""
+    if steps is not None or seed is not None:
+        scenario = scenario.with_run(steps=steps, seed=seed)
+    start = time.perf_counter()
+    setup = Setup.of(scenario)
+    cores = {a.id: AgentCore(scenario, a.id, setup) for a in scenario.agents}
+    records: list[StepRecord] = []
+    events: list[Event] = []
+    counts = {"published": 0, "gossip": 0, "rejected": 0}
+    queue: deque[Message] = deque()
+
+    def post(msgs: list[Message]) -> None:
+        for m in msgs:
+            if isinstance(m, Output):
+                counts["published"] += 1
+            elif isinstance(m, GossipRequest):
+                counts["gossip"] += 1
+            queue.append(m)
+
+    for t in range(scenario.steps):
+        for core in cores.values():
+            post(core.start_step())
+        while queue:
+            m = queue.popleft()
+            if isinstance(m, Output):
+                for j in scenario.neighbours(m.sender):
+                    post(cores[j].receive(m))
+            elif isinstance(m, (GossipRequest, GossipReply)):
+                post(cores[m.target].receive(m))
+        step = []
+        for i, core in cores.items():
+            if not core.ready:
+                raise RuntimeError(f"step {t}: agent {i} is still waiting for {sorted(core.waiting_for)}")
+            step.append(core.finish_step())
+            events.extend(core.take_events())
+        records.extend(step)
+        if on_step is not None:
+            on_step(t, step)
+    counts["rejected"] = sum(e.kind == "bad_message" for e in events)
+    wall = time.perf_counter() - start
+    summary = summarize(scenario, records, events, counts, wall_s=wall)
+    return RunResult(scenario, records, events, summary, counts)

@@ -1,0 +1,271 @@
+"""The launcher end to end, as a user runs it: real processes, real files, no mocks.
+
+``launch.py`` runs as a subprocess from the repository root, exactly as the README says. The
+in-process transport checks the run directory, the table and ``report``; a bad scenario must stop
+everything before it starts; ``report`` reads a log cut by a crash. The Zenoh tests (marked slow)
+check that one process per agent gives the in-process records, and that Ctrl-C leaves no agent
+process behind. Waiting is on the processes' own output, never on sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from importlib import resources
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from agents.runlog import LOG_FILE, SCENARIO_FILE, SUMMARY_FILE, read_run
+from dpmtl_core import scenario
+from dpmtl_core.metrics import PAPER_ESTIMATION_ERROR
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = [sys.executable, "launch.py"]
+PLOTS = ("paths.png", "consensus.png", "certificate.png")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+RUN_ID = re.compile(r"case_study-\d{8}T\d{6}Z-[0-9a-f]{6}")
+METRICS = {"steps", "seed", "agents", "agent_spec", "system_spec", "estimation_error",
+           "certified_from_step", "certified_steps", "fallbacks", "solve_ms", "messages",
+           "lost_agents", "wall_s"}
+TIMEOUT_S = 900
+#: Steps of the in-process run the tests share.
+STEPS = 6
+
+
+def launch(*args: str, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(LAUNCH + list(args), cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def log_scenario(run_dir: Path) -> dict:
+    return json.loads(json.dumps(read_run(run_dir).header["scenario"]))
+
+
+def only_run_dir(out: Path) -> Path:
+    dirs = list(out.iterdir())
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def table_rows(stdout: str) -> dict[int, list[str]]:
+    """Agent id -> the cells of its row in the results table."""
+    rows = {}
+    for line in stdout.splitlines():
+        cells = line.split()
+        if cells and cells[0].isdigit() and len(cells) > 5:
+            rows[int(cells[0])] = cells
+    return rows
+
+
+@pytest.fixture(scope="module")
+def inproc_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess[str], Path]:
+    out = tmp_path_factory.mktemp("runs")
+    proc = launch("--transport", "inproc", "--steps", str(STEPS), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return proc, only_run_dir(out)
+
+
+def test_inproc_run_writes_the_run_directory(inproc_run):
+    _, run_dir = inproc_run
+    assert RUN_ID.fullmatch(run_dir.name), run_dir.name
+    for name in (LOG_FILE, SUMMARY_FILE, SCENARIO_FILE) + PLOTS:
+        assert (run_dir / name).stat().st_size > 0, name
+    for name in PLOTS:
+        assert (run_dir / name).read_bytes()[:8] == PNG_MAGIC, name
+
+    summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+    assert METRICS <= set(summary)
+    assert summary["steps"] == STEPS and summary["agents"] == 4 and summary["scenario"] == "case_study"
+    assert set(summary["estimation_error"]) == {"1", "2", "3", "4"}
+    assert all(len(e) == 2 for e in summary["estimation_error"].values())
+    assert summary["transport"] == "inproc" and summary["complete"] and summary["stopped"] is None
+    assert summary["messages"]["published"] == 4 * STEPS
+
+    # The resolved scenario is the run's scenario with every default filled in.
+    resolved = json.loads((run_dir / SCENARIO_FILE).read_text())
+    assert resolved == json.loads(json.dumps(scenario.load("case_study").with_run(steps=STEPS).resolved()))
+    assert log_scenario(run_dir) == resolved
+
+    log = read_run(run_dir)
+    assert not log.truncated
+    assert sorted((r.t, r.agent) for r in log.records) == [(t, a) for t in range(STEPS) for a in (1, 2, 3, 4)]
+    assert log.header["transport"] == "inproc" and log.header["seed"] == 2210
+
+
+def test_table_names_every_agent_and_the_papers_figures(inproc_run):
+    proc, run_dir = inproc_run
+    rows = table_rows(proc.stdout)
+    assert sorted(rows) == [1, 2, 3, 4]
+    for agent, paper in PAPER_ESTIMATION_ERROR.items():
+        assert f"{paper:.1f}" in rows[agent], rows[agent]
+    summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+    for agent, errors in summary["estimation_error"].items():
+        for e in errors:
+            assert f"{e:.2f}" in rows[int(agent)]
+    assert "certificate" in proc.stdout and "fallbacks" in proc.stdout and "wall time" in proc.stdout
+    assert str(run_dir) in proc.stdout
+    # stdout holds the table only: progress, notes and libraries' banners go to stderr
+    assert "HiGHS" not in proc.stdout and "steps (" in proc.stderr
+
+
+def test_report_prints_the_same_table_and_redraws_the_plots(inproc_run):
+    proc, run_dir = inproc_run
+    for name in PLOTS:
+        (run_dir / name).unlink()
+    again = launch("report", str(run_dir))
+    assert again.returncode == 0, again.stderr
+    assert again.stdout == proc.stdout
+    for name in PLOTS:
+        assert (run_dir / name).read_bytes()[:8] == PNG_MAGIC, name
+
+
+def test_report_on_a_log_cut_in_the_middle_of_a_record(inproc_run, tmp_path):
+    _, run_dir = inproc_run
+    cut = tmp_path / run_dir.name
+    shutil.copytree(run_dir, cut)
+    (cut / SUMMARY_FILE).unlink()  # a crash leaves no summary
+    data = (cut / LOG_FILE).read_bytes()
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(data)
+    ends = []
+    for frame in unpacker:
+        ends.append((frame["kind"], frame.get("t"), frame.get("agent"), unpacker.tell()))
+    # cut half-way through the record of agent 3 at step 4: steps 0..3 stay whole
+    start = next(e for k, t, a, e in ends if (t, a) == (4, 2))
+    stop = next(e for k, t, a, e in ends if (t, a) == (4, 3))
+    (cut / LOG_FILE).write_bytes(data[:(start + stop) // 2])
+
+    rep = launch("report", str(cut))
+    assert rep.returncode == 0, rep.stderr
+    assert "cut" in rep.stderr
+    assert f"4 of {STEPS} steps" in rep.stdout
+    assert sorted(table_rows(rep.stdout)) == [1, 2, 3, 4]
+    assert (cut / "paths.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def _bad_scenario(tmp_path: Path) -> Path:
+    text = (resources.files("dpmtl_core.scenarios") / "case_study.toml").read_text(encoding="utf-8")
+    assert text.count("gamma_min = 0.9") == 1
+    path = tmp_path / "bad_case.toml"
+    path.write_text(text.replace("gamma_min = 0.9", "gamma_min = 1.5"), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("transport", ["zenoh", "inproc"])
+def test_a_bad_scenario_stops_everything_before_it_starts(tmp_path, transport):
+    path = _bad_scenario(tmp_path)
+    out = tmp_path / "runs"
+    proc = launch("--scenario", str(path), "--transport", transport, "--out", str(out), timeout=120)
+    assert proc.returncode == 2
+    assert str(path) in proc.stderr and "system.gamma_min" in proc.stderr
+    assert "pid" not in proc.stderr  # no agent process was started
+    assert not out.exists()  # and no run directory was made
+    assert proc.stdout == ""
+
+
+def test_bad_options_are_usage_errors(tmp_path):
+    out = tmp_path / "runs"
+    for args in (["--transport", "inproc", "--spawn", "1"], ["--listen", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2"],
+                 ["--spawn", "1,9"], ["--steps", "0"]):
+        proc = launch(*args, "--out", str(out), timeout=120)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert proc.stderr.strip(), args
+    assert not out.exists()
+    missing = launch("report", str(tmp_path / "nothing-here"), timeout=120)
+    assert missing.returncode == 2 and "not a run directory" in missing.stderr
+
+
+# ------------------------------------------------------------------------------------- Zenoh
+
+def _zenoh_runtime() -> None:
+    try:
+        import agents.agent  # noqa: F401
+        import agents.recorder  # noqa: F401
+    except ImportError as e:
+        pytest.skip(f"the Zenoh runtime is not there yet: {e}")
+
+
+def _comparable(run_dir: Path) -> list[dict]:
+    records = sorted(read_run(run_dir).records, key=lambda r: (r.t, r.agent))
+    return [r.comparable() for r in records]
+
+
+@pytest.mark.slow
+def test_zenoh_run_gives_the_inproc_records(tmp_path):
+    _zenoh_runtime()
+    zen = launch("--steps", "4", "--out", str(tmp_path / "zenoh"))
+    assert zen.returncode == 0, zen.stderr
+    pids = re.findall(r"agent (\d+): pid (\d+)", zen.stderr)
+    assert sorted(int(a) for a, _ in pids) == [1, 2, 3, 4]
+    inp = launch("--steps", "4", "--transport", "inproc", "--out", str(tmp_path / "inproc"))
+    assert inp.returncode == 0, inp.stderr
+    zen_dir, inp_dir = only_run_dir(tmp_path / "zenoh"), only_run_dir(tmp_path / "inproc")
+    assert len(_comparable(zen_dir)) == 16
+    assert _comparable(zen_dir) == _comparable(inp_dir)
+    for name in (SUMMARY_FILE, SCENARIO_FILE) + PLOTS:
+        assert (zen_dir / name).stat().st_size > 0, name
+    assert sorted(table_rows(zen.stdout)) == [1, 2, 3, 4]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+def test_sigint_stops_every_agent_and_keeps_the_log(tmp_path):
+    _zenoh_runtime()
+    out = tmp_path / "runs"
+    proc = subprocess.Popen(LAUNCH + ["--steps", "60", "--out", str(out)], cwd=ROOT, text=True,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def pump() -> None:
+        for line in proc.stderr:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
+    pids: dict[int, int] = {}
+    seen = []
+    try:
+        # Wait (on the launcher's own output) until every agent runs and a step was recorded.
+        while True:
+            line = lines.get(timeout=TIMEOUT_S)
+            assert line is not None, "the launcher ended early:\n" + "".join(seen)
+            seen.append(line)
+            m = re.search(r"agent (\d+): pid (\d+)", line)
+            if m:
+                pids[int(m[1])] = int(m[2])
+            if len(pids) == 4 and re.search(r"\d+/60 steps", line):
+                break
+        proc.send_signal(signal.SIGINT)
+        status = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stdout = proc.stdout.read()
+    assert status == 130, "".join(seen)
+    assert not [pid for pid in pids.values() if _alive(pid)]
+    run_dir = only_run_dir(out)
+    summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+    assert summary["stopped"] == "SIGINT" and not summary["complete"]
+    assert 1 <= summary["steps"] < 60
+    rep = launch("report", str(run_dir))
+    assert rep.returncode == 0, rep.stderr
+    assert sorted(table_rows(rep.stdout)) == [1, 2, 3, 4]
+    assert f"{summary['steps']} of 60 steps" in rep.stdout
+    assert sorted(table_rows(stdout)) == [1, 2, 3, 4]
