@@ -11,7 +11,7 @@ unforced) and applies only its own first input. Per coordinate d and plan step k
     φ_i  holds on s at every start j ∈ [0, H−1] with robustness ≥ r_min
     φ_s  holds on ζ̂_i at every start j with robustness ≥ r_min, and where a certificate is
          possible with the confidence offsets m[t+k] of ``certificate`` / ``error_bound``
-    |u_l[k]_d| ≤ u_max,l;  cost Σ u² by tangent cuts (or Σ|u|)
+    |u_l[k]_d| ≤ u_max,l;  cost Σ u² by tangent cuts, added lazily (or Σ|u|)
 
 Memory of the past. A receding horizon that enforces F[0,N) only from now on can put the visit
 off forever (every plan meets it at its last sample, and every next plan again). So each spec is
@@ -131,8 +131,9 @@ class Controller:
         m.add_rows(np.zeros(r), np.zeros(r), A)
 
         planned_cols = U[planned].ravel()
+        self._cuts = None
         if sc.cost == "quadratic":
-            encoding.quadratic_cost(m, planned_cols, float(umax[planned].max()), grid=sc.cost_grid)
+            self._cuts = encoding.TangentCuts(m, planned_cols, float(umax[planned].max()), grid=sc.cost_grid)
         else:
             encoding.l1_cost(m, planned_cols)
 
@@ -225,7 +226,7 @@ class Controller:
             self._sys.set_margin(h, margin)
             self._own.set_starts(h, starts)
             self._sys.set_starts(h, starts)
-            result = encoding.solve(h)
+            result = self._solve()
             if result.has_solution:
                 break
         solve_ms = (time.perf_counter() - t0) * 1e3
@@ -259,6 +260,13 @@ class Controller:
         return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=centroid,
                     status=status, fallback=fallback, certified=bool(certifiable and result.has_solution),
                     confidence=confidence, robustness=robustness, objective=objective, solve_ms=solve_ms)
+
+    def _solve(self) -> encoding.SolveResult:
+        """Solve, adding violated tangent cuts until the cost is within h²/4 per scalar."""
+        while True:
+            result = encoding.solve(self.highs)
+            if self._cuts is None or not result.has_solution or not self._cuts.separate(self.highs, result.x):
+                return result
 
     def _rollout(self, s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         out = [s]

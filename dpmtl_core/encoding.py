@@ -96,6 +96,7 @@ __all__ = [
     "encode",
     "FormulaEncoding",
     "quadratic_cost",
+    "TangentCuts",
     "l1_cost",
     "check_feasible",
 ]
@@ -724,6 +725,57 @@ def quadratic_cost(milp: MILP, cols, u_max: float, grid: int = 33) -> np.ndarray
     values = np.concatenate([np.tile(2.0 * g, n), np.full(n * grid, -1.0)])
     milp.add_rows(-math.inf, np.tile(g**2, n), (rows, entries, values))  # 2 g u − w <= g²
     return w
+
+
+class TangentCuts:
+    """Σ u² by tangent cuts of the same grid as :func:`quadratic_cost`, added only where needed.
+
+    A plan uses few distinct input values, so most of the grid's m cuts per scalar never bind.
+    This starts each scalar with ``initial`` evenly spaced cuts of the grid (ends included) and,
+    after each solve, :meth:`separate` adds to the model in place the cut at the grid point
+    nearest to every scalar whose u² − w exceeds h²/4. When it adds nothing, every scalar is
+    within h²/4 of u² — the guarantee of the full grid (THEORY §7) — with a fraction of its rows.
+    Cuts stay in the model for later steps, where plans are alike.
+    """
+
+    def __init__(self, milp: MILP, cols, u_max: float, grid: int = 33, initial: int = 9) -> None:
+        self.cols = milp._check_cols(cols)
+        if not (math.isfinite(u_max) and u_max > 0):
+            raise ValueError(f"u_max must be positive and finite, got {u_max}")
+        if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2:
+            raise ValueError(f"grid must be an integer >= 2, got {grid!r}")
+        self.g = np.linspace(-u_max, u_max, grid)
+        self.h = 2 * u_max / (grid - 1)
+        self.u_max = u_max
+        n = self.cols.size
+        self.w = milp.add_vars(n, 0.0, math.inf, cost=1.0)   # u² >= 0, so w >= 0 is valid
+        self.present = np.zeros((n, grid), dtype=bool)
+        self.present[:, np.unique(np.linspace(0, grid - 1, min(grid, initial)).round().astype(int))] = True
+        scalar, point = np.nonzero(self.present)
+        milp.add_rows(-math.inf, self.g[point] ** 2, self._entries(np.arange(scalar.size), scalar, point))
+
+    def _entries(self, rows: np.ndarray, scalar: np.ndarray, point: np.ndarray):
+        """COO triplets of the cuts 2 g u − w <= g² for (scalar, grid point) pairs."""
+        return (np.concatenate([rows, rows]), np.concatenate([self.cols[scalar], self.w[scalar]]),
+                np.concatenate([2.0 * self.g[point], -np.ones(scalar.size)]))
+
+    def separate(self, highs: highspy.Highs, x: np.ndarray) -> int:
+        """Add the violated cuts for the solution ``x`` to ``highs``; return how many were added."""
+        u, w = np.clip(x[self.cols], -self.u_max, self.u_max), x[self.w]
+        point = np.clip(np.rint((u + self.u_max) / self.h).astype(int), 0, self.g.size - 1)
+        scalar = np.flatnonzero((u * u - w > self.h ** 2 / 4 + 1e-9) & ~self.present[np.arange(u.size), point])
+        if scalar.size == 0:
+            return 0
+        point = point[scalar]
+        self.present[scalar, point] = True
+        k = scalar.size
+        starts = np.arange(0, 2 * k, 2, dtype=np.int32)
+        index = np.column_stack([self.cols[scalar], self.w[scalar]]).ravel().astype(np.int32)
+        value = np.column_stack([2.0 * self.g[point], -np.ones(k)]).ravel()
+        status = highs.addRows(k, np.full(k, -math.inf), self.g[point] ** 2, 2 * k, starts, index, value)
+        if status != highspy.HighsStatus.kOk:
+            raise RuntimeError("HiGHS rejected the new tangent cuts")
+        return k
 
 
 def l1_cost(milp: MILP, cols) -> np.ndarray:

@@ -406,3 +406,23 @@ def test_case_study_plan_satisfies_the_formula():
     np.testing.assert_allclose(trajectory[1:], A_DYN * trajectory[:-1] + B_DYN * result.x[u], atol=1e-7)
     assert np.abs(result.x[u]).max() <= 2.0 + 1e-9
     assert Q3.signed_distance(trajectory[:29]).min() >= 0.1 - 1e-6
+
+
+def test_set_starts_relaxes_and_restores_starts_in_place():
+    """The controller switches starts on and off (the past before t = 0) without rebuilding."""
+    from dpmtl_core import encoding as enc_mod
+    from dpmtl_core import mtl as mtl_mod
+
+    milp = enc_mod.MILP()
+    values = np.array([[0.0], [2.0], [2.0]])
+    cols = milp.add_vars(3, values.ravel(), values.ravel()).reshape(3, 1)
+    formula = mtl_mod.parse("x >= 1", dim=1)
+    encoded = enc_mod.encode(milp, formula, cols, range(3), 0.0)
+    highs = milp.build()
+    assert not enc_mod.solve(highs).has_solution          # x[0] = 0 violates the start 0
+    encoded.set_starts(highs, [1, 2])
+    assert enc_mod.solve(highs).has_solution
+    encoded.set_starts(highs, [0, 1, 2])
+    assert not enc_mod.solve(highs).has_solution
+    with pytest.raises(ValueError, match="not encoded"):
+        encoded.set_starts(highs, [3])
