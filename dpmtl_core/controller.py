@@ -33,6 +33,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import highspy
 import numpy as np
 import scipy.sparse as sp
 
@@ -83,11 +84,11 @@ class Controller:
         self.depths = [certificate.max_depth(leaf.region, leaf.negated) if isinstance(leaf, mtl.InRegion)
                        else math.inf for leaf in self.phi_s.leaves()]
         self.previous: np.ndarray | None = None
-        self.highs, self._margin_now = self._build()
+        self.highs = self._build()
 
     # -- model ------------------------------------------------------------------------------
 
-    def _build(self):
+    def _build(self) -> "highspy.Highs":
         sc, n, K, d = self.sc, self.sc.n, self.K, self.sc.dim
         m = encoding.MILP()
         a = np.array([ag.a for ag in sc.agents])
@@ -145,15 +146,13 @@ class Controller:
         own_signal = np.vstack([self.past_s, SH[self.i]])
         sys_signal = np.vstack([self.past_z, Z[self.i]])
         self._own = encoding.encode(m, self.phi, own_signal, starts, sc.r_min)
-        margin0 = self._margins(0)
-        self._sys = encoding.encode(m, self.phi_s, sys_signal, starts, margin0[0])
+        self._sys = encoding.encode(m, self.phi_s, sys_signal, starts, self._margins(0)[0])
         self.U, self.SH, self.Z = U, SH, Z
         self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last P steps
         self.bs, self.bz = bs, bz
         self.num_rows, self.num_cols = m.num_rows, m.num_cols
         self.num_binaries = int(np.count_nonzero(m.integer))
-        highs = m.build(time_limit=sc.time_limit_s)
-        return highs, margin0[1]
+        return m.build(time_limit=sc.time_limit_s)
 
     def _margins(self, t: int, certify: bool = True):
         """(margin(leaf, j), certifiable) for the system spec at absolute step t.

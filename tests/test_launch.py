@@ -51,7 +51,7 @@ def log_scenario(run_dir: Path) -> dict:
 
 
 def only_run_dir(out: Path) -> Path:
-    dirs = list(out.iterdir())
+    dirs = [d for d in out.iterdir() if not d.is_symlink()]
     assert len(dirs) == 1, dirs
     return dirs[0]
 
@@ -77,6 +77,7 @@ def inproc_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess[str], Path
 def test_inproc_run_writes_the_run_directory(inproc_run):
     _, run_dir = inproc_run
     assert RUN_ID.fullmatch(run_dir.name), run_dir.name
+    assert (run_dir.parent / "latest").resolve() == run_dir.resolve()
     for name in (LOG_FILE, SUMMARY_FILE, SCENARIO_FILE) + PLOTS:
         assert (run_dir / name).stat().st_size > 0, name
     for name in PLOTS:
@@ -126,6 +127,8 @@ def test_report_prints_the_same_table_and_redraws_the_plots(inproc_run):
     assert again.stdout == proc.stdout
     for name in PLOTS:
         assert (run_dir / name).read_bytes()[:8] == PNG_MAGIC, name
+    latest = launch("report", str(run_dir.parent / "latest"))
+    assert latest.returncode == 0 and latest.stdout == proc.stdout
 
 
 def test_report_on_a_log_cut_in_the_middle_of_a_record(inproc_run, tmp_path):

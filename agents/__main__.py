@@ -1,0 +1,145 @@
+"""``python -m agents``: one agent process of a run (see :mod:`agents.agent`).
+
+    python -m agents --id I --scenario S --run-id R --connect ENDPOINT
+                     [--steps N] [--seed N] [--config FILE] [--credentials FILE]
+                     [--barrier-timeout S] [--lease-ms MS] [--log-level LEVEL]
+
+``--scenario`` is a shipped scenario name (``case_study``, ...) or a ``.toml``/``.json`` file;
+``--steps`` and ``--seed`` override the scenario's run length and root seed (every agent of a run
+must be given the same). ``--connect`` is the router's endpoint, e.g. ``tcp/127.0.0.1:7447``.
+``--config`` is a Zenoh client config (JSON5) to use instead of ``broker_config/agent.json5``,
+e.g. one with credentials for the secure profile. ``--credentials`` is the agent's credential
+file of a secure run (one ``user:password`` line, mode 0600; see ``agents/security.py``).
+``--barrier-timeout`` (s, default 30) is how long the agent waits for the recorder and its
+neighbours at the start, and (plus the controller's time limit and the gossip time-out, counted
+from the neighbour's last message) for a neighbour's output of a step, before it carries on
+without them: see :mod:`agents.agent`. ``--lease-ms`` (default 2000) is the Zenoh lease.
+
+Exit status: 0 after the last step; 1 when the run failed (no router, no recorder, an internal
+error); 2 for a bad command line or scenario, reported on one line before Zenoh is opened;
+130 after SIGINT, 143 after SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+PROG = "python -m agents"
+
+
+class _Usage(Exception):
+    """A bad command line or scenario: one line on stderr, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not argparse's usage + error
+        raise _Usage(message)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _natural(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return value
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="One dpmtl agent process: a Zenoh client of the run's router.")
+    p.add_argument("--id", type=_positive_int, required=True, help="agent id (1..n)")
+    p.add_argument("--scenario", required=True, help="shipped scenario name or scenario file (.toml, .json)")
+    p.add_argument("--run-id", required=True, help="run id (1-64 of A-Z a-z 0-9 _ -), the same for every agent")
+    p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--steps", type=_positive_int, help="run length (overrides the scenario)")
+    p.add_argument("--seed", type=_natural, help="root seed (overrides the scenario)")
+    p.add_argument("--config", type=Path, help="Zenoh client config (JSON5) instead of broker_config/agent.json5")
+    p.add_argument("--credentials", type=Path, metavar="FILE",
+                   help="credential file (user:password, mode 0600) of a secure run (launch.py --secure)")
+    p.add_argument("--barrier-timeout", type=_seconds, default=None, metavar="S",
+                   help="seconds to wait for the recorder, neighbours and their outputs (default 30)")
+    p.add_argument("--lease-ms", type=_positive_int, default=None, metavar="MS", help="Zenoh lease in ms (default 2000)")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="logging level on stderr (default INFO)")
+    return p
+
+
+def _sigterm(signum: int, frame: object) -> NoReturn:
+    raise SystemExit(128 + signum)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = parser().parse_args(argv)
+        from agents import protocol
+
+        try:
+            protocol.validate_run_id(args.run_id)
+        except ValueError as e:
+            raise _Usage(str(e)) from None
+        if not args.connect.strip():
+            raise _Usage("--connect: an endpoint is required, e.g. tcp/127.0.0.1:7447")
+        if args.config is not None and not args.config.is_file():
+            raise _Usage(f"--config: {args.config}: no such file")
+        from agents.agent import load_scenario
+        from dpmtl_core.scenario import ScenarioError
+
+        try:
+            sc = load_scenario(args.scenario, args.steps, args.seed)
+        except ScenarioError as e:
+            raise _Usage(f"scenario: {e}") from None
+        if args.id > sc.n:
+            raise _Usage(f"--id: scenario {sc.name} has agents 1..{sc.n}, got {args.id}")
+        from agents import agent, zenoh_io
+
+        lease_ms = args.lease_ms or zenoh_io.DEFAULT_LEASE_MS
+        try:  # checks the endpoint and the config file; nothing is opened yet
+            agent.client_session_config(args.connect, lease_ms, args.config, args.credentials)
+        except (ValueError, OSError) as e:
+            raise _Usage(str(e).split(" at /")[0]) from None
+    except _Usage as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    signal.signal(signal.SIGTERM, _sigterm)
+    kwargs = {}
+    if args.barrier_timeout is not None:
+        kwargs["barrier_timeout"] = args.barrier_timeout
+    try:
+        return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
+                               credentials=args.credentials, lease_ms=lease_ms, **kwargs)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

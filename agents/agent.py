@@ -1,0 +1,600 @@
+"""The agent process: one :class:`~dpmtl_core.agent_core.AgentCore` driven over Zenoh (DESIGN §3, D8, D10).
+
+``python -m agents ...`` (see ``agents/__main__.py``) calls :func:`run_agent`. The process is a
+Zenoh *client* of the run's router and declares, under ``dpmtl/<run>/`` (``agents/protocol.py``):
+
+* a publisher on its own ``agent/<i>/y`` (its noisy outputs) and on ``truth/<i>`` (its step
+  records and events, for the recorder);
+* a subscriber on every graph neighbour's ``agent/<j>/y``;
+* a queryable on its own ``agent/<i>/gossip`` (gossip requests come in as queries, the reply goes
+  back on the same query, on the concrete key ``agent/<i>/gossip``);
+* a liveliness subscriber (with history) on the agents' and the recorder's ``alive`` keys;
+* last, its own liveliness token ``agent/<i>/alive``: once a neighbour sees the token, everything
+  above is declared.
+
+**One loop does everything.** Zenoh callbacks only put what they got on one ``queue.Queue``; the
+loop, on the calling thread, takes one item at a time, decodes and validates it (a
+:class:`~agents.protocol.ProtocolError` becomes ``core.reject(reason, ...)``, a logged line and a
+count, never an exception), feeds it to the core, and sends what the core returns:
+
+=================  ===========================================================================
+core returns        transport does
+=================  ===========================================================================
+``Output``          put on the own ``y`` key
+``GossipRequest``   ``session.get`` on the target's gossip key with the request as payload and a
+                    timeout; each reply and the end of the get come back through the queue; a
+                    get that ends without an accepted reply (no queryable, time-out, error
+                    reply) is ``core.gossip_failed()`` (the exchange is applied by neither side)
+``GossipReply``     ``query.reply`` on the held query of that (t, requester), then ``drop``
+=================  ===========================================================================
+
+A query is held from its arrival until the core answers it (at once if it is for the current
+step, at ``start_step`` if it is for the next one); a query the core rejected, or one for a step
+that is over, is answered with an error reply and dropped, so the requester's get ends at once.
+When ``core.ready`` the loop calls ``finish_step()``, publishes the record and the core's events
+on the truth key, and starts the next step, until ``core.done``.
+
+**Start.** The agent starts step 0 only when every neighbour and the recorder are alive
+(liveliness tokens). Messages that arrive meanwhile (a neighbour that started first) are fed to
+the core, which keeps them for their step.
+
+**Faults (D10).**
+
+* A neighbour whose liveliness token goes away is lost: ``core.neighbour_lost(j)`` drops it from
+  the barrier and from partner choice. The loss is acted on after a short grace
+  (:data:`LOSS_GRACE_S`), because Zenoh may deliver a token's deletion before messages its owner
+  sent just before closing; if the token comes back within the grace, nothing happens. If the
+  neighbour's output for the current step has already arrived, the loss takes effect after this
+  step is finished (the output it published is used; an exchange still waiting for its reply is
+  abandoned at once).
+* **Barrier time-out.** A live neighbour j whose output of step t is still missing is timed out
+  ``barrier_timeout + slack`` seconds after the later of (a) this agent's own output of step t
+  and (b) the last sign of life from j (a valid message, or its token appearing), where
+  ``slack`` = the controller's solve time limit + the gossip time-out: j may legitimately be one
+  solve and one exchange behind, or itself waiting out a barrier time-out of its own for one of
+  its neighbours, so counting from j's last message keeps one missing agent from cascading
+  through the graph. The agent then publishes a ``barrier_timeout`` event naming the timed-out
+  neighbours (``detail = {"missing": [...], "waited_s": ..., "phase": "step"}``) and treats them
+  as lost for the rest of the run, exactly as if their tokens had gone: the run goes on without
+  them, even if they come back later. At the start the rule is simpler: neighbours that are not
+  alive ``barrier_timeout`` seconds after this agent declared its token are lost from step 0 on
+  (a ``barrier_timeout`` event with ``"phase": "start"``).
+* A gossip exchange that gets no accepted reply within ``gossip_timeout`` (default: half the
+  barrier time-out) is abandoned: the agent publishes its output without a partner.
+* The recorder must be alive to start (otherwise the agent gives up after ``barrier_timeout``
+  with exit status 1). If the recorder's token goes away during the run and does not come back
+  within ``barrier_timeout``, nobody records the run any more and the agent stops (exit 1).
+
+**Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
+counts (``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming messages) and
+returns 0. The session is closed in ``finally`` on every path; held queries are dropped first.
+
+**Determinism.** The core's result for a step does not depend on the order of that step's
+messages, and the noise and the gossip schedule come from the scenario seed, so the records are
+those of :func:`dpmtl_core.sim.simulate` for the same scenario and seed.
+
+**Logging.** Python ``logging`` on stderr: one line per rejected message, with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from agents import protocol as P
+from agents import zenoh_io
+from agents.protocol import KeyKind, ProtocolContext, ProtocolError
+from dpmtl_core.agent_core import AgentCore, Setup
+from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.scenario import Scenario
+
+log = logging.getLogger("dpmtl.agent")
+
+#: Exit statuses of :func:`run_agent` (2 is the CLI's bad-usage status).
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+#: Default barrier time-out (s): how long to wait for the neighbours' outputs of a step.
+DEFAULT_BARRIER_TIMEOUT_S = 30.0
+#: How long (s) after a liveliness token's deletion the loss is acted on (see the module docstring).
+LOSS_GRACE_S = 0.25
+#: Longest reason text put into a ``bad_message`` event (reasons may quote received data).
+_MAX_REASON = 300
+
+
+def protocol_context(scenario: Scenario) -> ProtocolContext:
+    """What every message of a run of ``scenario`` is checked against: its agents, d, steps."""
+    return ProtocolContext.of(scenario.n, scenario.dim, scenario.steps - 1)
+
+
+def client_session_config(connect: str, lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
+                          config: str | os.PathLike[str] | None = None,
+                          credentials: str | os.PathLike[str] | None = None) -> zenoh.Config:
+    """The client config of an agent or the recorder: ``broker_config/agent.json5``, or the JSON5
+    file ``config`` (e.g. one with credentials), with the router endpoint and lease set.
+
+    ``credentials``: a credential file (one ``user:password`` line, made per run by the secure
+    profile, :mod:`agents.security`) to log in with; ValueError if it is unusable."""
+    user = password = None
+    if credentials is not None:
+        from agents.security import client_credentials
+
+        user, password = client_credentials(credentials)
+    if config is None:
+        return zenoh_io.client_config(connect, lease_ms, user=user, password=password)
+    overrides: dict[str, Any] = {"connect/endpoints": [connect],
+                                 "transport/link/tx/lease": zenoh_io._lease(lease_ms)}
+    if user is not None:
+        overrides["transport/auth/usrpwd"] = {"user": user, "password": password}
+    return zenoh_io.load_config(config, overrides)
+
+
+def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
+              config: str | os.PathLike[str] | None = None,
+              credentials: str | os.PathLike[str] | None = None,
+              lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
+              barrier_timeout: float = DEFAULT_BARRIER_TIMEOUT_S,
+              gossip_timeout: float | None = None,
+              setup: Setup | None = None) -> int:
+    """Run agent ``agent_id`` of ``scenario`` (its ``steps`` and ``seed`` already applied) in run
+    ``run_id`` as a client of the router at ``connect``; return the exit status (0: all steps done).
+
+    ``config``: a Zenoh client config file to use instead of ``broker_config/agent.json5``
+    (``connect`` and ``lease_ms`` still override its endpoint and lease). ``credentials``: the
+    agent's credential file in the secure profile (:mod:`agents.security`). ``barrier_timeout``
+    (s): see the module docstring; ``gossip_timeout`` (s) defaults to half of it. ``setup``
+    (the gossip design, schedule and ρ) is computed from the scenario when not given.
+    """
+    if not 1 <= agent_id <= scenario.n:
+        raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
+    P.validate_run_id(run_id)
+    if not barrier_timeout > 0:
+        raise ValueError(f"barrier_timeout must be > 0, got {barrier_timeout!r}")
+    gossip_timeout = barrier_timeout / 2 if gossip_timeout is None else gossip_timeout
+    if not gossip_timeout > 0:
+        raise ValueError(f"gossip_timeout must be > 0, got {gossip_timeout!r}")
+    zconfig = client_session_config(connect, lease_ms, config, credentials)
+    # The core first (the gossip design and the controller take a moment): the agent shows up
+    # alive only when it can compute.
+    core = AgentCore(scenario, agent_id, setup)
+    try:
+        session = zenoh.open(zconfig)
+    except zenoh.ZError as e:
+        log.error("agent %d: cannot connect to the router at %s: %s", agent_id, connect, e)
+        return EXIT_FAILED
+    runtime = _Runtime(session, core, run_id, barrier_timeout, gossip_timeout)
+    try:
+        return runtime.run()
+    finally:
+        runtime.shutdown()
+
+
+class _Runtime:
+    """The loop of one agent process (see the module docstring)."""
+
+    def __init__(self, session: zenoh.Session, core: AgentCore, run: str, barrier_timeout: float,
+                 gossip_timeout: float) -> None:
+        self.session, self.core, self.run_id = session, core, run
+        self.me = core.id
+        self.sc = core.sc
+        self.ctx = protocol_context(self.sc)
+        self.neighbours = set(core.neighbours)
+        self.barrier_timeout, self.gossip_timeout = barrier_timeout, gossip_timeout
+        self.inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
+        self.counts = {"published": 0, "gossip": 0, "rejected": 0}
+        self.alive: set[int] = set()           # neighbours whose token is present
+        self.recorder_alive = False
+        self.recorder_gone_at: float | None = None
+        self.started = False
+        self.dropped: set[int] = set()          # neighbours handed to core.neighbour_lost
+        self.loss_due: dict[int, float] = {}    # neighbour -> when its token's deletion takes effect
+        self.loss_after_step: set[int] = set()  # lost, but heard this step: apply after finish_step
+        self.held: dict[tuple[int, int], zenoh.Query] = {}   # (t, requester) -> query to answer
+        self.gets: dict[tuple[int, int], bool] = {}          # (t, target) -> reply accepted
+        self.published_at: float | None = None  # when this step's own output went out
+        self.last_heard: dict[int, float] = {}  # neighbour -> its last valid message or token
+        # A neighbour may be one solve and one exchange behind (see the barrier rule above).
+        self.slack = float(self.sc.time_limit_s) + gossip_timeout
+        self.requested_at: float | None = None  # when this step's gossip request went out
+        self.entities: list[Any] = []
+        self.token: Any = None
+
+    # -- set-up and tear-down ---------------------------------------------------------------
+
+    def declare(self) -> None:
+        s, run, put = self.session, self.run_id, self.inbox.put
+        # BLOCK: a full transmit queue delays a put instead of dropping it (Zenoh's default for
+        # publications is DROP); every output and record matters to the lock-step run.
+        block = zenoh.CongestionControl.BLOCK
+        self.y_pub = s.declare_publisher(P.output_key(run, self.me), congestion_control=block)
+        self.truth_pub = s.declare_publisher(P.truth_key(run, self.me), congestion_control=block)
+        self.entities += [self.y_pub, self.truth_pub]
+        for j in sorted(self.neighbours):
+            self.entities.append(s.declare_subscriber(
+                P.output_key(run, j), lambda sample: put(("y", str(sample.key_expr), sample.payload.to_bytes()))))
+        self.entities.append(s.declare_queryable(P.gossip_key(run, self.me), lambda query: put(("query", query))))
+        live = s.liveliness()
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            put(("alive", str(sample.key_expr), sample.kind))
+
+        self.entities.append(live.declare_subscriber(P.agent_wildcard(run, KeyKind.ALIVE), on_alive, history=True))
+        self.entities.append(live.declare_subscriber(P.recorder_alive_key(run), on_alive, history=True))
+        self.token = live.declare_token(P.alive_key(run, self.me))
+
+    def shutdown(self) -> None:
+        for query in self.held.values():
+            _drop(query)
+        self.held.clear()
+        try:
+            self.session.close()  # undeclares everything (callbacks only enqueue: nothing to wait for)
+        except zenoh.ZError as e:  # pragma: no cover - closing a broken session
+            log.warning("agent %d: closing the session failed: %s", self.me, e)
+
+    # -- the run ----------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self.declare()
+        log.info("agent %d: declared on run %s; waiting for neighbours %s and the recorder",
+                 self.me, self.run_id, sorted(self.neighbours))
+        if not self.start_barrier():
+            return EXIT_FAILED
+        self.started = True
+        self.publish_event(Event("start", self.me, 0, {
+            "neighbours": sorted(self.neighbours), "live": sorted(self.neighbours - self.dropped),
+            "pid": os.getpid(), "noise": self.sc.noise}))
+        self.begin_step()
+        while True:
+            if self.core.ready:
+                self.finish_step()
+                if self.core.done:
+                    break
+                self.begin_step()
+                continue
+            timeout = self.next_deadline() - time.monotonic()
+            if timeout <= 0:  # checked before taking more input: a flood cannot hold a deadline off
+                if not self.on_deadline():
+                    return EXIT_FAILED
+                continue
+            try:
+                item = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                continue
+            self.handle(item)
+            self.flush_events()
+        self.publish_event(Event("end", self.me, self.core.t, dict(self.counts)))
+        log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
+                 ", ".join(f"{k} {v}" for k, v in self.counts.items()))
+        return EXIT_OK
+
+    def start_barrier(self) -> bool:
+        """Wait until the recorder and every neighbour are alive, at most ``barrier_timeout``."""
+        deadline = time.monotonic() + self.barrier_timeout
+        while not (self.recorder_alive and self.neighbours <= self.alive):
+            timeout = deadline - time.monotonic()
+            if timeout <= 0:
+                break
+            try:
+                item = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                break
+            self.handle(item)
+        if not self.recorder_alive:
+            log.error("agent %d: the recorder of run %s is not alive after %.1f s; giving up",
+                      self.me, self.run_id, self.barrier_timeout)
+            return False
+        missing = sorted(self.neighbours - self.alive)
+        if missing:
+            log.warning("agent %d: neighbours %s not alive after %.1f s: starting without them",
+                        self.me, missing, self.barrier_timeout)
+            self.publish_event(Event("barrier_timeout", self.me, 0,
+                                     {"missing": missing, "waited_s": self.barrier_timeout, "phase": "start"}))
+            for j in missing:
+                self.lose(j)
+        self.loss_due.clear()  # tokens that went before the start: handled above
+        self.flush_events()
+        return True
+
+    def begin_step(self) -> None:
+        for j in sorted(self.loss_after_step):
+            self.lose(j)
+        self.loss_after_step.clear()
+        self.published_at = self.requested_at = None
+        self.send(self.core.start_step())
+        t = self.core.t
+        for key in [k for k in self.held if k[0] <= t]:  # over, or rejected: the core will not answer
+            self.refuse(self.held.pop(key), "no answer for this step")
+        for key in [k for k in self.gets if k[0] < t]:
+            del self.gets[key]
+        self.flush_events()
+
+    def finish_step(self) -> None:
+        record = self.core.finish_step()
+        self.publish(record)
+        self.flush_events()
+
+    # -- deadlines ----------------------------------------------------------------------------
+
+    def next_deadline(self) -> float:
+        now = time.monotonic()
+        due = [now + 3600.0]
+        if self.published_at is not None:
+            due.extend(self.barrier_due(j) for j in self.core.waiting_for)
+        elif self.requested_at is not None:
+            # The get ends by itself after gossip_timeout; this only guards against a get whose
+            # end never comes back.
+            due.append(self.requested_at + self.gossip_timeout + self.barrier_timeout)
+        due.extend(self.loss_due.values())
+        if self.recorder_gone_at is not None:
+            due.append(self.recorder_gone_at + self.barrier_timeout)
+        return min(due)
+
+    def barrier_due(self, j: int) -> float:
+        """When neighbour ``j``'s missing output of this step times out (see the module docstring)."""
+        assert self.published_at is not None
+        return max(self.published_at, self.last_heard.get(j, 0.0)) + self.barrier_timeout + self.slack
+
+    def on_deadline(self) -> bool:
+        """Act on whatever deadline passed; False: give up the run."""
+        now = time.monotonic()
+        if self.recorder_gone_at is not None and now >= self.recorder_gone_at + self.barrier_timeout:
+            log.error("agent %d: the recorder has been gone for %.1f s; stopping at step %d",
+                      self.me, self.barrier_timeout, self.core.t)
+            return False
+        for j, due in sorted(self.loss_due.items()):
+            if now >= due:
+                del self.loss_due[j]
+                self.token_lost(j)
+        if self.published_at is None and self.requested_at is not None \
+                and now >= self.requested_at + self.gossip_timeout + self.barrier_timeout:
+            log.warning("agent %d: step %d: the gossip request to %s never ended; giving up on it",
+                        self.me, self.core.t, self.core.partner)
+            self.requested_at = None
+            self.send(self.core.gossip_failed())
+        if self.published_at is not None:
+            missing = sorted(j for j in self.core.waiting_for if now >= self.barrier_due(j))
+            if missing:
+                waited = round(now - self.published_at, 3)
+                log.warning("agent %d: step %d: no output from %s after %.1f s: treating them as lost",
+                            self.me, self.core.t, missing, waited)
+                self.publish_event(Event("barrier_timeout", self.me, self.core.t,
+                                         {"missing": missing, "waited_s": waited, "phase": "step"}))
+                for j in missing:
+                    self.lose(j)
+        self.flush_events()
+        return True
+
+    # -- incoming -------------------------------------------------------------------------------
+
+    def handle(self, item: tuple[Any, ...]) -> None:
+        kind = item[0]
+        if kind == "y":
+            self.on_output(item[1], item[2])
+        elif kind == "query":
+            self.on_query(item[1])
+        elif kind == "reply":
+            self.on_reply(item[1], item[2], item[3])
+        elif kind == "get_done":
+            self.on_get_done(item[1], item[2])
+        elif kind == "alive":
+            self.on_alive(item[1], item[2])
+        else:  # pragma: no cover - only this module puts items
+            raise AssertionError(f"unknown inbox item {kind!r}")
+
+    def on_output(self, key: str, payload: bytes) -> None:
+        try:
+            kind, sender = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.OUTPUT or sender not in self.neighbours:
+                raise ProtocolError(f"output on {key!r}, which is not a neighbour's output key")
+            msg = P.decode_output(sender, payload, self.ctx)
+        except ProtocolError as e:
+            self.reject(e.reason, "output", key)
+            return
+        self.last_heard[sender] = time.monotonic()
+        self.send(self.core.receive(msg))
+
+    def on_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            kind, target = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.GOSSIP or target != self.me:
+                raise ProtocolError(f"query on {key!r}, which is not this agent's gossip key")
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            msg = P.decode_gossip_request(self.me, payload, self.ctx)
+        except ProtocolError as e:
+            self.reject(e.reason, "gossip_request", key)
+            self.refuse(query, e.reason)
+            return
+        if msg.sender in self.neighbours:
+            self.last_heard[msg.sender] = time.monotonic()
+        slot = (msg.t, msg.sender)
+        if slot in self.held:
+            log.info("agent %d: a second gossip request of agent %d for step %d: ignored", self.me, msg.sender, msg.t)
+            self.refuse(query, "duplicate request")
+            return
+        self.held[slot] = query
+        self.send(self.core.receive(msg))
+        events = self.core.take_events()
+        refused = any(e.kind == "bad_message" and e.detail.get("kind") == "GossipRequest"
+                      and e.detail.get("sender") == msg.sender and e.detail.get("t") == msg.t for e in events)
+        for event in events:
+            self.publish_event(event)
+        if slot in self.held and (refused or msg.t <= self.core.t):  # not answered now, and never will be
+            self.refuse(self.held.pop(slot), "request not accepted")
+
+    def on_reply(self, t: int, target: int, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            err = reply.err
+            why = err.payload.to_bytes().decode("utf-8", "replace")[:_MAX_REASON] if err is not None else "?"
+            log.info("agent %d: step %d: gossip with %d failed: %s", self.me, t, target, why)
+            return
+        sample = reply.ok
+        key = str(sample.key_expr)
+        try:
+            kind, sender = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.GOSSIP or sender != target:
+                raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
+            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
+            if msg.target != self.me:
+                raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
+        except ProtocolError as e:
+            self.reject(e.reason, "gossip_reply", key)
+            return
+        self.last_heard[target] = time.monotonic()
+        out = self.core.receive(msg)
+        if out and (t, target) in self.gets:
+            self.gets[(t, target)] = True
+        self.send(out)
+
+    def on_get_done(self, t: int, target: int) -> None:
+        accepted = self.gets.pop((t, target), False)
+        if not accepted and t == self.core.t and self.core.partner == target and self.published_at is None:
+            log.info("agent %d: step %d: no reply from %d: publishing without an exchange", self.me, t, target)
+            self.send(self.core.gossip_failed())
+
+    def on_alive(self, key: str, kind: zenoh.SampleKind) -> None:
+        try:
+            what, agent = P.parse_key(self.run_id, key)
+        except ProtocolError as e:
+            log.info("agent %d: ignoring liveliness of %r: %s", self.me, key, e.reason)
+            return
+        put = kind == zenoh.SampleKind.PUT
+        if what is KeyKind.RECORDER_ALIVE:
+            self.recorder_alive = put
+            if put:
+                if self.recorder_gone_at is not None:
+                    log.info("agent %d: the recorder is back", self.me)
+                self.recorder_gone_at = None
+            elif self.started and self.recorder_gone_at is None:
+                log.warning("agent %d: the recorder's token went away", self.me)
+                self.recorder_gone_at = time.monotonic()
+            return
+        if agent not in self.neighbours:
+            return
+        if put:
+            self.alive.add(agent)
+            self.last_heard[agent] = time.monotonic()
+            self.loss_due.pop(agent, None)
+            if agent in self.dropped:
+                log.info("agent %d: neighbour %d is back, but stays out of this run", self.me, agent)
+        else:
+            self.alive.discard(agent)
+            if self.started and agent not in self.dropped:
+                self.loss_due.setdefault(agent, time.monotonic() + LOSS_GRACE_S)
+
+    # -- faults ---------------------------------------------------------------------------------
+
+    def token_lost(self, j: int) -> None:
+        """Neighbour ``j``'s token has been gone for the grace period."""
+        if j in self.dropped or j in self.alive:
+            return
+        if j not in self.core.waiting_for and j in self.core.live and self.core.t >= 0 and not self.core.done:
+            log.info("agent %d: neighbour %d is gone after its output of step %d: dropped from the next step",
+                     self.me, j, self.core.t)
+            self.loss_after_step.add(j)
+            if self.core.partner == j and self.published_at is None:  # its reply will not come
+                self.send(self.core.gossip_failed())
+            return
+        log.warning("agent %d: neighbour %d is gone (liveliness lost) at step %d", self.me, j, self.core.t)
+        self.lose(j)
+
+    def lose(self, j: int) -> None:
+        if j in self.dropped:
+            return
+        self.dropped.add(j)
+        self.loss_due.pop(j, None)
+        self.loss_after_step.discard(j)
+        self.send(self.core.neighbour_lost(j))
+
+    def reject(self, reason: str, kind: str, key: str) -> None:
+        """A malformed message was dropped: a ``bad_message`` event (logged when published)."""
+        self.core.reject(reason[:_MAX_REASON], {"kind": kind, "key": key[:_MAX_REASON]})
+
+    def refuse(self, query: zenoh.Query, reason: str) -> None:
+        """Answer ``query`` with an error and finalize it, so that its requester stops waiting."""
+        try:
+            query.reply_err(reason[:_MAX_REASON].encode("utf-8"))
+        except zenoh.ZError as e:  # pragma: no cover - the requester is already gone
+            log.debug("agent %d: error reply failed: %s", self.me, e)
+        _drop(query)
+
+    # -- outgoing -------------------------------------------------------------------------------
+
+    def send(self, msgs: list[Message]) -> None:
+        for m in msgs:
+            if isinstance(m, Output):
+                self.y_pub.put(P.encode(m, self.ctx))
+                self.counts["published"] += 1
+                if m.t == self.core.t:
+                    self.published_at = time.monotonic()
+            elif isinstance(m, GossipRequest):
+                self.request(m)
+            elif isinstance(m, GossipReply):
+                query = self.held.pop((m.t, m.target), None)
+                if query is None:  # pragma: no cover - the core answers only requests it was given
+                    log.warning("agent %d: no held query for the reply to %d at step %d", self.me, m.target, m.t)
+                    continue
+                try:
+                    query.reply(P.gossip_key(self.run_id, self.me), P.encode(m, self.ctx))
+                finally:
+                    _drop(query)
+            else:  # pragma: no cover
+                raise TypeError(f"not a message: {m!r}")
+
+    def request(self, m: GossipRequest) -> None:
+        slot, put = (m.t, m.target), self.inbox.put
+        self.gets[slot] = False
+        self.requested_at = time.monotonic()
+        self.counts["gossip"] += 1
+        handler = zenoh.handlers.Callback(lambda reply: put(("reply", m.t, m.target, reply)),
+                                          lambda: put(("get_done", m.t, m.target)))
+        # No consolidation: the partner's reply is handled as soon as it arrives, not when every
+        # matching queryable (in the default profile any client may declare one) has finished.
+        self.session.get(P.gossip_key(self.run_id, m.target), handler, payload=P.encode(m, self.ctx),
+                         timeout=self.gossip_timeout, consolidation=zenoh.ConsolidationMode.NONE,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def publish(self, item: StepRecord | Event) -> None:
+        try:
+            payload = P.encode(item, self.ctx)
+        except ProtocolError as e:  # never crash over a record: log what could not go out
+            log.error("agent %d: cannot publish %s: %s", self.me, type(item).__name__, e.reason)
+            return
+        self.truth_pub.put(payload)
+
+    def publish_event(self, event: Event) -> None:
+        if event.t < 0:  # events before step 0 (e.g. a bad message while waiting to start)
+            event = dataclasses.replace(event, t=0)
+        if event.kind == "bad_message":
+            self.counts["rejected"] += 1
+            d = event.detail
+            log.warning("agent %d: rejected %s%s at step %d: %s", self.me, d.get("kind", "message"),
+                        f" on {d['key']}" if "key" in d else f" from {d['sender']}" if "sender" in d else "",
+                        event.t, d.get("reason"))
+        self.publish(event)
+
+    def flush_events(self) -> None:
+        for event in self.core.take_events():
+            self.publish_event(event)
+
+
+def _drop(query: zenoh.Query) -> None:
+    try:
+        query.drop()
+    except Exception:  # pragma: no cover - dropped twice
+        pass
+
+
+def load_scenario(name_or_path: str | Path, steps: int | None = None, seed: int | None = None) -> Scenario:
+    """The scenario of an agent process: shipped name or file, with the run's steps and seed."""
+    from dpmtl_core import scenario as scenario_mod
+
+    sc = scenario_mod.load(name_or_path)
+    if steps is not None or seed is not None:
+        sc = sc.with_run(steps=steps, seed=seed)
+    return sc

@@ -1,0 +1,272 @@
+"""The secure profile (DESIGN D9): per-run credentials and per-agent access control at the router.
+
+In the default profile anyone who can reach the router can publish on any key of a run, answer
+any gossip query, show any agent alive and read the truth stream. The secure profile closes that
+at the router, the one place every message passes through:
+
+* **Authentication.** Every client logs in with a user name and password (Zenoh ``usrpwd``). The
+  credentials are made fresh for every run with :mod:`secrets`: one user ``agent<i>`` per agent
+  and one ``recorder``. A client with a wrong password, an unknown user or no credentials cannot
+  open a session.
+* **Access control** (``access_control`` with ``default_permission: "deny"``): agent ``i`` may
+  put and delete only on its own ``agent/<i>/…`` keys and on ``truth/<i>``, declare only its own
+  gossip queryable ``agent/<i>/gossip`` and reply only on it, hold only its own liveliness token
+  ``agent/<i>/alive``, subscribe to and query the agents' keys of the run, and receive only the
+  agents' keys. Only the recorder receives the truth keys, and it may hold only its own token
+  ``recorder/alive``. Every run member may watch and query liveliness. Nothing outside the
+  run's prefix ``dpmtl/<run>/`` is allowed to anyone.
+
+Rules are written per flow, as seen from the router (``ingress``: what a client sends to it;
+``egress``: what it forwards to a client), because a rule that allows ``put`` on both flows for
+a prefix would let any agent write any agent's keys: the router would accept the put on ingress
+under the writer's rule and forward it on egress under the reader's.
+
+Files, made by :func:`make_secure_run` in the run's private directory ``<run dir>/secrets/``
+(mode 0700, each file 0600, never written to the run log or printed):
+
+``users.txt``
+    the router's dictionary: one ``user:password`` line per run member;
+``agent<i>.cred``, ``recorder.cred``
+    one client's credentials, one ``user:password`` line (read by :func:`client_credentials`;
+    ``python -m agents --credentials FILE``). For a multi-host run, copy an agent's file to its
+    host and keep it private (it is refused if group or others can read it).
+
+The router's settings are in ``broker_config/secure_router.json5`` (each one explained there);
+:func:`router_config_secure` loads it and fills in what is per run: the endpoint, the lease, the
+dictionary and the rules, subjects and policies of :func:`access_control`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import stat
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from agents import protocol as P
+from agents import zenoh_io
+
+#: The secure router's config template.
+SECURE_ROUTER_CONFIG = zenoh_io.CONFIG_DIR / "secure_router.json5"
+#: Directory of a run's credentials, inside its run directory.
+SECRETS_DIR = "secrets"
+DICTIONARY_FILE = "users.txt"
+RECORDER_USER = "recorder"
+#: Name of the router's own login (used only if the router itself connects to another router).
+ROUTER_USER = "router"
+#: Bytes of randomness in every password (token_urlsafe: about 1.3 characters per byte).
+PASSWORD_BYTES = 24
+_CREDENTIAL_SUFFIX = ".cred"
+# A user name or password is one chunk of a "user:password" line: no separator, no blanks.
+_TOKEN = re.compile(r"[A-Za-z0-9_-]{1,128}")
+
+
+def agent_user(agent: int) -> str:
+    """The user name of agent ``agent``: ``agent<i>``."""
+    if isinstance(agent, bool) or not isinstance(agent, int) or not 1 <= agent <= P.MAX_INT:
+        raise ValueError(f"invalid agent id {agent!r}")
+    return f"agent{agent}"
+
+
+@dataclass(frozen=True)
+class SecureRun:
+    """The credentials of one secure run: where they are, and for whom."""
+
+    run_id: str
+    n_agents: int
+    directory: Path                 # <run dir>/secrets/, mode 0700
+    dictionary: Path                # the router's users.txt
+    agents: dict[int, Path]         # agent id -> its credential file
+    recorder: Path                  # the recorder's credential file
+    router_password: str            # the router's own login (never in any file)
+
+    def agent_credentials(self, agent: int) -> Path:
+        """The credential file of agent ``agent``."""
+        try:
+            return self.agents[agent]
+        except KeyError:
+            raise ValueError(f"agent {agent!r} is not in 1..{self.n_agents}") from None
+
+    @property
+    def users(self) -> list[str]:
+        """Every user name of the run (agents first, then the recorder)."""
+        return [agent_user(i) for i in sorted(self.agents)] + [RECORDER_USER]
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create ``path`` with mode 0600 (never an existing file: O_EXCL) and write ``text``."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+
+
+def make_secure_run(run_dir: str | os.PathLike[str], run_id: str, n_agents: int) -> SecureRun:
+    """Make fresh credentials for run ``run_id`` of agents 1..``n_agents`` in ``run_dir/secrets/``.
+
+    The directory is created with mode 0700 and must not exist yet (credentials are never
+    reused or overwritten); every file is created with mode 0600.
+    """
+    P.validate_run_id(run_id)
+    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or not 1 <= n_agents <= 100_000:
+        raise ValueError(f"n_agents must be an int in 1..100000, got {n_agents!r}")
+    directory = Path(run_dir) / SECRETS_DIR
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    directory.mkdir(mode=0o700)  # FileExistsError if it is there: never reuse credentials
+    os.chmod(directory, 0o700)   # whatever the umask
+    logins = {agent_user(i): secrets.token_urlsafe(PASSWORD_BYTES) for i in range(1, n_agents + 1)}
+    logins[RECORDER_USER] = secrets.token_urlsafe(PASSWORD_BYTES)
+    dictionary = directory / DICTIONARY_FILE
+    _write_private(dictionary, "".join(f"{u}:{p}\n" for u, p in logins.items()))
+    agents = {}
+    for i in range(1, n_agents + 1):
+        agents[i] = directory / f"{agent_user(i)}{_CREDENTIAL_SUFFIX}"
+        _write_private(agents[i], f"{agent_user(i)}:{logins[agent_user(i)]}\n")
+    recorder = directory / f"{RECORDER_USER}{_CREDENTIAL_SUFFIX}"
+    _write_private(recorder, f"{RECORDER_USER}:{logins[RECORDER_USER]}\n")
+    return SecureRun(run_id, n_agents, directory, dictionary, agents, recorder,
+                     secrets.token_urlsafe(PASSWORD_BYTES))
+
+
+def client_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
+    """The ``(user, password)`` in credential file ``path`` (one ``user:password`` line).
+
+    Refused (ValueError) if the file is not a regular file, if group or others may read or write
+    it (like ssh with a private key: ``chmod 600 FILE``), or if it does not hold exactly one valid
+    line. The message never quotes the file's content.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ValueError(f"credential file {path}: no such file") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"credential file {path}: not a regular file")
+    if info.st_mode & 0o077:
+        raise ValueError(f"credential file {path}: readable by others (mode {stat.S_IMODE(info.st_mode):o}); "
+                         f"chmod 600 {path}")
+    if info.st_size > 1024:
+        raise ValueError(f"credential file {path}: too large to be a credential file")
+    lines = [line.strip() for line in path.read_text(encoding="utf-8", errors="replace").splitlines()]
+    lines = [line for line in lines if line]
+    if len(lines) != 1 or lines[0].count(":") != 1:
+        raise ValueError(f"credential file {path}: expected one line user:password")
+    user, password = lines[0].split(":")
+    if not (_TOKEN.fullmatch(user) and _TOKEN.fullmatch(password)):
+        raise ValueError(f"credential file {path}: user and password must be 1-128 of A-Z a-z 0-9 _ -")
+    return user, password
+
+
+def client_config(connect: str, credentials: str | os.PathLike[str],
+                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> zenoh.Config:
+    """The client config of ``broker_config/agent.json5`` logging in with the ``credentials`` file."""
+    user, password = client_credentials(credentials)
+    return zenoh_io.client_config(connect, lease_ms, user=user, password=password)
+
+
+# ------------------------------------------------------------------------------ access control
+
+def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(key_exprs)}
+
+
+def access_control(run_id: str, n_agents: int) -> dict[str, Any]:
+    """The ``access_control`` section of the router of run ``run_id`` (agents 1..``n_agents``).
+
+    Every rule allows (the default denies) one flow of a few message kinds on a few keys. The
+    same rule ids and layout are shown, commented, in ``broker_config/secure_router.json5``.
+    """
+    run = P.validate_run_id(run_id)
+    root = f"{P.ROOT}/{run}"
+    agents_all = f"{root}/agent/**"
+    gossip_all = P.agent_wildcard(run, P.KeyKind.GOSSIP)
+    truth_all = f"{root}/truth/**"
+    common = [
+        # Liveliness: every member may watch tokens (with history) and query them, and the router
+        # forwards every token of the run to every member.
+        {"id": "liveliness_watch", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": ["declare_liveliness_subscriber", "liveliness_query"], "key_exprs": [f"{root}/**"]},
+        _rule("liveliness_deliver", "egress", ["liveliness_token"], [f"{root}/**"]),
+        # Subscriptions are forwarded to every member, so that a publisher knows whom to send to
+        # (a publication still reaches only the members its egress rules allow).
+        _rule("subscriptions_deliver", "egress", ["declare_subscriber"], [f"{root}/**"]),
+    ]
+    agent_common = [
+        _rule("agents_subscribe", "ingress", ["declare_subscriber"], [agents_all]),
+        _rule("agents_receive", "egress", ["put", "delete"], [agents_all]),
+        _rule("agents_query", "ingress", ["query"], [gossip_all]),
+        _rule("agents_see_queryables", "egress", ["declare_queryable"], [gossip_all]),
+        _rule("agents_receive_replies", "egress", ["reply"], [gossip_all]),
+    ]
+    recorder = [
+        _rule("recorder_subscribe", "ingress", ["declare_subscriber"], [truth_all]),
+        _rule("recorder_receive", "egress", ["put", "delete"], [truth_all]),
+        _rule("recorder_token", "ingress", ["liveliness_token"], [P.recorder_alive_key(run)]),
+    ]
+    rules = common + agent_common + recorder
+    subjects = [{"id": RECORDER_USER, "usernames": [RECORDER_USER]}]
+    policies = [{"id": f"policy_{RECORDER_USER}", "subjects": [RECORDER_USER],
+                 "rules": [r["id"] for r in common + recorder]}]
+    for i in range(1, n_agents + 1):
+        user = agent_user(i)
+        own = [
+            _rule(f"{user}_publish", "ingress", ["put", "delete"],
+                  [f"{root}/agent/{i}/**", P.truth_key(run, i)]),
+            _rule(f"{user}_queryable", "ingress", ["declare_queryable", "reply"], [P.gossip_key(run, i)]),
+            _rule(f"{user}_queries", "egress", ["query"], [P.gossip_key(run, i)]),
+            _rule(f"{user}_token", "ingress", ["liveliness_token"], [P.alive_key(run, i)]),
+        ]
+        rules += own
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"id": f"policy_{user}", "subjects": [user],
+                         "rules": [r["id"] for r in common + agent_common + own]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def router_config_secure(listen: str, secure_run: SecureRun,
+                         lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> zenoh.Config:
+    """The config of the secure router of ``secure_run``, listening on ``listen``."""
+    return zenoh_io.load_config(SECURE_ROUTER_CONFIG, {
+        "listen/endpoints": [listen],
+        "transport/link/tx/lease": zenoh_io._lease(lease_ms),
+        "transport/auth/usrpwd": {"user": ROUTER_USER, "password": secure_run.router_password,
+                                  "dictionary_file": str(secure_run.dictionary)},
+        "access_control": access_control(secure_run.run_id, secure_run.n_agents),
+    })
+
+
+def open_secure_router(secure_run: SecureRun, endpoint: str | None = None,
+                       lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> tuple[zenoh.Session, str]:
+    """Open the embedded secure router of ``secure_run``; return it with its endpoint.
+
+    Without ``endpoint`` it listens on a free loopback port (retrying if it was taken meanwhile).
+    """
+    if endpoint is not None:
+        return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
+    for attempt in range(3):
+        endpoint = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+        try:
+            return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
+        except zenoh.ZError:
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def describe(secure_run: SecureRun) -> str:
+    """One line for the launcher: where the credentials are (never what they are)."""
+    return (f"secure profile: {len(secure_run.users)} logins in {secure_run.directory}{os.sep} "
+            f"(router dictionary {secure_run.dictionary.name}, one .cred file per client)")
+
+
+def rules_json(run_id: str, n_agents: int) -> str:
+    """The access-control section as JSON text (for a standalone router's config)."""
+    return json.dumps(access_control(run_id, n_agents), indent=2)
