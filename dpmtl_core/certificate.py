@@ -140,15 +140,5 @@ def max_depth(region: mtl.Region, negated: bool = False) -> float:
 
 def _walk(node: mtl.Formula):
     yield node
-    for child in _children(node):
+    for child in node.children:
         yield from _walk(child)
-
-
-def _children(node: mtl.Formula) -> tuple[mtl.Formula, ...]:
-    if isinstance(node, (mtl.And, mtl.Or)):
-        return tuple(node.children)
-    if isinstance(node, (mtl.Eventually, mtl.Always, mtl.Not)):
-        return (node.child,)
-    if isinstance(node, (mtl.Until, mtl.Release, mtl.Implies)):
-        return (node.left, node.right)
-    return ()
