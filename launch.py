@@ -494,7 +494,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="secure profile: the embedded router admits only this run's agents and "
                         "recorder, with fresh per-run logins (runs/<run-id>/secrets/, removed when the "
                         "run ends), and lets each agent write only its own keys; only the recorder "
-                        "reads the truth stream (agents/security.py)")
+                        "reads the truth stream; with --listen tls/HOST:PORT also mutual TLS with "
+                        "per-run certificates (needs the cryptography package; agents/security.py)")
     p.add_argument("--spawn", type=_parse_spawn, default="all", metavar="all|none|1,3",
                    help="which agents to start on this host (default: all); for the others the "
                         "command to run on their hosts is printed, and the run waits for them")
@@ -506,6 +507,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "report":
         return report(argv[1:])
+    if argv and argv[0] == "bench":  # python launch.py bench [--quick] [--out FILE]: agents/bench.py
+        from agents.bench import main as bench_main
+
+        return bench_main(argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     if args.listen and args.connect:
@@ -744,7 +749,9 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
                     if args.secure:
                         from agents import security
 
-                        secure = security.make_secure_run(run_dir, run_id, sc.n)
+                        tls = args.listen is not None and args.listen.startswith("tls/")
+                        hosts = security.tls_hosts(args.listen, _reachable(args.listen)) if tls else None
+                        secure = security.make_secure_run(run_dir, run_id, sc.n, tls_hosts=hosts)
                         router, endpoint = security.open_secure_router(secure, args.listen)
                         _err(security.describe(secure))
                     else:
@@ -780,7 +787,9 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
                                     credentials=cred)
                 _err(f"  agent {i}: {_quote(cmd)}")
                 if cred is not None:
-                    _err(f"    (copy {cred} to that host first, keeping it private: chmod 600)")
+                    files = [cred] + ([secure.ca_certificate, *secure.certificate(f"agent{i}")] if secure.tls else [])
+                    _err(f"    (copy {', '.join(map(str, files))} to that host first, into one directory, "
+                         f"keeping them private: chmod 600)")
             waiting = set(remote)
             while waiting:
                 rec.wait(0.2)

@@ -119,19 +119,17 @@ def client_session_config(connect: str, lease_ms: int = zenoh_io.DEFAULT_LEASE_M
     file ``config`` (e.g. one with credentials), with the router endpoint and lease set.
 
     ``credentials``: a credential file (one ``user:password`` line, made per run by the secure
-    profile, :mod:`agents.security`) to log in with; ValueError if it is unusable."""
-    user = password = None
-    if credentials is not None:
-        from agents.security import client_credentials
-
-        user, password = client_credentials(credentials)
-    if config is None:
-        return zenoh_io.client_config(connect, lease_ms, user=user, password=password)
+    profile, :mod:`agents.security`) to log in with, and for a ``tls/...`` endpoint the run's
+    certificates beside it; ValueError if they are unusable."""
+    if credentials is None and config is None:
+        return zenoh_io.client_config(connect, lease_ms)
     overrides: dict[str, Any] = {"connect/endpoints": [connect],
                                  "transport/link/tx/lease": zenoh_io._lease(lease_ms)}
-    if user is not None:
-        overrides["transport/auth/usrpwd"] = {"user": user, "password": password}
-    return zenoh_io.load_config(config, overrides)
+    if credentials is not None:
+        from agents.security import client_overrides
+
+        overrides.update(client_overrides(credentials, connect))
+    return zenoh_io.load_config(zenoh_io.AGENT_CONFIG if config is None else config, overrides)
 
 
 def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
@@ -251,6 +249,11 @@ class _Runtime:
         self.begin_step()
         while True:
             if self.core.ready:
+                # An agent left without live neighbours is ready at once every step and never
+                # waits on the inbox: check the recorder's deadline here too, or an orphan (router
+                # and recorder gone) would compute the rest of the run alone, unrecorded.
+                if self.recorder_gone_at is not None and not self.on_deadline():
+                    return EXIT_FAILED
                 self.finish_step()
                 if self.core.done:
                     break

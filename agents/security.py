@@ -31,6 +31,18 @@ Files, made by :func:`make_secure_run` in the run's private directory ``<run dir
     ``python -m agents --credentials FILE``). For a multi-host run, copy an agent's file to its
     host and keep it private (it is refused if group or others can read it).
 
+**TLS (optional, for runs across hosts).** On TCP the user/password exchange is a challenge (the
+password itself does not cross the wire) but the traffic is in clear, truth stream included.
+With ``tls_hosts`` (``launch.py --secure --listen tls/HOST:PORT``) :func:`make_secure_run` also
+makes a certificate authority for the run and, signed by it, a certificate for the router
+(valid for ``tls_hosts``) and one per client, whose common name is its user name; the CA's
+private key is never written, so nobody can mint another certificate for the run. The router
+then listens on TLS with mutual authentication, and a client is admitted by the access rules
+only if its certificate's common name *and* its user name are those of one member. Beside the
+credential file: ``ca.pem`` (the run's CA), ``<user>.pem`` and ``<user>.key`` (the client's
+certificate and key, mode 0600), found by :func:`client_overrides` when the endpoint is
+``tls/...``. Copy all four files of an agent to its host. Needs the ``cryptography`` package.
+
 The router's settings are in ``broker_config/secure_router.json5`` (each one explained there);
 :func:`router_config_secure` loads it and fills in what is per run: the endpoint, the lease, the
 dictionary and the rules, subjects and policies of :func:`access_control`.
@@ -38,10 +50,12 @@ dictionary and the rules, subjects and policies of :func:`access_control`.
 
 from __future__ import annotations
 
-import json
+import datetime
+import ipaddress
 import os
 import re
 import secrets
+import socket
 import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -63,6 +77,10 @@ RECORDER_USER = "recorder"
 ROUTER_USER = "router"
 #: Bytes of randomness in every password (token_urlsafe: about 1.3 characters per byte).
 PASSWORD_BYTES = 24
+#: The run's certificate authority (TLS), beside the credential files.
+CA_FILE = "ca.pem"
+#: How long a run's certificates are valid: a run lasts minutes to hours.
+CERT_VALID = datetime.timedelta(days=7)
 _CREDENTIAL_SUFFIX = ".cred"
 # A user name or password is one chunk of a "user:password" line: no separator, no blanks.
 _TOKEN = re.compile(r"[A-Za-z0-9_-]{1,128}")
@@ -86,6 +104,7 @@ class SecureRun:
     agents: dict[int, Path]         # agent id -> its credential file
     recorder: Path                  # the recorder's credential file
     router_password: str            # the router's own login (never in any file)
+    tls: bool = False               # certificates were made (mutual TLS)
 
     def agent_credentials(self, agent: int) -> Path:
         """The credential file of agent ``agent``."""
@@ -99,6 +118,15 @@ class SecureRun:
         """Every user name of the run (agents first, then the recorder)."""
         return [agent_user(i) for i in sorted(self.agents)] + [RECORDER_USER]
 
+    @property
+    def ca_certificate(self) -> Path:
+        """The run's CA certificate (TLS)."""
+        return self.directory / CA_FILE
+
+    def certificate(self, user: str) -> tuple[Path, Path]:
+        """(certificate, private key) of ``user`` (or of the router: ROUTER_USER), TLS only."""
+        return self.directory / f"{user}.pem", self.directory / f"{user}.key"
+
 
 def _write_private(path: Path, text: str) -> None:
     """Create ``path`` with mode 0600 (never an existing file: O_EXCL) and write ``text``."""
@@ -107,15 +135,22 @@ def _write_private(path: Path, text: str) -> None:
         f.write(text)
 
 
-def make_secure_run(run_dir: str | os.PathLike[str], run_id: str, n_agents: int) -> SecureRun:
+def make_secure_run(run_dir: str | os.PathLike[str], run_id: str, n_agents: int,
+                    tls_hosts: Sequence[str] | None = None) -> SecureRun:
     """Make fresh credentials for run ``run_id`` of agents 1..``n_agents`` in ``run_dir/secrets/``.
 
     The directory is created with mode 0700 and must not exist yet (credentials are never
-    reused or overwritten); every file is created with mode 0600.
+    reused or overwritten); every file is created with mode 0600. With ``tls_hosts`` (the names
+    and addresses clients use to reach the router), the run's certificates are made too.
     """
     P.validate_run_id(run_id)
     if isinstance(n_agents, bool) or not isinstance(n_agents, int) or not 1 <= n_agents <= 100_000:
         raise ValueError(f"n_agents must be an int in 1..100000, got {n_agents!r}")
+    if tls_hosts is not None:
+        tls_hosts = list(tls_hosts)
+        if not tls_hosts or not all(isinstance(h, str) and h for h in tls_hosts):
+            raise ValueError(f"tls_hosts must be a non-empty list of host names or addresses, got {tls_hosts!r}")
+        _cryptography()  # fail before anything is written
     directory = Path(run_dir) / SECRETS_DIR
     directory.parent.mkdir(parents=True, exist_ok=True)
     directory.mkdir(mode=0o700)  # FileExistsError if it is there: never reuse credentials
@@ -130,8 +165,91 @@ def make_secure_run(run_dir: str | os.PathLike[str], run_id: str, n_agents: int)
         _write_private(agents[i], f"{agent_user(i)}:{logins[agent_user(i)]}\n")
     recorder = directory / f"{RECORDER_USER}{_CREDENTIAL_SUFFIX}"
     _write_private(recorder, f"{RECORDER_USER}:{logins[RECORDER_USER]}\n")
+    if tls_hosts is not None:
+        _make_certificates(directory, list(logins), tls_hosts)
     return SecureRun(run_id, n_agents, directory, dictionary, agents, recorder,
-                     secrets.token_urlsafe(PASSWORD_BYTES))
+                     secrets.token_urlsafe(PASSWORD_BYTES), tls=tls_hosts is not None)
+
+
+# ---------------------------------------------------------------------------------------- TLS
+
+def _cryptography():
+    try:
+        import cryptography  # noqa: F401
+    except ImportError:
+        raise ValueError("TLS certificates need the 'cryptography' package (pip install cryptography)") from None
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    return x509, hashes, serialization, ec, ExtendedKeyUsageOID, NameOID
+
+
+def _make_certificates(directory: Path, clients: list[str], hosts: Sequence[str]) -> None:
+    """A CA for the run (its key kept in memory only), the router's certificate for ``hosts``, and
+    one client certificate per user, common name = user name. ECDSA P-256, SHA-256."""
+    x509, hashes, serialization, ec, eku, oid = _cryptography()
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=5), now + CERT_VALID  # 5 min of clock skew
+
+    def name(cn: str):
+        return x509.Name([x509.NameAttribute(oid.ORGANIZATION_NAME, "dpmtl run"),
+                          x509.NameAttribute(oid.COMMON_NAME, cn)])
+
+    def usage(**allowed: bool):
+        flags = dict(digital_signature=False, content_commitment=False, key_encipherment=False,
+                     data_encipherment=False, key_agreement=False, key_cert_sign=False, crl_sign=False,
+                     encipher_only=False, decipher_only=False)
+        return x509.KeyUsage(**{**flags, **allowed})
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = name("dpmtl run CA")
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(usage(key_cert_sign=True, crl_sign=True), critical=True)
+          .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+          .sign(ca_key, hashes.SHA256()))
+    _write_private(directory / CA_FILE, ca.public_bytes(serialization.Encoding.PEM).decode())
+
+    def alt_name(host: str):
+        try:
+            return x509.IPAddress(ipaddress.ip_address(host.strip("[]")))
+        except ValueError:
+            return x509.DNSName(host)
+
+    def leaf(cn: str, server: bool) -> None:
+        key = ec.generate_private_key(ec.SECP256R1())
+        names = list(dict.fromkeys(hosts)) if server else [cn]
+        cert = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca_name).public_key(key.public_key())
+                .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(usage(digital_signature=True), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([eku.SERVER_AUTH if server else eku.CLIENT_AUTH]), critical=False)
+                .add_extension(x509.SubjectAlternativeName([alt_name(h) if server else x509.DNSName(h)
+                                                            for h in names]), critical=False)
+                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        _write_private(directory / f"{cn}.pem", cert.public_bytes(serialization.Encoding.PEM).decode())
+        _write_private(directory / f"{cn}.key", key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()).decode())
+
+    leaf(ROUTER_USER, server=True)
+    for user in clients:
+        leaf(user, server=False)
+
+
+def tls_hosts(listen: str, reachable: str | None = None) -> list[str]:
+    """Names and addresses for the router's certificate when it listens on ``listen`` (e.g.
+    ``tls/0.0.0.0:7447``): its host unless a wildcard, ``reachable``'s host (the address other
+    hosts use), this host's name, and loopback (agents on the router's own host)."""
+    hosts = []
+    for endpoint in (listen, reachable):
+        m = re.fullmatch(r"[a-z0-9]+/(\[[^\]]*\]|[^:/]*):\d+.*", endpoint or "")
+        if m and m[1].strip("[]") not in ("0.0.0.0", "::", "") and not m[1].startswith("<"):
+            hosts.append(m[1].strip("[]"))
+    hosts += [socket.gethostname(), "localhost", "127.0.0.1", "::1"]
+    return list(dict.fromkeys(hosts))
 
 
 def client_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
@@ -163,11 +281,45 @@ def client_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
     return user, password
 
 
+def _private_file(path: Path, what: str) -> Path:
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path}: no such file (copy it beside the credential file)") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"{what} {path}: not a regular file")
+    if info.st_mode & 0o077 and path.suffix == ".key":
+        raise ValueError(f"{what} {path}: readable by others (mode {stat.S_IMODE(info.st_mode):o}); chmod 600 {path}")
+    return path
+
+
+def client_overrides(credentials: str | os.PathLike[str], connect: str) -> dict[str, Any]:
+    """The Zenoh settings a client needs to log in with the ``credentials`` file: its user and
+    password, and for a ``tls/...`` endpoint the run's CA and the client's certificate and key,
+    found beside the credential file (``ca.pem``, ``<user>.pem``, ``<user>.key``)."""
+    path = Path(credentials)
+    user, password = client_credentials(path)
+    out: dict[str, Any] = {"transport/auth/usrpwd": {"user": user, "password": password}}
+    if str(connect).startswith("tls/"):
+        d = path.parent
+        out["transport/link/tls"] = {
+            "root_ca_certificate": str(_private_file(d / CA_FILE, "CA certificate")),
+            "connect_certificate": str(_private_file(d / f"{user}.pem", "certificate")),
+            "connect_private_key": str(_private_file(d / f"{user}.key", "private key")),
+            "enable_mtls": True,
+        }
+    return out
+
+
 def client_config(connect: str, credentials: str | os.PathLike[str],
                   lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> zenoh.Config:
-    """The client config of ``broker_config/agent.json5`` logging in with the ``credentials`` file."""
-    user, password = client_credentials(credentials)
-    return zenoh_io.client_config(connect, lease_ms, user=user, password=password)
+    """The client config of ``broker_config/agent.json5`` logging in with the ``credentials`` file
+    (over TLS with the run's certificates if ``connect`` is a ``tls/...`` endpoint)."""
+    return zenoh_io.load_config(zenoh_io.AGENT_CONFIG, {
+        "connect/endpoints": [connect],
+        "transport/link/tx/lease": zenoh_io._lease(lease_ms),
+        **client_overrides(credentials, connect),
+    })
 
 
 # ------------------------------------------------------------------------------ access control
@@ -177,11 +329,12 @@ def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[
             "key_exprs": list(key_exprs)}
 
 
-def access_control(run_id: str, n_agents: int) -> dict[str, Any]:
+def access_control(run_id: str, n_agents: int, tls: bool = False) -> dict[str, Any]:
     """The ``access_control`` section of the router of run ``run_id`` (agents 1..``n_agents``).
 
     Every rule allows (the default denies) one flow of a few message kinds on a few keys. The
     same rule ids and layout are shown, commented, in ``broker_config/secure_router.json5``.
+    With ``tls`` a subject is matched by its user name *and* its certificate's common name.
     """
     run = P.validate_run_id(run_id)
     root = f"{P.ROOT}/{run}"
@@ -211,7 +364,10 @@ def access_control(run_id: str, n_agents: int) -> dict[str, Any]:
         _rule("recorder_token", "ingress", ["liveliness_token"], [P.recorder_alive_key(run)]),
     ]
     rules = common + agent_common + recorder
-    subjects = [{"id": RECORDER_USER, "usernames": [RECORDER_USER]}]
+    def subject(user: str) -> dict[str, Any]:
+        return {"id": user, "usernames": [user], **({"cert_common_names": [user]} if tls else {})}
+
+    subjects = [subject(RECORDER_USER)]
     policies = [{"id": f"policy_{RECORDER_USER}", "subjects": [RECORDER_USER],
                  "rules": [r["id"] for r in common + recorder]}]
     for i in range(1, n_agents + 1):
@@ -224,7 +380,7 @@ def access_control(run_id: str, n_agents: int) -> dict[str, Any]:
             _rule(f"{user}_token", "ingress", ["liveliness_token"], [P.alive_key(run, i)]),
         ]
         rules += own
-        subjects.append({"id": user, "usernames": [user]})
+        subjects.append(subject(user))
         policies.append({"id": f"policy_{user}", "subjects": [user],
                          "rules": [r["id"] for r in common + agent_common + own]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
@@ -233,14 +389,24 @@ def access_control(run_id: str, n_agents: int) -> dict[str, Any]:
 
 def router_config_secure(listen: str, secure_run: SecureRun,
                          lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> zenoh.Config:
-    """The config of the secure router of ``secure_run``, listening on ``listen``."""
-    return zenoh_io.load_config(SECURE_ROUTER_CONFIG, {
+    """The config of the secure router of ``secure_run``, listening on ``listen`` (a ``tls/...``
+    endpoint, with mutual authentication, if the run has certificates; otherwise not TLS)."""
+    overrides: dict[str, Any] = {
         "listen/endpoints": [listen],
         "transport/link/tx/lease": zenoh_io._lease(lease_ms),
         "transport/auth/usrpwd": {"user": ROUTER_USER, "password": secure_run.router_password,
                                   "dictionary_file": str(secure_run.dictionary)},
-        "access_control": access_control(secure_run.run_id, secure_run.n_agents),
-    })
+        "access_control": access_control(secure_run.run_id, secure_run.n_agents, secure_run.tls),
+    }
+    if secure_run.tls != str(listen).startswith("tls/"):
+        raise ValueError(f"{listen}: a run with certificates listens on tls/HOST:PORT, one without on tcp/"
+                         if secure_run.tls else f"{listen}: a tls/ endpoint needs the run's certificates (tls_hosts)")
+    if secure_run.tls:
+        cert, key = secure_run.certificate(ROUTER_USER)
+        overrides["transport/link/tls"] = {"root_ca_certificate": str(secure_run.ca_certificate),
+                                           "listen_certificate": str(cert), "listen_private_key": str(key),
+                                           "enable_mtls": True}
+    return zenoh_io.load_config(SECURE_ROUTER_CONFIG, overrides)
 
 
 def open_secure_router(secure_run: SecureRun, endpoint: str | None = None,
@@ -252,7 +418,7 @@ def open_secure_router(secure_run: SecureRun, endpoint: str | None = None,
     if endpoint is not None:
         return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
     for attempt in range(3):
-        endpoint = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+        endpoint = f"{'tls' if secure_run.tls else 'tcp'}/127.0.0.1:{zenoh_io.free_port()}"
         try:
             return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
         except zenoh.ZError:
@@ -263,10 +429,6 @@ def open_secure_router(secure_run: SecureRun, endpoint: str | None = None,
 
 def describe(secure_run: SecureRun) -> str:
     """One line for the launcher: where the credentials are (never what they are)."""
+    tls = ", mutual TLS with the run's own CA" if secure_run.tls else ""
     return (f"secure profile: {len(secure_run.users)} logins in {secure_run.directory}{os.sep} "
-            f"(router dictionary {secure_run.dictionary.name}, one .cred file per client)")
-
-
-def rules_json(run_id: str, n_agents: int) -> str:
-    """The access-control section as JSON text (for a standalone router's config)."""
-    return json.dumps(access_control(run_id, n_agents), indent=2)
+            f"(router dictionary {secure_run.dictionary.name}, one .cred file per client{tls})")
