@@ -20,6 +20,13 @@ past (own states; own ζ_i), as BluSTL keeps its history: an obligation taken on
 the past can no longer be honoured (the realised ζ_i missed a deadline), those starts are dropped
 for this step and the status says so.
 
+Size. Cooperatively the model holds every agent's ŝ_l and ζ̂_l over the plan, so it grows with n
+(and its first solves with it). With ``others = "zero"`` the others are unforced, so every ŝ_l
+and ζ̂_l but the own are fixed by the data: they are eliminated and ζ̂_i becomes an affine map of
+the own planned states, one row per (k, d) whose constants are set every step
+(:meth:`Controller._build_own`). Same feasible set in (u_i, s, ζ̂_i), same optimum, and a size
+that does not depend on n; the cooperative model is left as it is.
+
 The model is built once (HiGHS, threads = 1) and updated in place every step: the initial
 values are column bounds, the offsets are row bounds and big-M coefficients. Column bounds of
 the later states are the reachable sets from the environment bound, so every big-M is valid
@@ -96,42 +103,49 @@ class Controller:
         umax = np.array([ag.u_max for ag in sc.agents])
         planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
 
-        # inputs U[l, k, d]
-        ub_u = np.repeat((umax * planned)[:, None, None], K, axis=1).repeat(d, axis=2)
-        U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
-
-        # predicted states SH[l, k, d] (own row = the true planned state), reachable-set bounds
         S0 = sc.bound
-        SH = np.empty((n, K + 1, d), dtype=int)
-        bs = np.empty((n, K + 1))
-        for l in range(n):
-            start = S0 if l == self.i else 2 * S0
-            bs[l] = reach_bounds(start, a[l], b[l], umax[l], K)
-            lim = np.repeat(bs[l][:, None], d, axis=1).ravel()
-            SH[l] = m.add_vars((K + 1) * d, -lim, lim).reshape(K + 1, d)
-        # consensus copy Z[l, k, d]: |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]| (V is row-stochastic)
-        step = np.max(np.abs(a[:, None] - 1) * bs[:, :-1] + (np.abs(b) * umax)[:, None], axis=0)
-        bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
-        Z = m.add_vars(n * (K + 1) * d, -np.tile(np.repeat(bz, d), n), np.tile(np.repeat(bz, d), n)).reshape(n, K + 1, d)
+        if sc.others == "zero":
+            own_u, own_s, own_z, bs, bz = self._build_own(m, a, b, umax)
+            U = SH = Z = None
+            planned_cols = own_u.ravel()
+        else:
+            # inputs U[l, k, d]
+            ub_u = np.repeat((umax * planned)[:, None, None], K, axis=1).repeat(d, axis=2)
+            U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
 
-        rows, cols, vals = [], [], []
-        r = 0
-        for l in range(n):
-            for k in range(K):
-                for c in range(d):   # ŝ_l[k+1] − a_l ŝ_l[k] − b_l u_l[k] = 0
-                    rows += [r, r, r]; cols += [SH[l, k + 1, c], SH[l, k, c], U[l, k, c]]
-                    vals += [1.0, -a[l], -b[l]]; r += 1
-        nz = np.nonzero(self.V)
-        for k in range(K):
+            # predicted states SH[l, k, d] (own row = the true planned state), reachable-set bounds
+            S0 = sc.bound
+            SH = np.empty((n, K + 1, d), dtype=int)
+            bs = np.empty((n, K + 1))
             for l in range(n):
-                sel = nz[1][nz[0] == l]
-                for c in range(d):   # ζ̂_l[k+1] − Σ_m V_lm ζ̂_m[k] − ŝ_l[k+1] + ŝ_l[k] = 0
-                    rows += [r] * (3 + len(sel)); cols += [Z[l, k + 1, c], SH[l, k + 1, c], SH[l, k, c]]
-                    cols += list(Z[sel, k, c]); vals += [1.0, -1.0, 1.0] + list(-self.V[l, sel]); r += 1
-        A = sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols))
-        m.add_rows(np.zeros(r), np.zeros(r), A)
+                start = S0 if l == self.i else 2 * S0
+                bs[l] = reach_bounds(start, a[l], b[l], umax[l], K)
+                lim = np.repeat(bs[l][:, None], d, axis=1).ravel()
+                SH[l] = m.add_vars((K + 1) * d, -lim, lim).reshape(K + 1, d)
+            # consensus copy Z[l, k, d]: |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]| (V is row-stochastic)
+            step = np.max(np.abs(a[:, None] - 1) * bs[:, :-1] + (np.abs(b) * umax)[:, None], axis=0)
+            bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
+            Z = m.add_vars(n * (K + 1) * d, -np.tile(np.repeat(bz, d), n), np.tile(np.repeat(bz, d), n)).reshape(n, K + 1, d)
 
-        planned_cols = U[planned].ravel()
+            rows, cols, vals = [], [], []
+            r = 0
+            for l in range(n):
+                for k in range(K):
+                    for c in range(d):   # ŝ_l[k+1] − a_l ŝ_l[k] − b_l u_l[k] = 0
+                        rows += [r, r, r]; cols += [SH[l, k + 1, c], SH[l, k, c], U[l, k, c]]
+                        vals += [1.0, -a[l], -b[l]]; r += 1
+            nz = np.nonzero(self.V)
+            for k in range(K):
+                for l in range(n):
+                    sel = nz[1][nz[0] == l]
+                    for c in range(d):   # ζ̂_l[k+1] − Σ_m V_lm ζ̂_m[k] − ŝ_l[k+1] + ŝ_l[k] = 0
+                        rows += [r] * (3 + len(sel)); cols += [Z[l, k + 1, c], SH[l, k + 1, c], SH[l, k, c]]
+                        cols += list(Z[sel, k, c]); vals += [1.0, -1.0, 1.0] + list(-self.V[l, sel]); r += 1
+            A = sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols))
+            m.add_rows(np.zeros(r), np.zeros(r), A)
+            planned_cols = U[planned].ravel()
+            own_u, own_s, own_z = U[self.i], SH[self.i], Z[self.i]
+
         self._cuts = None
         if sc.cost == "quadratic":
             self._cuts = encoding.TangentCuts(m, planned_cols, float(umax[planned].max()), grid=sc.cost_grid)
@@ -143,16 +157,90 @@ class Controller:
         self.past_s = m.add_vars(P * d, -S0, S0).reshape(P, d)
         self.past_z = m.add_vars(P * d, -bz[0], bz[0]).reshape(P, d)
         starts = range(P + self.H)   # signal index j ↔ absolute start t − P + j
-        own_signal = np.vstack([self.past_s, SH[self.i]])
-        sys_signal = np.vstack([self.past_z, Z[self.i]])
+        own_signal = np.vstack([self.past_s, own_s])
+        sys_signal = np.vstack([self.past_z, own_z])
         self._own = encoding.encode(m, self.phi, own_signal, starts, sc.r_min)
         self._sys = encoding.encode(m, self.phi_s, sys_signal, starts, self._margins(0)[0])
-        self.U, self.SH, self.Z = U, SH, Z
+        self.U, self.SH, self.Z = U, SH, Z                 # cooperative: every agent's columns
+        self._own_u, self._own_s, self._own_z = own_u, own_s, own_z
         self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last P steps
         self.bs, self.bz = bs, bz
         self.num_rows, self.num_cols = m.num_rows, m.num_cols
         self.num_binaries = int(np.count_nonzero(m.integer))
         return m.build(time_limit=sc.time_limit_s)
+
+    def _build_own(self, m: encoding.MILP, a: np.ndarray, b: np.ndarray, umax: np.ndarray):
+        """``others = "zero"``: only the own inputs, states and centroid estimate are columns.
+
+        With the others unforced, ŝ_l[k] = a_l^k ŝ_l[0] for l ≠ i, and unrolling the consensus
+        propagation gives agent i's own row as an affine map of its own planned states:
+
+            ζ̂_i[k] = (V^k ζ̂[0])_i + Σ_{l≠i} Σ_{m=1..k} (V^{k−m})_il (a_l^m − a_l^{m−1}) ŝ_l[0]
+                     + Σ_{m=1..k} (V^{k−m})_ii (s[m] − s[m−1]).
+
+        So the model holds one row per (k, d) for ζ̂_i (its last sum as coefficients, the rest as
+        the row's right-hand side, set every step) instead of the n(2H)d rows of every ŝ_l and ζ̂_l:
+        its size does not grow with n. The eliminated columns were fixed by the equations, and their
+        bounds (the reachable sets below) are implied, so the feasible set in (u_i, s, ζ̂_i) and
+        the optimum are those of the full model. Column bounds and big-M are as in the full model.
+        """
+        sc, n, K, d, i = self.sc, self.sc.n, self.K, self.sc.dim, self.i
+        S0 = sc.bound
+        U = m.add_vars(K * d, -umax[i], umax[i]).reshape(K, d)
+        bs = np.empty((n, K + 1))
+        for l in range(n):
+            bs[l] = reach_bounds(S0 if l == i else 2 * S0, a[l], b[l], umax[l], K)
+        S = m.add_vars((K + 1) * d, -np.repeat(bs[i], d), np.repeat(bs[i], d)).reshape(K + 1, d)
+        step = np.max(np.abs(a[:, None] - 1) * bs[:, :-1] + (np.abs(b) * umax)[:, None], axis=0)
+        bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
+        Z = m.add_vars((K + 1) * d, -np.repeat(bz, d), np.repeat(bz, d)).reshape(K + 1, d)
+        rows, cols, vals = [], [], []
+        r = 0
+        for k in range(K):
+            for c in range(d):   # s[k+1] − a_i s[k] − b_i u[k] = 0
+                rows += [r, r, r]; cols += [S[k + 1, c], S[k, c], U[k, c]]
+                vals += [1.0, -a[i], -b[i]]; r += 1
+        m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        # V^j for j = 0..K; p[j] = (V^j)_ii
+        Vp = np.empty((K + 1, n, n))
+        Vp[0] = np.eye(n)
+        for j in range(1, K + 1):
+            Vp[j] = Vp[j - 1] @ self.V
+        p = Vp[:, i, i]
+        rows, cols, vals = [], [], []
+        r = 0
+        for k in range(1, K + 1):
+            for c in range(d):   # ζ̂_i[k] − Σ_m p[k−m] (s[m] − s[m−1]) = constant
+                coef = np.zeros(k + 1)
+                for mm in range(1, k + 1):
+                    coef[mm] -= p[k - mm]
+                    coef[mm - 1] += p[k - mm]
+                rows += [r] * (k + 2); cols += [Z[k, c]] + list(S[: k + 1, c]); vals += [1.0] + list(coef); r += 1
+        self._zero_rows = m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        self._zero_Vp = Vp
+        self._zero_a = a
+        return U, S, Z, bs, bz
+
+    def _set_own_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
+        """``others = "zero"``: fix s[0] and ζ̂_i[0], and set the affine map's constants."""
+        h, n, K, i = self.highs, self.sc.n, self.K, self.i
+        shat0 = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1])
+        zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
+        cols = np.concatenate([self._own_s[0], self._own_z[0]]).astype(np.int32)
+        vals = np.concatenate([s, zeta0[i]])
+        h.changeColsBounds(len(cols), cols, vals, vals)
+        Vp, a = self._zero_Vp, self._zero_a
+        others = np.arange(n) != i
+        # D[m, l] = ŝ_l[m] − ŝ_l[m−1] = (a_l^m − a_l^{m−1}) ŝ_l[0] for the others, m = 1..K
+        powers = a[None, :] ** np.arange(K + 1)[:, None]                      # (K+1, n)
+        D = ((powers[1:] - powers[:-1]) * others)[:, :, None] * shat0[None]   # (K, n, d)
+        const = np.empty((K, zeta0.shape[1]))
+        for k in range(1, K + 1):
+            const[k - 1] = Vp[k, i] @ zeta0 + np.einsum("ml,mld->d", Vp[k - np.arange(1, k + 1), i], D[:k])
+        rhs = const.ravel()
+        rows = self._zero_rows.astype(np.int32)
+        if h.changeRowsBounds(len(rows), rows, rhs, rhs) != highspy.HighsStatus.kOk:
+            raise RuntimeError("HiGHS rejected the consensus map's constants")
 
     def _margins(self, t: int, certify: bool = True):
         """(margin(leaf, j), certifiable) for the system spec at absolute step t.
@@ -189,16 +277,19 @@ class Controller:
         """Plan at absolute step ``t`` from the own state ``s`` (d,), the KF means ``s_hat`` (n, d)
         and the consensus copy ``zeta_hat`` (n, d); return the :class:`Plan`."""
         h, n, d = self.highs, self.sc.n, self.sc.dim
-        init_cols, init_vals = [self.SH[self.i, 0]], [np.asarray(s, float)]
-        for l in range(n):
-            if l != self.i:
-                init_cols.append(self.SH[l, 0])
-                init_vals.append(np.clip(s_hat[l], -self.bs[l, 0], self.bs[l, 0]))
-        init_cols.append(self.Z[:, 0].reshape(-1))
-        init_vals.append(np.clip(np.asarray(zeta_hat, float), -self.bz[0], self.bz[0]).reshape(-1))
-        cols = np.concatenate([np.ravel(c) for c in init_cols]).astype(np.int32)
-        vals = np.concatenate([np.ravel(v) for v in init_vals])
-        h.changeColsBounds(len(cols), cols, vals, vals)
+        if self.SH is None:   # others = "zero": the own columns and the map's constants
+            self._set_own_initial(np.asarray(s, float), np.asarray(s_hat, float), np.asarray(zeta_hat, float))
+        else:
+            init_cols, init_vals = [self.SH[self.i, 0]], [np.asarray(s, float)]
+            for l in range(n):
+                if l != self.i:
+                    init_cols.append(self.SH[l, 0])
+                    init_vals.append(np.clip(s_hat[l], -self.bs[l, 0], self.bs[l, 0]))
+            init_cols.append(self.Z[:, 0].reshape(-1))
+            init_vals.append(np.clip(np.asarray(zeta_hat, float), -self.bz[0], self.bz[0]).reshape(-1))
+            cols = np.concatenate([np.ravel(c) for c in init_cols]).astype(np.int32)
+            vals = np.concatenate([np.ravel(v) for v in init_vals])
+            h.changeColsBounds(len(cols), cols, vals, vals)
 
         P = self.H - 1
         past = self.history[-P:] if P else []
@@ -234,9 +325,9 @@ class Controller:
         K = self.K
         if result.has_solution:
             x = result.x
-            inputs = x[self.U[self.i]]
-            states = x[self.SH[self.i]]
-            centroid = x[self.Z[self.i]]
+            inputs = x[self._own_u]
+            states = x[self._own_s]
+            centroid = x[self._own_z]
             fallback = None if result.status == "optimal" else f"HiGHS {result.status}: incumbent used"
             status = result.status if note is None else f"{result.status} ({note})"
             self.previous = inputs

@@ -1,0 +1,251 @@
+"""Benchmarks and scale: ``python launch.py bench``, the cvxpy baseline, the swarm generator, and the
+controller's ``others = "zero"`` model whose size does not grow with n."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents import bench
+from dpmtl_core import scenario, sim
+from dpmtl_core.agent_core import Setup
+from dpmtl_core.controller import Controller
+
+REPO = Path(__file__).resolve().parent.parent
+QUICK_TIMEOUT_S = 900.0   # the quick bench takes under two minutes on two idle cores
+
+
+def _baseline():
+    return bench._baseline_module()
+
+
+# ---------------------------------------------------------------------------- the quick bench
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "quick.json"
+    proc = subprocess.run([sys.executable, "launch.py", "bench", "--quick", "--out", str(out)], cwd=REPO,
+                          capture_output=True, text=True, timeout=QUICK_TIMEOUT_S)
+    assert proc.returncode == 0, f"bench failed:\n{proc.stderr[-4000:]}"
+    return json.loads(out.read_text()), proc.stdout
+
+
+SCALE_KEYS = {"n", "graph", "shape", "others", "steps", "horizon", "steps_done", "complete", "exit_ok", "wall_s",
+              "startup_s", "wall_per_step_ms", "solve_ms", "agent_median_solve_ms_max", "fallbacks", "milp",
+              "rss_mib", "messages_per_step", "gossip_sdp_ms", "lambda2", "agent_specs_met", "system_spec_met"}
+BASELINE_KEYS = {"t", "ours_build_ms", "ours_solve_ms", "ours_objective", "ours_rows", "ours_cols", "ours_binaries",
+                 "cvxpy_construct_ms", "cvxpy_compile_ms", "cvxpy_build_ms", "cvxpy_solve_ms", "cvxpy_total_ms",
+                 "cvxpy_status", "cvxpy_has_solution", "cvxpy_objective", "cvxpy_variables", "cvxpy_constraints", "cvxpy_binaries",
+                 "objective_diff", "tolerance", "same_optimum", "cvxpy_plan_meets_specs", "solve_ratio", "build_ratio"}
+STATS = {"median", "p95", "max", "count"}
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_a_table_of_finite_figures(quick):
+    res, stdout = quick
+    assert res["schema"] == bench.SCHEMA and res["mode"] == "quick"
+    assert set(res) >= {"machine", "controller", "baseline", "end_to_end", "controller_vs_n", "scale", "wall_s", "command"}
+    assert bench.check_finite(res) == []
+
+    c = res["controller"]
+    assert c["scenario"] == "case_study" and c["steps"] == bench.QUICK.case_steps
+    for key in ("solve_ms", "solve_ms_all_agents", "update_ms", "rebuild_ms"):
+        assert set(c[key]) == STATS and c[key]["count"] > 0
+    assert c["rows"] > 0 and c["cols"] > 0 and c["binaries"] > 0 and c["rows_after_cuts"] >= c["rows"]
+    assert c["replay_steps"] == bench.QUICK.replay_steps and c["rebuild_over_update"] > 0
+    assert c["replay_matches_run"]
+
+    rows = res["baseline"]["rows"]
+    assert [r["t"] for r in rows] == [0] and set(rows[0]) == BASELINE_KEYS
+    assert rows[0]["same_optimum"] and rows[0]["cvxpy_plan_meets_specs"] and res["baseline"]["all_same_optimum"]
+    assert rows[0]["cvxpy_binaries"] > rows[0]["ours_binaries"]  # no sharing, a binary per face and time
+
+    e = res["end_to_end"]
+    assert e["steps"] == bench.QUICK.case_steps and e["records_identical"]
+    assert e["inproc_wall_s"] > 0 and e["zenoh_wall_s"] > 0
+
+    sweep = res["controller_vs_n"]
+    assert [(r["n"], r["others"]) for r in sweep] == [(n, o) for n in bench.QUICK.sweep_n for o in ("cooperative", "zero")]
+    zero = [r for r in sweep if r["others"] == "zero"]
+    coop = [r for r in sweep if r["others"] == "cooperative"]
+    assert len({(r["rows"], r["cols"]) for r in zero}) == 1          # the zero model does not grow with n
+    assert coop[-1]["rows"] > coop[0]["rows"]                        # the cooperative one does
+
+    scale = res["scale"]
+    assert [(r["graph"], r["n"]) for r in scale] == [(g, n) for g, n, _ in bench.QUICK.scale]
+    for r in scale:
+        assert set(r) == SCALE_KEYS, set(r) ^ SCALE_KEYS
+        assert r["complete"] and r["exit_ok"] and r["steps_done"] == bench.QUICK.scale_steps
+        assert r["rss_mib"]["peak_median"] > 10          # read from /proc while the processes ran
+        assert r["messages_per_step"]["outputs"] == r["n"]
+    for heading in ("1. Diff-MILP", "2. Against the cvxpy baseline", "3. case_study end to end",
+                    "4a. The controller against n", "4b. Scale over Zenoh"):
+        assert heading in stdout
+
+
+# ------------------------------------------------------------------------------ the baseline
+
+@pytest.mark.slow
+def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
+    """Case study, agent 1, t = 0, on the inputs the simulator gives its controller: the textbook
+    formulation and ours reach the same optimum within the tangent-cut tolerance N h²/4."""
+    base = _baseline()
+    run = bench.case_study_inproc(1)
+    sc = run["scenario"]
+    t, s, s_hat, zeta = run["inputs"][0]
+    setup = Setup.of(sc)
+    ctrl = Controller(sc, 1, setup.design.V, setup.rho)
+    problem = base.problem_of(ctrl, t, s, s_hat, zeta)
+    plan = ctrl.make_step(t, s, s_hat, zeta)
+    assert plan.status == "optimal"
+    assert tuple(plan.u) == run["result"].records[0].u      # the same step the run took
+    res = base.solve(problem)
+    assert res.status == "optimal"
+    assert abs(res.objective - plan.objective) <= base.tolerance(sc, 1)
+    assert base.tolerance(sc, 1) == pytest.approx(4 * 30 * 2 * (4 / 32) ** 2 / 4)
+    assert base.satisfied(problem, res)
+    assert res.binaries > ctrl.num_binaries
+
+
+def test_baseline_tolerance_and_planned_agents():
+    base = _baseline()
+    sc = scenario.load("case_study")
+    assert base.planned_mask(sc, 2).all()
+    zero = scenario.swarm(8, "ring")
+    assert base.planned_mask(zero, 3).tolist() == [False, False, True] + [False] * 5
+    h = 2 * 3.0 / (zero.cost_grid - 1)
+    assert base.tolerance(zero, 3) == pytest.approx(2 * zero.horizon * 2 * h * h / 4)
+
+
+# --------------------------------------------------------------- others = "zero" at any size
+
+def _t0(sc):
+    setup = Setup.of(sc)
+    return setup, bench.t0_inputs(sc, setup)
+
+
+def test_zero_model_size_does_not_grow_with_n():
+    sizes = set()
+    for n, graph, rows in [(5, "ring", None), (8, "grid", 2), (16, "ring", None), (32, "grid", 4)]:
+        sc = scenario.swarm(n, graph, rows=rows)
+        assert sc.others == "zero"
+        setup = Setup.of(sc)
+        c = Controller(sc, 1, setup.design.V, setup.rho)
+        sizes.add((c.num_rows, c.num_cols, c.num_binaries))
+    assert len(sizes) == 1
+
+
+@pytest.mark.slow
+def test_zero_model_has_the_full_models_optimum():
+    """The eliminated model against the full one written out with cvxpy (every ŝ_l and ζ̂_l, the
+    others' inputs fixed at 0): the same optimum, on a grid where agent 2 has three neighbours."""
+    base = _baseline()
+    sc = scenario.swarm(6, "grid", rows=2)
+    setup = Setup.of(sc)
+    t, s, s_hat, zeta = bench.t0_inputs(sc, setup, agent=2)
+    ctrl = Controller(sc, 2, setup.design.V, setup.rho)
+    problem = base.problem_of(ctrl, t, s, s_hat, zeta)
+    plan = ctrl.make_step(t, s, s_hat, zeta)
+    res = base.solve(problem)
+    assert plan.status == res.status == "optimal"
+    assert abs(res.objective - plan.objective) <= base.tolerance(sc, 2)
+    assert abs(res.objective - plan.objective) < 1e-3   # in practice the very same optimum
+
+
+def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion():
+    """ζ̂_i of the plan equals the recursion ζ̂[k+1] = V ζ̂[k] + ŝ[k+1] − ŝ[k] with the others unforced."""
+    sc = scenario.swarm(8, "ring")
+    setup, (t, s, s_hat, zeta) = _t0(sc)
+    ctrl = Controller(sc, 1, setup.design.V, setup.rho)
+    plan = ctrl.make_step(t, s, s_hat, zeta)
+    V, a = setup.design.V, np.array([ag.a for ag in sc.agents])
+    shat = np.array(s_hat, float)
+    shat[0] = s
+    z = np.array(zeta, float)
+    out = [z[0].copy()]
+    for k in range(ctrl.K):
+        nxt = a[:, None] * shat
+        nxt[0] = plan.states[k + 1]
+        z = V @ z + nxt - shat
+        shat = nxt
+        out.append(z[0].copy())
+    np.testing.assert_allclose(plan.centroid, np.array(out), atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ the generator
+
+@pytest.mark.parametrize("n, graph, rows, shape", [(8, "grid", 2, (2, 4)), (32, "grid", 4, (4, 8)),
+                                                  (16, "grid", None, (4, 4)), (6, "grid", 1, (1, 6))])
+def test_swarm_grids_of_any_shape(n, graph, rows, shape):
+    sc = scenario.swarm(n, graph, rows=rows)
+    r, c = shape
+    assert len(sc.edges) == r * (c - 1) + (r - 1) * c
+    assert sc.neighbours(1) == tuple(x for x in (2, c + 1) if x <= n and x != 1)
+    assert str(shape[0]) + "x" + str(shape[1]) in sc.description
+
+
+def test_swarm_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="square number of agents, got 8"):
+        scenario.swarm(8, "grid")
+    with pytest.raises(ValueError, match="rows must be a positive divisor"):
+        scenario.swarm(8, "grid", rows=3)
+    with pytest.raises(ValueError, match="rows applies to a grid only"):
+        scenario.swarm(8, "ring", rows=2)
+
+
+def test_swarm_controller_mode_by_size():
+    assert scenario.swarm(4).others == "cooperative"
+    assert scenario.swarm(5).others == "zero"
+    assert scenario.SWARM_COOPERATIVE_MAX == 4
+    assert scenario.swarm(32, others="cooperative").others == "cooperative"
+
+
+@pytest.mark.parametrize("n", [2, 5, 8, 32])
+def test_swarm_tasks_are_reachable_and_compatible(n):
+    """Every agent can reach its goal box (with r_min) within the window at full speed, and every
+    goal lies inside the system task's box."""
+    sc = scenario.swarm(n)
+    centre = sc.regions["Centre"]
+    for a in sc.agents:
+        goal = sc.regions[f"Goal{a.id}"]
+        window = a.formula.horizon
+        x = np.array(a.initial)
+        lo, hi = np.array(goal.lo) + sc.r_min, np.array(goal.hi) - sc.r_min
+        gap = np.maximum(lo - x, 0) + np.maximum(x - hi, 0)
+        assert np.all(gap <= a.u_max * abs(a.b) * (window - 1)), (a.id, gap)
+        assert np.all(np.array(goal.lo) >= np.array(centre.lo)) and np.all(np.array(goal.hi) <= np.array(centre.hi))
+    assert sc.system.horizon == window and sc.horizon == window
+    assert sc.system_text == f"F[0,{window}) in(Centre)"
+
+
+@pytest.mark.slow
+def test_swarm_of_six_meets_every_task_in_process():
+    sc = scenario.swarm(6, "ring", steps=12)
+    result = sim.simulate(sc)
+    s = result.summary
+    assert s["fallbacks"] == 0
+    assert all(v["satisfied"] for v in s["agent_spec"].values()), s["agent_spec"]
+    assert s["system_spec"]["satisfied"]
+
+
+# ------------------------------------------------------------------------------ helpers
+
+def test_check_finite_and_stats():
+    assert bench.check_finite({"a": [1, 2.0, {"b": True, "c": "x"}]}) == []
+    assert bench.check_finite({"a": [1, math.nan], "b": None, "c": {"d": math.inf}}) == ["a[1]", "b", "c.d"]
+    st = bench.stats([1.0, 2.0, 3.0, math.nan])
+    assert st == {"median": 2.0, "p95": pytest.approx(2.9), "max": 3.0, "count": 3}
+    assert bench.stats([])["count"] == 0
+
+
+def test_proc_status_reads_this_process():
+    st = bench._proc_status(os.getpid())
+    assert st["VmHWM"] >= st["VmRSS"] * 0.5 > 1.0
+    assert bench._proc_status(2 ** 22 + 12345) == {}
