@@ -11,7 +11,8 @@ runs every agent's core in this process instead (``dpmtl_core.sim``) and writes 
 directory. ``--spawn`` starts only some agents here and prints the commands for the others.
 
 ``python launch.py report DIR`` prints the same table for an existing run directory and redraws
-its plots, from the run log alone.
+its plots, from the run log alone. ``python launch.py bench [--quick] [--out FILE]`` measures
+the controller, the cvxpy baseline, the runtime and swarms up to 32 agents (``agents/bench.py``).
 
 Exit status: 0 when the run completed, 1 when it failed (an agent died, the log is unreadable,
 ...), 2 for a bad command line or a bad scenario (reported before anything starts), 130 after
@@ -473,7 +474,8 @@ def _parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Run a dpmtl scenario (by default the paper's four-agent case study) with one "
                     "process per agent over Zenoh, record it and report. "
-                    f"'{PROG} report DIR' prints the table of a recorded run and redraws its plots.",
+                    f"'{PROG} report DIR' prints the table of a recorded run and redraws its plots; "
+                    f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale.",
         epilog="exit status: 0 done, 1 failed, 2 bad command line or scenario, "
                "130 interrupted (Ctrl-C), 143 terminated (SIGTERM)")
     p.add_argument("--scenario", default="case_study", metavar="NAME|PATH",

@@ -658,7 +658,7 @@ class _Encoder:
 
 
 def encode(
-    milp: MILP, formula: Formula, signal, starts: Iterable[int], margin: Margin
+    milp: MILP, formula: Formula, signal: np.ndarray, starts: Iterable[int], margin: Margin
 ) -> FormulaEncoding:
     """Add to ``milp`` the constraints ``robustness(formula, signal, j) >= margin`` for every
     start ``j`` (lower-bound encoding; module docstring).
@@ -705,7 +705,7 @@ def encode(
 # --------------------------------------------------------------------------------------------
 
 
-def quadratic_cost(milp: MILP, cols, u_max: float, grid: int = 33) -> np.ndarray:
+def quadratic_cost(milp: MILP, cols: np.ndarray, u_max: float, grid: int = 33) -> np.ndarray:
     """Tangent-cut outer approximation of Σ u² over ``cols``: one column w per u with
     ``w >= 2 g_j u − g_j²`` at g_j = −u_max + j·h, h = 2·u_max/(grid−1), and cost Σ w.
 
@@ -778,7 +778,7 @@ class TangentCuts:
         return k
 
 
-def l1_cost(milp: MILP, cols) -> np.ndarray:
+def l1_cost(milp: MILP, cols: np.ndarray) -> np.ndarray:
     """Σ |u| over ``cols``: one column t per u with ``t >= u``, ``t >= −u`` and cost Σ t.
     Returns the t columns."""
     cols = milp._check_cols(cols)
@@ -800,7 +800,7 @@ def l1_cost(milp: MILP, cols) -> np.ndarray:
 _EXACT = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
 
 
-def check_feasible(formula: Formula, signal, margin: Margin, t: int = 0) -> bool:
+def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int = 0) -> bool:
     """Whether the encoding of ``formula`` at start ``t`` is feasible on the fixed float signal
     (T, d): the signal is imposed as column bounds and HiGHS decides."""
     sig = np.asarray(signal, dtype=float)
