@@ -114,7 +114,6 @@ class Controller:
             U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
 
             # predicted states SH[l, k, d] (own row = the true planned state), reachable-set bounds
-            S0 = sc.bound
             SH = np.empty((n, K + 1, d), dtype=int)
             bs = np.empty((n, K + 1))
             for l in range(n):
