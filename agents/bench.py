@@ -721,7 +721,11 @@ def check_finite(obj: Any, where: str = "") -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="dpmtl bench", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="dpmtl bench",
+        description="Measure the controller, the cvxpy baseline, the runtime over Zenoh and swarms of up to "
+                    "32 agents: a table on stdout, every figure as JSON. The full run takes about 25 minutes "
+                    "on 2 cores; --quick under 2.")
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every section")
     parser.add_argument("--out", type=Path, metavar="FILE",
                         help="where to write the JSON (default: runs/bench-<UTC time>.json)")
