@@ -216,27 +216,24 @@ class Controller:
                     coef[mm - 1] += p[k - mm]
                 rows += [r] * (k + 2); cols += [Z[k, c]] + list(S[: k + 1, c]); vals += [1.0] + list(coef); r += 1
         self._zero_rows = m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
-        self._zero_Vp = Vp
-        self._zero_a = a
+        # The rows' constants are linear in the data: (V^k ζ̂[0])_i + G[k] ŝ[0], where
+        # G[k, l] = Σ_{m=1..k} (V^{k−m})_il (a_l^m − a_l^{m−1}) for l ≠ i (0 for the own column).
+        powers = a[None, :] ** np.arange(K + 1)[:, None]                       # (K+1, n)
+        gain = (powers[1:] - powers[:-1]) * (np.arange(n) != i)                # (K, n), m = 1..K
+        G = np.array([sum(Vp[k - mm, i] * gain[mm - 1] for mm in range(1, k + 1)) for k in range(1, K + 1)])
+        self._zero_maps = (Vp[1:, i], G)                                       # two (K, n) matrices
         return U, S, Z, bs, bz
 
     def _set_own_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
         """``others = "zero"``: fix s[0] and ζ̂_i[0], and set the affine map's constants."""
-        h, n, K, i = self.highs, self.sc.n, self.K, self.i
+        h, i = self.highs, self.i
         shat0 = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1])
         zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
         cols = np.concatenate([self._own_s[0], self._own_z[0]]).astype(np.int32)
         vals = np.concatenate([s, zeta0[i]])
         h.changeColsBounds(len(cols), cols, vals, vals)
-        Vp, a = self._zero_Vp, self._zero_a
-        others = np.arange(n) != i
-        # D[m, l] = ŝ_l[m] − ŝ_l[m−1] = (a_l^m − a_l^{m−1}) ŝ_l[0] for the others, m = 1..K
-        powers = a[None, :] ** np.arange(K + 1)[:, None]                      # (K+1, n)
-        D = ((powers[1:] - powers[:-1]) * others)[:, :, None] * shat0[None]   # (K, n, d)
-        const = np.empty((K, zeta0.shape[1]))
-        for k in range(1, K + 1):
-            const[k - 1] = Vp[k, i] @ zeta0 + np.einsum("ml,mld->d", Vp[k - np.arange(1, k + 1), i], D[:k])
-        rhs = const.ravel()
+        Vz, G = self._zero_maps
+        rhs = (Vz @ zeta0 + G @ shat0).ravel()                                 # (K, d), k-major like the rows
         rows = self._zero_rows.astype(np.int32)
         if h.changeRowsBounds(len(rows), rows, rhs, rhs) != highspy.HighsStatus.kOk:
             raise RuntimeError("HiGHS rejected the consensus map's constants")

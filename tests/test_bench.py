@@ -159,9 +159,18 @@ def test_zero_model_has_the_full_models_optimum():
     assert abs(res.objective - plan.objective) < 1e-3   # in practice the very same optimum
 
 
-def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion():
-    """ζ̂_i of the plan equals the recursion ζ̂[k+1] = V ζ̂[k] + ŝ[k+1] − ŝ[k] with the others unforced."""
-    sc = scenario.swarm(8, "ring")
+def _case_study_zero():
+    raw = scenario.load("case_study").resolved()
+    raw["controller"]["others"] = "zero"
+    return scenario.from_mapping(raw, "case_study, others = zero")
+
+
+@pytest.mark.parametrize("make", [lambda: scenario.swarm(8, "ring"), _case_study_zero],
+                         ids=["swarm-8 (a = 1)", "case study (a = 0.1)"])
+def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion(make):
+    """ζ̂_i of the plan equals the recursion ζ̂[k+1] = V ζ̂[k] + ŝ[k+1] − ŝ[k] with the others unforced
+    (with a ≠ 1 the others' unforced states move, so the map's constants carry their increments)."""
+    sc = make()
     setup, (t, s, s_hat, zeta) = _t0(sc)
     ctrl = Controller(sc, 1, setup.design.V, setup.rho)
     plan = ctrl.make_step(t, s, s_hat, zeta)
