@@ -27,6 +27,7 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
+from agents.agent import EXIT_FAILED, EXIT_OK
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import scenario
@@ -294,7 +295,7 @@ def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(route
                                                                                     4: STEPS - 1}
     # It ended by itself (the wait above is bounded), and says why: its neighbours and the
     # recorder are gone. (With no live neighbour left it may run its remaining steps alone.)
-    assert code2 is not None
+    assert code2 in (EXIT_OK, EXIT_FAILED), code2
     assert "the recorder's token went away" in run.log(2), run.log(2)[-2000:]
 
 

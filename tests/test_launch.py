@@ -177,11 +177,14 @@ def test_a_bad_scenario_stops_everything_before_it_starts(tmp_path, transport):
 
 def test_bad_options_are_usage_errors(tmp_path):
     out = tmp_path / "runs"
-    for args in (["--transport", "inproc", "--spawn", "1"], ["--listen", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2"],
-                 ["--spawn", "1,9"], ["--steps", "0"]):
+    for args, expected in ((["--transport", "inproc", "--spawn", "1"], "--spawn: only with --transport zenoh"),
+                           (["--listen", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2"],
+                            "--listen and --connect exclude each other"),
+                           (["--spawn", "1,9"], "no agent 9 in case_study"),
+                           (["--steps", "0"], "run.steps: must be >= 1, got 0")):
         proc = launch(*args, "--out", str(out), timeout=120)
         assert proc.returncode == 2, (args, proc.stderr)
-        assert proc.stderr.strip(), args
+        assert expected in proc.stderr, (args, proc.stderr)
     assert not out.exists()
     missing = launch("report", str(tmp_path / "nothing-here"), timeout=120)
     assert missing.returncode == 2 and "not a run directory" in missing.stderr

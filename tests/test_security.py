@@ -278,6 +278,7 @@ def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     attacker.put(own, b"control", congestion_control=block)
     attacker.put(P.truth_key(RUN, 1), b"truth control", congestion_control=block)
     got = wait_for(seen, lambda x: x[1] == b"control", "the control put")
+    got = [x for x in got if x[1] != b"warm-up"]   # a late copy of the test's own warm-up puts
     assert got == [(own, b"control", zenoh.SampleKind.PUT)], got
     got = wait_for(truth, lambda x: x[1] == b"truth control", "the truth control put")
     assert got == [(P.truth_key(RUN, 1), b"truth control", zenoh.SampleKind.PUT)], got
@@ -289,7 +290,9 @@ def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     other_recorder.put(P.truth_key(RUN, 2), forged, congestion_control=block)
     put_until_seen(attacker, own, seen, b"control 2")
     put_until_seen(attacker, P.truth_key(RUN, 1), truth, b"truth control 2")
-    assert drain(seen) == [] and drain(truth) == []
+    # (put_until_seen may put its tag more than once: later copies of it are not forgeries)
+    assert [x for x in drain(seen) if x[1] != b"control 2"] == []
+    assert [x for x in drain(truth) if x[1] != b"truth control 2"] == []
 
 
 def test_an_agent_cannot_answer_another_agents_gossip_queries(clients):

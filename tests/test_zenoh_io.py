@@ -100,8 +100,10 @@ def test_bad_overrides_are_refused():
 
 def test_free_port_is_bindable():
     port = zenoh_io.free_port()
+    assert 1024 <= port <= 65535
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
+        assert s.getsockname()[1] == port
 
 
 def test_router_on_a_taken_endpoint_fails(router):
