@@ -65,12 +65,12 @@ class Plan:
     solve_ms: float
 
 
-def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int, cap: float = math.inf) -> np.ndarray:
-    """Bounds B[k] ≥ |s[k]| for k = 0..steps when |s[0]| ≤ start and |u| ≤ u_max, capped at ``cap``."""
+def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> np.ndarray:
+    """Bounds B[k] ≥ |s[k]| for k = 0..steps when |s[0]| ≤ start and |u| ≤ u_max."""
     out = np.empty(steps + 1)
-    out[0] = min(start, cap)
+    out[0] = start
     for k in range(steps):
-        out[k + 1] = min(abs(a) * out[k] + abs(b) * u_max, cap)
+        out[k + 1] = abs(a) * out[k] + abs(b) * u_max
     return out
 
 
@@ -86,7 +86,7 @@ class Controller:
         self.me = scenario.agents[self.i]
         self.phi = self.me.formula.nnf()
         self.phi_s = scenario.system.nnf()
-        self.rule = "chebyshev" if scenario.bound_variant == "sound" else "markov"
+        self.rule = error_bound.RULE_FOR_VARIANT[scenario.bound_variant]
         self.gammas = certificate.leaf_gammas(self.phi_s, scenario.gamma_min)
         self.depths = [certificate.max_depth(leaf.region, leaf.negated) if isinstance(leaf, mtl.InRegion)
                        else math.inf for leaf in self.phi_s.leaves()]
@@ -103,9 +103,16 @@ class Controller:
         umax = np.array([ag.u_max for ag in sc.agents])
         planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
 
+        # Column bounds: the reachable sets bs[l, k] ≥ |ŝ_l[k]| (the own state from |s| ≤ S0, the
+        # others' estimates from 2·S0) and bz[k] ≥ |ζ̂[k]|, since V is row-stochastic:
+        # |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]|.
         S0 = sc.bound
+        starts = np.where(np.arange(n) == self.i, S0, 2 * S0)
+        bs = np.array([reach_bounds(starts[l], a[l], b[l], umax[l], K) for l in range(n)])
+        step = np.max(error_bound.displacement_bound(a, b, umax, starts, K), axis=0)
+        bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
         if sc.others == "zero":
-            own_u, own_s, own_z, bs, bz = self._build_own(m, a, b, umax)
+            own_u, own_s, own_z = self._build_own(m, a, b, umax, bs, bz)
             U = SH = Z = None
             planned_cols = own_u.ravel()
         else:
@@ -113,17 +120,11 @@ class Controller:
             ub_u = np.repeat((umax * planned)[:, None, None], K, axis=1).repeat(d, axis=2)
             U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
 
-            # predicted states SH[l, k, d] (own row = the true planned state), reachable-set bounds
+            # predicted states SH[l, k, d] (own row = the true planned state), consensus copy Z[l, k, d]
             SH = np.empty((n, K + 1, d), dtype=int)
-            bs = np.empty((n, K + 1))
             for l in range(n):
-                start = S0 if l == self.i else 2 * S0
-                bs[l] = reach_bounds(start, a[l], b[l], umax[l], K)
                 lim = np.repeat(bs[l][:, None], d, axis=1).ravel()
                 SH[l] = m.add_vars((K + 1) * d, -lim, lim).reshape(K + 1, d)
-            # consensus copy Z[l, k, d]: |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]| (V is row-stochastic)
-            step = np.max(np.abs(a[:, None] - 1) * bs[:, :-1] + (np.abs(b) * umax)[:, None], axis=0)
-            bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
             Z = m.add_vars(n * (K + 1) * d, -np.tile(np.repeat(bz, d), n), np.tile(np.repeat(bz, d), n)).reshape(n, K + 1, d)
 
             rows, cols, vals = [], [], []
@@ -168,7 +169,8 @@ class Controller:
         self.num_binaries = int(np.count_nonzero(m.integer))
         return m.build(time_limit=sc.time_limit_s)
 
-    def _build_own(self, m: encoding.MILP, a: np.ndarray, b: np.ndarray, umax: np.ndarray):
+    def _build_own(self, m: encoding.MILP, a: np.ndarray, b: np.ndarray, umax: np.ndarray,
+                   bs: np.ndarray, bz: np.ndarray):
         """``others = "zero"``: only the own inputs, states and centroid estimate are columns.
 
         With the others unforced, ŝ_l[k] = a_l^k ŝ_l[0] for l ≠ i, and unrolling the consensus
@@ -183,15 +185,9 @@ class Controller:
         bounds (the reachable sets below) are implied, so the feasible set in (u_i, s, ζ̂_i) and
         the optimum are those of the full model. Column bounds and big-M are as in the full model.
         """
-        sc, n, K, d, i = self.sc, self.sc.n, self.K, self.sc.dim, self.i
-        S0 = sc.bound
+        n, K, d, i = self.sc.n, self.K, self.sc.dim, self.i
         U = m.add_vars(K * d, -umax[i], umax[i]).reshape(K, d)
-        bs = np.empty((n, K + 1))
-        for l in range(n):
-            bs[l] = reach_bounds(S0 if l == i else 2 * S0, a[l], b[l], umax[l], K)
         S = m.add_vars((K + 1) * d, -np.repeat(bs[i], d), np.repeat(bs[i], d)).reshape(K + 1, d)
-        step = np.max(np.abs(a[:, None] - 1) * bs[:, :-1] + (np.abs(b) * umax)[:, None], axis=0)
-        bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
         Z = m.add_vars((K + 1) * d, -np.repeat(bz, d), np.repeat(bz, d)).reshape(K + 1, d)
         rows, cols, vals = [], [], []
         r = 0
@@ -222,7 +218,7 @@ class Controller:
         gain = (powers[1:] - powers[:-1]) * (np.arange(n) != i)                # (K, n), m = 1..K
         G = np.array([sum(Vp[k - mm, i] * gain[mm - 1] for mm in range(1, k + 1)) for k in range(1, K + 1)])
         self._zero_maps = (Vp[1:, i], G)                                       # two (K, n) matrices
-        return U, S, Z, bs, bz
+        return U, S, Z
 
     def _set_own_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
         """``others = "zero"``: fix s[0] and ζ̂_i[0], and set the affine map's constants."""
