@@ -530,9 +530,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dpmtl_core import scenario as scenario_mod
 
     try:
-        sc = scenario_mod.load(args.scenario)
-        if args.steps is not None or args.seed is not None:
-            sc = sc.with_run(steps=args.steps, seed=args.seed)
+        sc = scenario_mod.load(args.scenario, steps=args.steps, seed=args.seed)
     except ScenarioError as e:
         _err(f"error: {e}")
         return EXIT_USAGE
@@ -606,7 +604,7 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: _Signals) -> int:
     from dpmtl_core import sim
     from dpmtl_core.metrics import summarize
 
-    writer = RunLogWriter(run_dir, ctx=ProtocolContext.of(sc.n, sc.dim, sc.steps), seed=sc.seed,
+    writer = RunLogWriter(run_dir, ctx=ProtocolContext.for_scenario(sc), seed=sc.seed,
                           scenario=sc.resolved(), noise=sc.noise, transport="inproc")
     _link_latest(run_dir)
     progress = Progress(sc.steps)

@@ -108,11 +108,10 @@ def main(argv: list[str] | None = None) -> int:
             raise _Usage("--connect: an endpoint is required, e.g. tcp/127.0.0.1:7447")
         if args.config is not None and not args.config.is_file():
             raise _Usage(f"--config: {args.config}: no such file")
-        from agents.agent import load_scenario
-        from dpmtl_core.scenario import ScenarioError
+        from dpmtl_core.scenario import ScenarioError, load
 
         try:
-            sc = load_scenario(args.scenario, args.steps, args.seed)
+            sc = load(args.scenario, steps=args.steps, seed=args.seed)
         except ScenarioError as e:
             raise _Usage(f"scenario: {e}") from None
         if args.id > sc.n:

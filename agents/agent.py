@@ -83,7 +83,6 @@ import logging
 import os
 import queue
 import time
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -105,11 +104,6 @@ DEFAULT_BARRIER_TIMEOUT_S = 30.0
 LOSS_GRACE_S = 0.25
 #: Longest reason text put into a ``bad_message`` event (reasons may quote received data).
 _MAX_REASON = 300
-
-
-def protocol_context(scenario: Scenario) -> ProtocolContext:
-    """What every message of a run of ``scenario`` is checked against: its agents, d, steps."""
-    return ProtocolContext.of(scenario.n, scenario.dim, scenario.steps - 1)
 
 
 def client_session_config(connect: str, lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
@@ -180,7 +174,7 @@ class _Runtime:
         self.session, self.core, self.run_id = session, core, run
         self.me = core.id
         self.sc = core.sc
-        self.ctx = protocol_context(self.sc)
+        self.ctx = ProtocolContext.for_scenario(self.sc)
         self.neighbours = set(core.neighbours)
         self.barrier_timeout, self.gossip_timeout = barrier_timeout, gossip_timeout
         self.inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
@@ -593,11 +587,3 @@ def _drop(query: zenoh.Query) -> None:
         pass
 
 
-def load_scenario(name_or_path: str | Path, steps: int | None = None, seed: int | None = None) -> Scenario:
-    """The scenario of an agent process: shipped name or file, with the run's steps and seed."""
-    from dpmtl_core import scenario as scenario_mod
-
-    sc = scenario_mod.load(name_or_path)
-    if steps is not None or seed is not None:
-        sc = sc.with_run(steps=steps, seed=seed)
-    return sc

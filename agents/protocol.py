@@ -200,6 +200,11 @@ class ProtocolContext:
         """Context of a run with agents 1..n_agents."""
         return cls(frozenset(range(1, n_agents + 1)), d, max_t)
 
+    @classmethod
+    def for_scenario(cls, scenario: Any) -> "ProtocolContext":
+        """Context of a run of a :class:`dpmtl_core.scenario.Scenario`: its agents, d, steps 0..T−1."""
+        return cls.of(scenario.n, scenario.dim, scenario.steps - 1)
+
 
 Ctx = ProtocolContext | None  # None: checks that need no run context only (encoding without ctx)
 

@@ -43,8 +43,8 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.agent import client_session_config, protocol_context
-from agents.protocol import KeyKind, ProtocolError
+from agents.agent import client_session_config
+from agents.protocol import KeyKind, ProtocolContext, ProtocolError
 from agents.runlog import RunLogWriter, write_summary
 from dpmtl_core.messages import Event, StepRecord
 from dpmtl_core.metrics import summarize
@@ -77,7 +77,7 @@ class Recorder:
         self.run_id = P.validate_run_id(run_id)
         self.out_dir = Path(out_dir)
         self.on_step, self.on_event = on_step, on_event
-        self.ctx = protocol_context(scenario)
+        self.ctx = ProtocolContext.for_scenario(scenario)
         self.agents = tuple(range(1, scenario.n + 1))
         self._zconfig = client_session_config(connect, lease_ms, config, credentials)
         self._grace = float(grace_s)

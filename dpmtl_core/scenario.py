@@ -157,8 +157,14 @@ def shipped() -> list[str]:
     return sorted(p.name[:-5] for p in resources.files(SHIPPED).iterdir() if p.name.endswith(".toml"))
 
 
-def load(name_or_path: str | Path) -> Scenario:
-    """Load and validate a scenario file, or a shipped scenario by name (see :func:`shipped`)."""
+def load(name_or_path: str | Path, *, steps: int | None = None, seed: int | None = None) -> Scenario:
+    """Load and validate a scenario file, or a shipped scenario by name (see :func:`shipped`);
+    ``steps`` and ``seed`` override the file's run (:meth:`Scenario.with_run`)."""
+    sc = _load(name_or_path)
+    return sc if steps is None and seed is None else sc.with_run(steps=steps, seed=seed)
+
+
+def _load(name_or_path: str | Path) -> Scenario:
     path = Path(name_or_path)
     if path.suffix not in (".toml", ".json") and str(name_or_path) in shipped():
         res = resources.files(SHIPPED) / f"{name_or_path}.toml"

@@ -217,6 +217,9 @@ def test_zenoh_run_gives_the_inproc_records(tmp_path):
     zen_dir, inp_dir = only_run_dir(tmp_path / "zenoh"), only_run_dir(tmp_path / "inproc")
     assert len(_comparable(zen_dir)) == 16
     assert _comparable(zen_dir) == _comparable(inp_dir)
+    # both logs are checked against the same wire context: agents 1..4, d = 2, steps 0..3
+    assert read_run(zen_dir).header["wire"] == read_run(inp_dir).header["wire"] == \
+        {"agents": [1, 2, 3, 4], "d": 2, "max_t": 3}
     for name in (SUMMARY_FILE, SCENARIO_FILE) + PLOTS:
         assert (zen_dir / name).stat().st_size > 0, name
     assert sorted(table_rows(zen.stdout)) == [1, 2, 3, 4]

@@ -24,7 +24,6 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.agent import protocol_context
 from agents.protocol import KeyKind
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
@@ -219,7 +218,7 @@ def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messa
     agent 2 drops both with a logged reason and a count, and the records do not change."""
     sc = scenario.load("centroid_goal").with_run(steps=CENTROID_STEPS)
     run_id = "centroid-net"
-    ctx = protocol_context(sc)
+    ctx = P.ProtocolContext.for_scenario(sc)
     rogue = zenoh.open(zenoh_io.client_config(router))
     try:
         up: queue.Queue = queue.Queue()
@@ -253,7 +252,7 @@ def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messa
 
 def test_the_wire_carries_only_protocol_keys_and_noisy_outputs(case_net):
     sc, run_id = case_net.scenario, "case-net"
-    ctx = protocol_context(sc)
+    ctx = P.ProtocolContext.for_scenario(sc)
     seen = case_net.observer.samples
     kinds = {P.parse_key(run_id, key)[0] for key, _, _ in seen}
     # Default profile: the truth stream is visible to any client (the secure profile's ACL
@@ -313,7 +312,7 @@ def test_public_zeta_is_reproduced_from_the_wire_alone(case_net):
     by side. The requests a third-party queryable received on the wire are checked against it too
     (replies go to the requester only)."""
     sc, run_id = case_net.scenario, "case-net"
-    ctx = protocol_context(sc)
+    ctx = P.ProtocolContext.for_scenario(sc)
     outputs: dict[tuple[int, int], Output] = {}
     for key, payload, _ in case_net.observer.samples:
         kind, agent = P.parse_key(run_id, key)
