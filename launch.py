@@ -67,7 +67,7 @@ def _err(message: str) -> None:
 
 # ------------------------------------------------------------------------------------- signals
 
-class _Signals:
+class Signals:
     """SIGINT and SIGTERM raise :class:`Stopped` in the main thread, once.
 
     Inside :meth:`held` (starting a process, opening a session: steps that must not be cut in
@@ -394,7 +394,7 @@ def report(argv: Sequence[str]) -> int:
 class Children:
     """The agent processes this launcher started; stops them all, always."""
 
-    def __init__(self, signals: _Signals) -> None:
+    def __init__(self, signals: Signals) -> None:
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
         self.logs: dict[int, Path] = {}
         self.signals = signals
@@ -541,7 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     run_id = make_run_id(sc.name)
     run_dir = args.out / run_id
-    signals = _Signals()
+    signals = Signals()
     signals.install()
     try:
         if args.transport == "inproc":
@@ -554,11 +554,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         signals.restore()
 
 
-class _StdoutToStderr:
+class StdoutToStderr:
     """Send what is written to file descriptor 1 (C libraries' banners, e.g. HiGHS's) to stderr
     while it is active: stdout is kept for the results table."""
 
-    def __enter__(self) -> "_StdoutToStderr":
+    def __enter__(self) -> "StdoutToStderr":
         sys.stdout.flush()
         self._saved = os.dup(1)
         os.dup2(2, 1)
@@ -598,7 +598,7 @@ def _extras(summary: dict[str, Any], sc: Scenario, run_id: str, transport: str,
     return out
 
 
-def _run_inproc(sc: Scenario, run_dir: Path, signals: _Signals) -> int:
+def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
     from agents.protocol import ProtocolContext
     from agents.runlog import RunLogWriter, write_summary
     from dpmtl_core import sim
@@ -623,7 +623,7 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: _Signals) -> int:
     progress.begin()
     try:
         try:
-            with _StdoutToStderr():
+            with StdoutToStderr():
                 result = sim.simulate(sc, on_step=on_step)
             for ev in result.events:
                 writer.append_event(ev)
@@ -713,7 +713,7 @@ def _tail(path: Path, lines: int = 12) -> str:
 
 
 def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Path,
-               signals: _Signals) -> int:
+               signals: Signals) -> int:
     try:
         import zenoh
 

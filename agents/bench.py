@@ -76,6 +76,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from launch import StdoutToStderr
+
 SCHEMA = "dpmtl-bench/1"
 REPO = Path(__file__).resolve().parent.parent
 
@@ -124,20 +126,6 @@ def stats(values: Sequence[float]) -> dict[str, float]:
         return {"median": 0.0, "p95": 0.0, "max": 0.0, "count": 0}
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
             "count": int(a.size)}
-
-
-@contextlib.contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
-    """HiGHS prints a banner on file descriptor 1 once per process: keep stdout for the table."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 @contextlib.contextmanager
@@ -349,7 +337,7 @@ def sweep_point(n: int, others: str) -> None:
     from dpmtl_core.agent_core import Setup
     from dpmtl_core.controller import Controller
 
-    with _stdout_to_stderr():
+    with StdoutToStderr():
         sc = scenario.swarm(n, "ring", others=others).with_run(steps=2)
         setup = Setup.of(sc)
         t0 = time.perf_counter()
@@ -357,7 +345,7 @@ def sweep_point(n: int, others: str) -> None:
         build_ms = (time.perf_counter() - t0) * 1e3
     print(json.dumps({"n": n, "others": others, "rows": c.num_rows, "cols": c.num_cols,
                       "binaries": c.num_binaries, "build_ms": build_ms}), flush=True)
-    with _stdout_to_stderr():
+    with StdoutToStderr():
         t, s, s_hat, zeta = t0_inputs(sc, setup)
         t0 = time.perf_counter()
         plan = c.make_step(t, s, s_hat, zeta)
@@ -451,54 +439,38 @@ class _MemorySampler(threading.Thread):
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> dict[str, Any]:
     """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
-    (the launcher's command line). Returns timings, records, summary, memory and exit statuses."""
+    (the launcher's command line and :class:`launch.Children`). Returns timings, records, summary,
+    memory and exit statuses."""
     from agents import zenoh_io
     from agents.recorder import Recorder
-    from launch import agent_command
+    from launch import Children, Signals, agent_command
 
     run_id = f"bench-{secrets.token_hex(4)}"
-    run_dir = workdir / run_id
     ends: dict[int, float] = {}
     router, endpoint = zenoh_io.open_router()
-    procs: dict[int, subprocess.Popen] = {}
-    rec = None
-    sampler = None
+    children = Children(Signals())
+    rec = sampler = None
+    finished = False
     try:
-        rec = Recorder(sc, run_id, endpoint, run_dir,
+        rec = Recorder(sc, run_id, endpoint, workdir / run_id,
                        on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
         start = time.perf_counter()
         for a in sc.agents:
             cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed)
             cmd += ["--barrier-timeout", str(BARRIER_TIMEOUT_S), "--log-level", "WARNING"]
-            with open(workdir / f"{run_id}-agent{a.id}.log", "wb") as out:
-                procs[a.id] = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=out,
-                                               stderr=subprocess.STDOUT, start_new_session=True)
-        sampler = _MemorySampler({i: p.pid for i, p in procs.items()})
+            children.start(a.id, cmd, workdir / f"{run_id}-agent{a.id}.log")
+        sampler = _MemorySampler({i: p.pid for i, p in children.procs.items()})
         sampler.start()
         deadline = start + timeout_s
-        reported: set[int] = set()
-        finished = False
-        while time.perf_counter() < deadline:
-            if rec.wait(0.2):
-                finished = True
-                break
-            for i, p in procs.items():
-                if i not in reported and p.poll() is not None:
-                    reported.add(i)
-                    rec.agent_exited(i)
+        while not finished and time.perf_counter() < deadline:
+            finished = rec.wait(0.2)
+            for i in children.exited():
+                rec.agent_exited(i)
         done = time.perf_counter()
-        codes = {}
-        for i, p in procs.items():
-            try:
-                codes[i] = p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                codes[i] = None
+        children.wait(30.0)
     finally:
         try:
-            for p in procs.values():
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
+            children.stop()
             if sampler is not None:
                 sampler.stop()
         finally:
@@ -506,13 +478,12 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> di
                 summary = rec.close() if rec is not None else None
             finally:
                 router.close()
-    records = rec.records
     steps = sorted(ends)
     return {"finished": finished and len(steps) == sc.steps, "wall_s": done - start,
             "first_step_s": (ends[steps[0]] - start) if steps else done - start,
-            "step_ends": [ends[t] for t in steps], "records": records, "summary": summary,
-            "codes": codes, "peak_mib": sampler.peak if sampler else {}, "rss_mib": sampler.rss if sampler else {},
-            "run_dir": run_dir}
+            "step_ends": [ends[t] for t in steps], "records": rec.records, "summary": summary,
+            "codes": {i: p.returncode for i, p in children.procs.items()},
+            "peak_mib": sampler.peak, "rss_mib": sampler.rss}
 
 
 def _per_step_s(step_ends: list[float]) -> float:
@@ -559,7 +530,7 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path)
         t0 = time.perf_counter()
         gossip.optimal_gossip(sc.adjacency)
         sdp.append((time.perf_counter() - t0) * 1e3)
-    with _stdout_to_stderr():
+    with StdoutToStderr():
         setup = Setup.of(sc)
         ctrl = Controller(sc, 1, setup.design.V, setup.rho)
     _log(f"scale: {sc.name} ({sc.n} processes, {sc.steps} steps, others = {sc.others})")
@@ -688,7 +659,7 @@ def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
     start = time.perf_counter()
     load0 = list(os.getloadavg())
     _log(f"case study in process, {sizes.case_steps} steps")
-    with _stdout_to_stderr():
+    with StdoutToStderr():
         inproc = case_study_inproc(sizes.case_steps)
         _log("controller: update in place against rebuild, and the cvxpy baseline")
         controller, baseline = controller_section(inproc, sizes)
