@@ -301,21 +301,12 @@ class _Grabbed(Exception):
 def t0_inputs(sc, setup, agent: int = 1) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """(t, s, s_hat, zeta_hat) that agent ``agent``'s controller gets at step 0 (the cores run
     step 0's messages; the step is stopped before its solve)."""
+    from dpmtl_core import sim
     from dpmtl_core.agent_core import AgentCore
     from dpmtl_core.controller import Controller
-    from dpmtl_core.messages import Output
 
     cores = {a.id: AgentCore(sc, a.id, setup) for a in sc.agents}
-    queue: list = []
-    for c in cores.values():
-        queue += c.start_step()
-    while queue:
-        m = queue.pop(0)
-        if isinstance(m, Output):
-            for j in sc.neighbours(m.sender):
-                queue += cores[j].receive(m)
-        else:
-            queue += cores[m.target].receive(m)
+    sim.deliver(cores, [m for c in cores.values() for m in c.start_step()])
     original = Controller.make_step
 
     def grab(self, t, s, s_hat, zeta_hat):

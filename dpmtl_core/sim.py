@@ -10,10 +10,10 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from dpmtl_core.agent_core import AgentCore, Setup
-from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.messages import Event, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
 
@@ -29,6 +29,19 @@ class RunResult:
     messages: dict[str, int] = field(default_factory=dict)
 
 
+def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
+            on_message: Callable[[Message], None] | None = None) -> None:
+    """Deliver ``messages`` and every message they cause, first in first out (the in-process
+    transport): an output to the sender's neighbours, a gossip request or reply to its target."""
+    queue: deque[Message] = deque(messages)
+    while queue:
+        m = queue.popleft()
+        if on_message is not None:
+            on_message(m)
+        for j in cores[m.sender].neighbours if isinstance(m, Output) else (m.target,):
+            queue.extend(cores[j].receive(m))
+
+
 def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
              on_step: Callable[[int, list[StepRecord]], None] | None = None) -> RunResult:
     """Run ``scenario`` (optionally with another length or seed) in this process."""
@@ -40,26 +53,15 @@ def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = No
     records: list[StepRecord] = []
     events: list[Event] = []
     counts = {"published": 0, "gossip": 0, "rejected": 0}
-    queue: deque[Message] = deque()
 
-    def post(msgs: list[Message]) -> None:
-        for m in msgs:
-            if isinstance(m, Output):
-                counts["published"] += 1
-            elif isinstance(m, GossipRequest):
-                counts["gossip"] += 1
-            queue.append(m)
+    def count(m: Message) -> None:
+        if isinstance(m, Output):
+            counts["published"] += 1
+        elif isinstance(m, GossipRequest):
+            counts["gossip"] += 1
 
     for t in range(scenario.steps):
-        for core in cores.values():
-            post(core.start_step())
-        while queue:
-            m = queue.popleft()
-            if isinstance(m, Output):
-                for j in scenario.neighbours(m.sender):
-                    post(cores[j].receive(m))
-            elif isinstance(m, (GossipRequest, GossipReply)):
-                post(cores[m.target].receive(m))
+        deliver(cores, [m for core in cores.values() for m in core.start_step()], count)
         step = []
         for i, core in cores.items():
             if not core.ready:
