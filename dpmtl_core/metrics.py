@@ -20,7 +20,8 @@ PAPER_ESTIMATION_ERROR = {1: 12.3, 2: 12.6, 3: 0.8, 4: 1.1}
 
 
 def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]:
-    """Arrays indexed [t, agent-1, d] of s, u, ζ and the own estimate, and η[t, d] = mean_i s_i[t].
+    """Arrays indexed [t, agent-1, d] of s, u, ζ and the own estimate, η[t, d] = mean_i s_i[t],
+    and ``certified[t, agent-1]``.
 
     Only the steps for which every agent has a record are kept (a run cut short, or an agent lost,
     ends the arrays at the last complete step).
@@ -39,8 +40,10 @@ def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]
         return np.array([[getattr(r, field) for r in row] for row in rows], dtype=float)
 
     s = stack("s") if rows else np.zeros((0, n, 0))
+    certified = np.array([[r.certified for r in row] for row in rows], dtype=bool).reshape(len(rows), n)
     return {"t": np.array(steps), "s": s, "u": stack("u") if rows else s, "zeta": stack("zeta") if rows else s,
-            "estimate": stack("estimate") if rows else s, "eta": s.mean(axis=1) if rows else s[:, 0]}
+            "estimate": stack("estimate") if rows else s, "eta": s.mean(axis=1) if rows else s[:, 0],
+            "certified": certified}
 
 
 def _spec(formula, signal: np.ndarray) -> dict[str, Any]:
@@ -64,9 +67,7 @@ def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event]
     err = np.abs(tr["zeta"][1:] - tr["eta"][1:, None, :]) if steps > 1 else None
     estimation_error = {str(i + 1): [float(x) for x in err[:, i].mean(axis=0)] for i in range(n)} if err is not None else {}
 
-    certified = np.array([[r.certified for r in records if r.t == t] for t in tr["t"]], dtype=bool) \
-        if steps else np.zeros((0, n), bool)
-    all_cert = certified.all(axis=1) if steps else np.zeros(0, bool)
+    all_cert = tr["certified"].all(axis=1)
     certified_from = None
     for t in range(steps - 1, -1, -1):
         if not all_cert[t]:
