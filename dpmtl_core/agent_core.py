@@ -69,9 +69,7 @@ class AgentCore:
                          else seeding.os_entropy_generator())
         self.neighbours = scenario.neighbours(agent)
         self.live = set(self.neighbours)
-        sigma = privacy.gaussian_sigma(spec.epsilon, spec.delta, privacy.output_sensitivity(spec.c, spec.nu),
-                                       scenario.mechanism)
-        self.noise = privacy.GaussianNoise(sigma, scenario.dim, noise_rng)
+        self.noise = privacy.GaussianNoise(privacy.agent_sigma(spec, scenario.mechanism), scenario.dim, noise_rng)
         self.estimator = AgentEstimator(scenario, agent, self.design.V)
         self.controller = Controller(scenario, agent, self.design.V, self.rho)
 

@@ -477,10 +477,7 @@ class PublicModel:
     def from_scenario(cls, scenario: Any) -> PublicModel:
         """Read ``mechanism`` and ``agents[k].{a, b, c, u_max, nu, epsilon, delta}``."""
         specs = scenario.agents
-        sigma = np.array([
-            privacy.gaussian_sigma(sp.epsilon, sp.delta, privacy.output_sensitivity(sp.c, sp.nu), scenario.mechanism)
-            for sp in specs
-        ])
+        sigma = np.array([privacy.agent_sigma(sp, scenario.mechanism) for sp in specs])
         return cls(
             a=np.array([sp.a for sp in specs], dtype=float),
             b=np.array([sp.b for sp in specs], dtype=float),

@@ -132,6 +132,12 @@ def output_sensitivity(c: float, nu: float) -> float:
     return abs(float(c)) * nu
 
 
+def agent_sigma(spec: object, mechanism: str = "classic") -> float:
+    """σ of an agent's output noise from its ``epsilon``, ``delta``, ``c`` and ``nu`` (a scenario's
+    agent entry): :func:`gaussian_sigma` at the sensitivity :func:`output_sensitivity`."""
+    return gaussian_sigma(spec.epsilon, spec.delta, output_sensitivity(spec.c, spec.nu), mechanism)
+
+
 @dataclass(frozen=True)
 class GaussianNoise:
     """Noise source v ~ N(0, σ² I_dim), a fresh draw per call of :meth:`draw`."""
