@@ -176,12 +176,6 @@ class Recorder:
     # -- what it knows ----------------------------------------------------------------------------
 
     @property
-    def steps_done(self) -> int:
-        """Number of completed steps (0 … steps)."""
-        with self._lock:
-            return self._steps_done
-
-    @property
     def records(self) -> list[StepRecord]:
         """The step records received so far, sorted by (t, agent)."""
         with self._lock:
@@ -194,27 +188,10 @@ class Recorder:
             return list(self._events)
 
     @property
-    def finished(self) -> set[int]:
-        """Agents whose ``end`` event arrived."""
-        with self._lock:
-            return set(self._ends)
-
-    @property
-    def gone(self) -> set[int]:
-        """Agents that went away (token lost or process exited) without an ``end`` event."""
-        with self._lock:
-            return self._gone - set(self._ends)
-
-    @property
     def alive(self) -> set[int]:
         """Agents whose liveliness token is present now."""
         with self._lock:
             return set(self._alive)
-
-    def pending(self) -> set[int]:
-        """Agents neither finished nor gone."""
-        with self._lock:
-            return set(self.agents) - set(self._ends) - self._gone
 
     def message_counts(self) -> dict[str, int]:
         """Messages of the run: outputs ``published`` and ``gossip`` requests sent, as the agents
