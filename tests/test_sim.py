@@ -4,6 +4,7 @@ and the cooperative scenario (DESIGN D1, D2; issue: the case study end to end)."
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -13,6 +14,38 @@ import pytest
 from dpmtl_core import scenario, sim
 
 GOLDEN = Path(__file__).parent / "golden" / "case_study_40.json"
+
+#: The golden file is compared to this relative tolerance (plus an absolute floor for values near
+#: zero), not bit for bit: another numpy or HiGHS build may round the last digit of a sum or a
+#: pivot differently (numpy 2.4.6 with highspy 1.16.0 gave 44.491453125000014 for ...02). Every
+#: non-float field (t, agent, partner, status, fallback, certified) must match exactly. Exact
+#: equality stays for Zenoh against in-process runs within one environment (test_runtime).
+GOLDEN_REL_TOL = 1e-7
+GOLDEN_ABS_TOL = 1e-9
+#: ``confidence`` is read off the plan's centroid ζ̂_i, which the optimum does not fix: the other
+#: agents' planned inputs are tied at the optimum, and a last-digit change in the data lets HiGHS
+#: pick another of the tied plans (numpy 2.4.6: 3e-5 at most over the 40 steps, while s, u, ζ and
+#: the objective agreed to 1e-9). It is compared to this absolute tolerance.
+GOLDEN_CONFIDENCE_TOL = 1e-3
+
+
+def _close(want, got, path: str) -> list[str]:
+    """Where ``got`` differs from ``want``: floats beyond the golden tolerance, anything else at all."""
+    if isinstance(want, dict) and isinstance(got, dict):
+        if want.keys() != got.keys():
+            return [f"{path}: keys {sorted(want)} != {sorted(got)}"]
+        return [d for k in want for d in _close(want[k], got[k], f"{path}.{k}")
+                if not (k == "confidence" and isinstance(got[k], float)
+                        and abs(got[k] - want[k]) <= GOLDEN_CONFIDENCE_TOL)]
+    if isinstance(want, list) and isinstance(got, list):
+        if len(want) != len(got):
+            return [f"{path}: length {len(want)} != {len(got)}"]
+        return [d for k, (w, g) in enumerate(zip(want, got)) for d in _close(w, g, f"{path}[{k}]")]
+    if isinstance(want, float) and isinstance(got, (int, float)) and not isinstance(got, bool):
+        if math.isclose(want, got, rel_tol=GOLDEN_REL_TOL, abs_tol=GOLDEN_ABS_TOL) or (math.isnan(want) and math.isnan(got)):
+            return []
+        return [f"{path}: {got!r} != {want!r}"]
+    return [] if type(want) is type(got) and want == got else [f"{path}: {got!r} != {want!r}"]
 
 
 def _comparable(result: sim.RunResult) -> list[dict]:
@@ -33,7 +66,20 @@ def test_golden_case_study_records(case40):
     stored = json.loads(GOLDEN.read_text())
     assert len(stored) == len(records) == 160
     for want, got in zip(stored, records):
-        assert got == want, f"record t={want['t']} agent={want['agent']} differs"
+        diffs = _close(want, got, "record")
+        assert not diffs, f"record t={want['t']} agent={want['agent']} differs: {diffs[:5]}"
+
+
+def test_golden_comparison_tolerates_last_digits_only():
+    """The tolerance admits a last-digit change and nothing a real change would make."""
+    want = {"t": 2, "objective": 44.49145312500002, "u": [0.5, -1e-12], "fallback": None}
+    assert not _close(want, {**want, "objective": 44.491453125000014, "u": [0.5 + 1e-15, 3e-12]}, "r")
+    assert _close(want, {**want, "objective": 44.4915}, "r")
+    assert _close(want, {**want, "u": [0.5, 1e-6]}, "r")
+    assert _close(want, {**want, "fallback": "HiGHS infeasible"}, "r")
+    assert _close(want, {**want, "t": 3}, "r")
+    assert not _close({"confidence": 0.5}, {"confidence": 0.5005}, "r")
+    assert _close({"confidence": 0.5}, {"confidence": 0.502}, "r")
 
 
 @pytest.mark.slow
