@@ -76,7 +76,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from launch import StdoutToStderr
+from agents.launcher import StdoutToStderr
 
 SCHEMA = "dpmtl-bench/1"
 REPO = Path(__file__).resolve().parent.parent
@@ -430,11 +430,11 @@ class _MemorySampler(threading.Thread):
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> dict[str, Any]:
     """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
-    (the launcher's command line and :class:`launch.Children`). Returns timings, records, summary,
+    (the launcher's command line and :class:`agents.launcher.Children`). Returns timings, records, summary,
     memory and exit statuses."""
     from agents import zenoh_io
     from agents.recorder import Recorder
-    from launch import Children, Signals, agent_command
+    from agents.launcher import Children, Signals, agent_command
 
     run_id = f"bench-{secrets.token_hex(4)}"
     ends: dict[int, float] = {}
