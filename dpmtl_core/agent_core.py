@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dpmtl_core import error_bound, gossip, privacy, seeding
-from dpmtl_core.controller import Controller
+from dpmtl_core.controller import Plan, make_controller
 from dpmtl_core.estimation import AgentEstimator
 from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.scenario import Scenario
@@ -56,9 +56,10 @@ class AgentCore:
     """Agent ``agent`` (id 1..n) of ``scenario``. See the module docstring for the event contract."""
 
     def __init__(self, scenario: Scenario, agent: int, setup: Setup | None = None,
-                 noise_rng: np.random.Generator | None = None) -> None:
+                 noise_rng: np.random.Generator | None = None, strategy: str = "lp-first") -> None:
         """``setup`` defaults to :meth:`Setup.of` the scenario; ``noise_rng`` to the scenario's
-        choice: the seeded ``privacy_noise`` stream of this agent, or OS entropy."""
+        choice: the seeded ``privacy_noise`` stream of this agent, or OS entropy; ``strategy``
+        is the controller's (:data:`dpmtl_core.controller.STRATEGIES`)."""
         self.sc, self.id = scenario, agent
         spec = scenario.agents[agent - 1]
         self.spec = spec
@@ -71,7 +72,8 @@ class AgentCore:
         self.live = set(self.neighbours)
         self.noise = privacy.GaussianNoise(privacy.agent_sigma(spec, scenario.mechanism), scenario.dim, noise_rng)
         self.estimator = AgentEstimator(scenario, agent, self.design.V)
-        self.controller = Controller(scenario, agent, self.design.V, self.rho)
+        self.controller = make_controller(scenario, agent, self.design.V, self.rho, strategy)
+        self.plan: Plan | None = None                   # private: the plan of the last step
 
         self.t = -1
         self.s = np.array(spec.initial, dtype=float)   # private: s_i[t]
@@ -185,7 +187,7 @@ class AgentCore:
             partner, partner_zeta = request.sender, np.array(request.zeta)
 
         est = self.estimator.make_step(t, self.s, self.y, heard, partner, partner_zeta)
-        plan = self.controller.make_step(t, self.s, est.s_hat, est.zeta_hat)
+        plan = self.plan = self.controller.make_step(t, self.s, est.s_hat, est.zeta_hat)
         if plan.fallback is not None:
             self._events.append(Event("fallback", self.id, t, {"reason": plan.fallback}))
         record = StepRecord(

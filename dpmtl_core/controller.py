@@ -1,8 +1,8 @@
 """The Diff-MILP controller of one agent (THEORY §8, DESIGN D5), with one ``make_step``.
 
-At step t agent i plans the inputs u_l[t..t+2H−1] of every agent l (cooperatively, as the
-paper's notation has it; ``others = "zero"`` plans only its own and predicts the others as
-unforced) and applies only its own first input. Per coordinate d and plan step k:
+At step t agent i plans its inputs u_i[t..t+2H−1] (cooperatively also the others' inputs u_l, as
+the paper's notation has it) and applies only its own first input. Per coordinate d and plan
+step k:
 
     s[k+1]  = a_i s[k] + b_i u_i[k]                      own true state, s[0] = s_i[t] (measured)
     ŝ_l[k+1] = a_l ŝ_l[k] + b_l u_l[k]                   the others' states as agent i predicts them
@@ -13,6 +13,13 @@ unforced) and applies only its own first input. Per coordinate d and plan step k
          possible with the confidence offsets m[t+k] of ``certificate`` / ``error_bound``
     |u_l[k]_d| ≤ u_max,l;  cost Σ u² by tangent cuts, added lazily (or Σ|u|)
 
+Two models behind one interface (:func:`make_controller` picks by ``controller.others``):
+:class:`CooperativeController` holds every agent's ŝ_l and ζ̂_l over the plan, so it grows with n;
+:class:`OwnController` (``others = "zero"``) predicts the others as unforced, so every ŝ_l and
+ζ̂_l but the own are fixed by the data and eliminated: ζ̂_i is an affine map of the own planned
+states, one row per (k, d) whose constants are set every step. Same feasible set in
+(u_i, s, ζ̂_i), same optimum, and a size that does not depend on n.
+
 Memory of the past. A receding horizon that enforces F[0,N) only from now on can put the visit
 off forever (every plan meets it at its last sample, and every next plan again). So each spec is
 also enforced at the H − 1 starts before t whose windows reach into the plan, over the realised
@@ -20,24 +27,41 @@ past (own states; own ζ_i), as BluSTL keeps its history: an obligation taken on
 the past can no longer be honoured (the realised ζ_i missed a deadline), those starts are dropped
 for this step and the status says so.
 
-Size. Cooperatively the model holds every agent's ŝ_l and ζ̂_l over the plan, so it grows with n
-(and its first solves with it). With ``others = "zero"`` the others are unforced, so every ŝ_l
-and ζ̂_l but the own are fixed by the data: they are eliminated and ζ̂_i becomes an affine map of
-the own planned states, one row per (k, d) whose constants are set every step
-(:meth:`Controller._build_own`). Same feasible set in (u_i, s, ζ̂_i), same optimum, and a size
-that does not depend on n; the cooperative model is left as it is.
+The step's problem. :meth:`Controller.problem` returns the data of a step (:class:`StepProblem`:
+the initial values, the realised past, and the attempts in order: margins, certifiable, enforced
+starts), and :meth:`Controller.solve` solves one; ``make_step`` is the two and the step's memory.
+The bench and the cvxpy baseline read the same problem.
 
 The model is built once (HiGHS, threads = 1) and updated in place every step: the initial
 values are column bounds, the offsets are row bounds and big-M coefficients. Column bounds of
 the later states are the reachable sets from the environment bound, so every big-M is valid
 for every step. On infeasibility or a time-out without an incumbent the shifted previous plan
 is applied (then the safe default u = 0) and the reason is returned.
+
+How a step is solved (``strategy``):
+
+* ``"lp-first"`` (default). The model is held twice, as the MILP and as its LP relaxation
+  (binaries in [0, 1]), and every change goes to both. Each round solves the relaxation first,
+  hot-started from the previous round's basis (a few simplex pivots when little changed). Its
+  optimum is a lower bound on the MILP's, so when its binaries come out integral it *is* a MILP
+  optimum (exact: no gap, no tolerance beyond HiGHS' feasibility tolerances), and when it is
+  infeasible so is the MILP. Only otherwise is the MILP solved, from the MIP start of the
+  previous plan shifted by one step. After the steps that reach the goal, the relaxation is
+  integral almost every time, and a step costs a few LP pivots instead of a MILP solve.
+* ``"baseline"``: every round is a MILP solved from scratch (the strategy before ``"lp-first"``,
+  kept for the bench's side-by-side figures).
+
+Both return an optimum of the same problem. Where the optimum is not unique (the tangent-cut cost
+is piecewise linear, and cooperatively the others' planned inputs are often free), the two may
+pick different tied plans; a run is deterministic either way, but with ``"lp-first"`` the plan
+chosen among ties also depends on the basis the previous step left.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import highspy
@@ -46,6 +70,42 @@ import scipy.sparse as sp
 
 from dpmtl_core import certificate, encoding, error_bound, mtl
 from dpmtl_core.scenario import Scenario
+
+#: How a step is solved (module docstring).
+STRATEGIES = ("lp-first", "baseline")
+
+#: A relaxation's binary counts as integral within this distance of 0 or 1 (simplex vertices
+#: are exactly 0 or 1; this only absorbs round-off).
+_INTEGRALITY_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One try at a step's MILP: the system spec's margins, whether they certify, the starts."""
+
+    margin: Callable[[int, int], float]   # margin(leaf, j) of φ_s over the signal [past | plan]
+    certifiable: bool                     # the confidence offsets are imposed
+    starts: tuple[int, ...]               # enforced starts j (signal index; the plan begins at H − 1)
+    note: str | None                      # why this attempt relaxes the one before it
+
+
+@dataclass(frozen=True)
+class StepProblem:
+    """The data of one agent's Diff-MILP at absolute step ``t`` (units: the paper's).
+
+    ``s`` (d,) the own true state, ``s_hat`` (n, d) the Kalman means, ``zeta_hat`` (n, d) the
+    consensus copy, ``past_s`` and ``past_z`` (H − 1, d) the realised own states and ζ_i before
+    t (a padding where t < H − 1: no enforced start reads it), and the attempts in order; the
+    first that has a solution is the step's plan. φ_i's margin is ``r_min`` everywhere.
+    """
+
+    t: int
+    s: np.ndarray
+    s_hat: np.ndarray
+    zeta_hat: np.ndarray
+    past_s: np.ndarray
+    past_z: np.ndarray
+    attempts: tuple[Attempt, ...]
 
 
 @dataclass(frozen=True)
@@ -63,6 +123,10 @@ class Plan:
     robustness: float        # robustness of φ_i on the planned states at j = 0
     objective: float
     solve_ms: float
+    all_inputs: np.ndarray   # (n, 2H, d) every agent's planned inputs (0 for the unplanned)
+    milp_solves: int         # MILP solves this step (the rest were LP relaxations)
+    problem: StepProblem     # what was solved
+    attempt: int             # the index of the attempt in problem.attempts that gave the plan
 
 
 def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> np.ndarray:
@@ -74,13 +138,52 @@ def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> 
     return out
 
 
-class Controller:
-    """Diff-MILP for agent ``agent`` of ``scenario``; call :meth:`make_step` once per step."""
+def make_controller(scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
+                    strategy: str = "lp-first", exact: bool = False) -> "Controller":
+    """The controller of agent ``agent`` (1..n): :class:`OwnController` when the scenario's
+    ``controller.others`` is ``"zero"``, else :class:`CooperativeController` (arguments as
+    :class:`Controller`)."""
+    cls = OwnController if scenario.others == "zero" else CooperativeController
+    return cls(scenario, agent, V, rho, strategy, exact)
 
-    def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray) -> None:
-        """``V`` = E[W] (n×n); ``rho`` (T, d): the error bound ρ_d[t] for every absolute step t."""
+
+class _Twin:
+    """The MILP and its LP relaxation as two HiGHS models that every change goes to."""
+
+    def __init__(self, milp: highspy.Highs, lp: highspy.Highs) -> None:
+        self.milp, self.lp = milp, lp
+
+    def _both(name: str):   # noqa: N805 (a method factory, used in the class body only)
+        def call(self, *args):
+            first, second = getattr(self.milp, name)(*args), getattr(self.lp, name)(*args)
+            return first if first != highspy.HighsStatus.kOk else second
+        return call
+
+    changeColsBounds = _both("changeColsBounds")
+    changeRowsBounds = _both("changeRowsBounds")
+    changeCoeff = _both("changeCoeff")
+    addRows = _both("addRows")
+
+
+class Controller:
+    """Diff-MILP for agent ``agent`` of ``scenario``; call :meth:`make_step` once per step.
+
+    The interface of both models (:func:`make_controller`); a subclass adds the plant: the
+    input, state and centroid columns with their rows (:meth:`_plant`) and how the step's initial
+    values enter the model (:meth:`_set_initial`).
+    """
+
+    def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
+                 strategy: str = "lp-first", exact: bool = False) -> None:
+        """``V`` = E[W] (n×n); ``rho`` (T, d): the error bound ρ_d[t] for every absolute step t;
+        ``strategy``: one of :data:`STRATEGIES`; ``exact``: the reference model for tests, with
+        every tangent cut of the grid from the start and a MIP gap of 0 (slow)."""
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        self.exact = exact
         self.sc, self.i, self.V = scenario, agent - 1, np.asarray(V, dtype=float)
         self.rho = np.asarray(rho, dtype=float)
+        self.strategy = strategy
         self.H = scenario.horizon
         self.K = 2 * self.H
         self.me = scenario.agents[self.i]
@@ -90,105 +193,429 @@ class Controller:
         self.gammas = certificate.leaf_gammas(self.phi_s, scenario.gamma_min)
         self.depths = [certificate.max_depth(leaf.region, leaf.negated) if isinstance(leaf, mtl.InRegion)
                        else math.inf for leaf in self.phi_s.leaves()]
-        self.previous: np.ndarray | None = None
+        self.previous: np.ndarray | None = None          # the last plan's own inputs (the fallback)
+        self._previous_x: np.ndarray | None = None       # the last solution (the next MIP start)
+        self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last H − 1 steps
+        self._offsets_at: tuple[int, dict] = (-1, {})    # the offsets of one step, computed once
+        self._possible: dict[frozenset, bool] = {}        # _certifiable by pattern
         self.highs = self._build()
 
     # -- model ------------------------------------------------------------------------------
 
-    def _build(self) -> "highspy.Highs":
+    def _build(self):
         sc, n, K, d = self.sc, self.sc.n, self.K, self.sc.dim
         m = encoding.MILP()
-        a = np.array([ag.a for ag in sc.agents])
-        b = np.array([ag.b for ag in sc.agents])
-        umax = np.array([ag.u_max for ag in sc.agents])
-        planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
+        self.a = np.array([ag.a for ag in sc.agents])
+        self.b = np.array([ag.b for ag in sc.agents])
+        self.umax = np.array([ag.u_max for ag in sc.agents])
 
         # Column bounds: the reachable sets bs[l, k] ≥ |ŝ_l[k]| (the own state from |s| ≤ S0, the
         # others' estimates from 2·S0) and bz[k] ≥ |ζ̂[k]|, since V is row-stochastic:
         # |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]|.
         S0 = sc.bound
         starts = np.where(np.arange(n) == self.i, S0, 2 * S0)
-        bs = np.array([reach_bounds(starts[l], a[l], b[l], umax[l], K) for l in range(n)])
-        step = np.max(error_bound.displacement_bound(a, b, umax, starts, K), axis=0)
-        bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
-        if sc.others == "zero":
-            own_u, own_s, own_z = self._build_own(m, a, b, umax, bs, bz)
-            U = SH = Z = None
-            planned_cols = own_u.ravel()
-        else:
-            # inputs U[l, k, d]
-            ub_u = np.repeat((umax * planned)[:, None, None], K, axis=1).repeat(d, axis=2)
-            U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
-
-            # predicted states SH[l, k, d] (own row = the true planned state), consensus copy Z[l, k, d]
-            SH = np.empty((n, K + 1, d), dtype=int)
-            for l in range(n):
-                lim = np.repeat(bs[l][:, None], d, axis=1).ravel()
-                SH[l] = m.add_vars((K + 1) * d, -lim, lim).reshape(K + 1, d)
-            Z = m.add_vars(n * (K + 1) * d, -np.tile(np.repeat(bz, d), n), np.tile(np.repeat(bz, d), n)).reshape(n, K + 1, d)
-
-            rows, cols, vals = [], [], []
-            r = 0
-            for l in range(n):
-                for k in range(K):
-                    for c in range(d):   # ŝ_l[k+1] − a_l ŝ_l[k] − b_l u_l[k] = 0
-                        rows += [r, r, r]; cols += [SH[l, k + 1, c], SH[l, k, c], U[l, k, c]]
-                        vals += [1.0, -a[l], -b[l]]; r += 1
-            nz = np.nonzero(self.V)
-            for k in range(K):
-                for l in range(n):
-                    sel = nz[1][nz[0] == l]
-                    for c in range(d):   # ζ̂_l[k+1] − Σ_m V_lm ζ̂_m[k] − ŝ_l[k+1] + ŝ_l[k] = 0
-                        rows += [r] * (3 + len(sel)); cols += [Z[l, k + 1, c], SH[l, k + 1, c], SH[l, k, c]]
-                        cols += list(Z[sel, k, c]); vals += [1.0, -1.0, 1.0] + list(-self.V[l, sel]); r += 1
-            A = sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols))
-            m.add_rows(np.zeros(r), np.zeros(r), A)
-            planned_cols = U[planned].ravel()
-            own_u, own_s, own_z = U[self.i], SH[self.i], Z[self.i]
+        self.bs = np.array([reach_bounds(starts[l], self.a[l], self.b[l], self.umax[l], K) for l in range(n)])
+        step = np.max(error_bound.displacement_bound(self.a, self.b, self.umax, starts, K), axis=0)
+        self.bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
+        self.planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
+        self._reach_maps()
+        U, own_s, own_z = self._plant(m)     # U: (planned agents, K, d) input columns
+        self._inputs = U
 
         self._cuts = None
+        planned_cols = U.ravel()
         if sc.cost == "quadratic":
-            self._cuts = encoding.TangentCuts(m, planned_cols, float(umax[planned].max()), grid=sc.cost_grid)
+            self._cuts = encoding.TangentCuts(m, planned_cols, float(self.umax[self.planned].max()),
+                                              grid=sc.cost_grid, initial=sc.cost_grid if self.exact else 9)
         else:
             encoding.l1_cost(m, planned_cols)
 
         # the realised past: P = H − 1 samples before t, fixed each step by their bounds
         P = self.H - 1
         self.past_s = m.add_vars(P * d, -S0, S0).reshape(P, d)
-        self.past_z = m.add_vars(P * d, -bz[0], bz[0]).reshape(P, d)
+        self.past_z = m.add_vars(P * d, -self.bz[0], self.bz[0]).reshape(P, d)
         starts = range(P + self.H)   # signal index j ↔ absolute start t − P + j
-        own_signal = np.vstack([self.past_s, own_s])
-        sys_signal = np.vstack([self.past_z, own_z])
-        self._own = encoding.encode(m, self.phi, own_signal, starts, sc.r_min)
-        self._sys = encoding.encode(m, self.phi_s, sys_signal, starts, self._margins(0)[0])
-        self.U, self.SH, self.Z = U, SH, Z                 # cooperative: every agent's columns
-        self._own_u, self._own_s, self._own_z = own_u, own_s, own_z
-        self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last P steps
-        self.bs, self.bz = bs, bz
+        self._own = encoding.encode(m, self.phi, np.vstack([self.past_s, own_s]), starts, sc.r_min)
+        self._sys = encoding.encode(m, self.phi_s, np.vstack([self.past_z, own_z]), starts,
+                                    self._margin(0, self._certifiable(0)))
+        self._own_s, self._own_z = own_s, own_z
+        self._binaries = np.flatnonzero(m.integer)
+        pairs = [(col, enc.leaf_columns[leaf, j + 1]) for enc in (self._own, self._sys)
+                 for (leaf, j), col in enc.leaf_columns.items() if (leaf, j + 1) in enc.leaf_columns]
+        pairs = np.array(pairs, dtype=np.int32).reshape(-1, 2)
+        pairs = pairs[np.isin(pairs[:, 0], self._binaries)]
+        self._shift = (pairs[:, 0].copy(), pairs[:, 1].copy())   # leaf binary at j ← its value at j + 1
         self.num_rows, self.num_cols = m.num_rows, m.num_cols
-        self.num_binaries = int(np.count_nonzero(m.integer))
-        return m.build(time_limit=sc.time_limit_s)
+        self.num_binaries = int(self._binaries.size)
+        gap = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0} if self.exact else None
+        milp = m.build(time_limit=None if self.exact else sc.time_limit_s, options=gap)
+        if self.strategy == "baseline":
+            return milp
+        self._mip_rel_gap = float(milp.getOptionValue("mip_rel_gap")[1])   # what HiGHS calls optimal
+        self._mip_abs_gap = float(milp.getOptionValue("mip_abs_gap")[1])
+        return _Twin(milp, m.build(time_limit=None if self.exact else sc.time_limit_s, options=gap, relaxed=True))
 
-    def _build_own(self, m: encoding.MILP, a: np.ndarray, b: np.ndarray, umax: np.ndarray,
-                   bs: np.ndarray, bz: np.ndarray):
-        """``others = "zero"``: only the own inputs, states and centroid estimate are columns.
+    def _reach_maps(self) -> None:
+        """Precompute the step's reachable box (:meth:`_reach_box`): the unforced trajectory is
+        linear in the initial values, ŝ_l[k] = a_l^k ŝ_l[0] and ζ̂[k] = V^k ζ̂[0] + G[k] ŝ[0] with
+        G[k]_ml = Σ_{q=1..k} (V^{k−q})_ml (a_l^q − a_l^{q−1}); the radius that the planned inputs
+        add is the sum of their impulse responses' magnitudes times u_max (Rs, Rz: (n, K+1))."""
+        n, K = self.sc.n, self.K
+        Vp = np.empty((K + 1, n, n))
+        Vp[0] = np.eye(n)
+        for k in range(1, K + 1):
+            Vp[k] = Vp[k - 1] @ self.V
+        powers = self.a[None, :] ** np.arange(K + 1)[:, None]            # (K+1, n): a_l^k
+        step = powers[1:] - powers[:-1]                                    # q = 1..K
+        G = np.zeros((K + 1, n, n))
+        for k in range(1, K + 1):
+            G[k] = sum(Vp[k - q] * step[q - 1][None, :] for q in range(1, k + 1))
+        Rs, Rz = np.zeros((n, K + 1)), np.zeros((n, K + 1))
+        for l in np.flatnonzero(self.planned):
+            for j in range(K):        # a unit input u_l[j] moves ŝ_l[k] by a_l^(k−1−j) b_l, k > j
+                sh = np.where(np.arange(K + 1) > j, self.a[l] ** np.maximum(np.arange(K + 1) - 1 - j, 0) * self.b[l], 0.0)
+                Rs[l] += np.abs(sh) * self.umax[l]
+                dz = np.diff(sh, prepend=0.0)                              # ŝ_l[k] − ŝ_l[k−1]
+                z = np.array([Vp[k - np.arange(1, k + 1), :, l].T @ dz[1:k + 1] for k in range(K + 1)])
+                Rz += np.abs(z.T) * self.umax[l]
+        self._unforced = (powers, Vp, G)
+        self._radius = (Rs, Rz)
 
-        With the others unforced, ŝ_l[k] = a_l^k ŝ_l[0] for l ≠ i, and unrolling the consensus
-        propagation gives agent i's own row as an affine map of its own planned states:
+    def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray):
+        """Per-step column bounds (lo_s, hi_s, lo_z, hi_z), each (n, K+1, d): the unforced
+        trajectory from this step's initial values ± the radius the planned inputs can add,
+        within the model's global bounds (so every big-M stays valid: bounds only tighten)."""
+        sh = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1]).astype(float)
+        sh[self.i] = s
+        z = np.clip(zeta_hat, -self.bz[0], self.bz[0]).astype(float)
+        powers, Vp, G = self._unforced
+        cs = powers.T[:, :, None] * sh[:, None, :]                                  # (n, K+1, d)
+        cz = np.einsum("knm,md->nkd", Vp, z) + np.einsum("knm,md->nkd", G, sh)
+        Rs, Rz = self._radius
+        gs, gz = self.bs[:, :, None], self.bz[None, :, None]
+        return (np.maximum(cs - Rs[:, :, None], -gs), np.minimum(cs + Rs[:, :, None], gs),
+                np.maximum(cz - Rz[:, :, None], -gz), np.minimum(cz + Rz[:, :, None], gz))
 
-            ζ̂_i[k] = (V^k ζ̂[0])_i + Σ_{l≠i} Σ_{m=1..k} (V^{k−m})_il (a_l^m − a_l^{m−1}) ŝ_l[0]
-                     + Σ_{m=1..k} (V^{k−m})_ii (s[m] − s[m−1]).
+    def _plant(self, m: encoding.MILP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Add the input, state and centroid columns and their rows; return (inputs of the
+        planned agents (l, K, d) in agent order, own states (K+1, d), own ζ̂_i (K+1, d))."""
+        raise NotImplementedError
 
-        So the model holds one row per (k, d) for ζ̂_i (its last sum as coefficients, the rest as
-        the row's right-hand side, set every step) instead of the n(2H)d rows of every ŝ_l and ζ̂_l:
-        its size does not grow with n. The eliminated columns were fixed by the equations, and their
-        bounds (the reachable sets below) are implied, so the feasible set in (u_i, s, ζ̂_i) and
-        the optimum are those of the full model. Column bounds and big-M are as in the full model.
+    def _set_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
+        """Put the step's initial values (clipped to the model's bounds) into the model, and
+        bound the later states by :meth:`_reach_box`."""
+        raise NotImplementedError
+
+    def _margin(self, t: int, certifiable: bool) -> Callable[[int, int], float]:
+        """margin(leaf, j) of the system spec at absolute step t.
+
+        ``j`` indexes the signal [past | plan], so plan step k = j − (H − 1). The past is not
+        certified (it happened) and needs only to have held (margin 0); the plan's samples need
+        r_min, and, when ``certifiable``, the confidence offsets (+inf where a leaf cannot reach
+        its offset: it may not be used there).
         """
-        n, K, d, i = self.sc.n, self.K, self.sc.dim, self.i
-        U = m.add_vars(K * d, -umax[i], umax[i]).reshape(K, d)
-        S = m.add_vars((K + 1) * d, -np.repeat(bs[i], d), np.repeat(bs[i], d)).reshape(K + 1, d)
-        Z = m.add_vars((K + 1) * d, -np.repeat(bz, d), np.repeat(bz, d)).reshape(K + 1, d)
+        P, r_min = self.H - 1, self.sc.system_r_min
+        offset = self._offsets(t) if certifiable else None
+
+        def margin(leaf: int, j: int) -> float:
+            k = j - P
+            if k < 0:
+                return 0.0   # the past: what the realised ζ_i did, not a depth it can still reach
+            if offset is None:
+                return r_min
+            return offset[leaf, k] if offset[leaf, k] <= self.depths[leaf] else math.inf
+        return margin
+
+    def _offsets(self, t: int) -> dict[tuple[int, int], float]:
+        """The confidence offset max(r_min, m) of every (leaf, plan step k) at absolute step t."""
+        if self._offsets_at[0] != t:
+            out = {}
+            for leaf, g in self.gammas.items():
+                m = np.maximum(self.sc.system_r_min, error_bound.predicate_margin(self._rho_from(t), g, self.rule))
+                out.update(((leaf, k), float(v)) for k, v in enumerate(m))
+            self._offsets_at = (t, out)
+        return self._offsets_at[1]
+
+    def _rho_from(self, t: int) -> np.ndarray:
+        """ρ[t + k] for the plan steps k = 0..2H (the last row repeated past the end)."""
+        return self.rho[np.minimum(t + np.arange(self.K + 1), len(self.rho) - 1)]
+
+    def _certifiable(self, t: int) -> bool:
+        """Whether the offsets at t can be met at every start of the plan (THEORY §4). It
+        depends only on which (leaf, k) can reach their offset, so it is computed once per
+        pattern."""
+        offset = self._offsets(t)
+        pattern = frozenset(key for key, m in offset.items() if m <= self.depths[key[0]])
+        if pattern not in self._possible:
+            self._possible[pattern] = all(
+                certificate.possible(self.phi_s, lambda leaf, k: (leaf, k) in pattern, j) for j in range(self.H))
+        return self._possible[pattern]
+
+    # -- step -------------------------------------------------------------------------------
+
+    def problem(self, t: int, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> StepProblem:
+        """The problem :meth:`make_step` would solve at absolute step ``t`` from the own state
+        ``s`` (d,), the KF means ``s_hat`` (n, d) and the consensus copy ``zeta_hat`` (n, d)."""
+        s, s_hat, zeta_hat = (np.array(v, dtype=float) for v in (s, s_hat, zeta_hat))
+        P, d = self.H - 1, self.sc.dim
+        past = self.history[-P:] if P else []
+        pad = [(s, zeta_hat[self.i])] * (P - len(past))   # before t = 0: no enforced start reads it
+        fixed = pad + past
+        past_s = np.array([f[0] for f in fixed], float).reshape(P, d)
+        past_z = np.array([f[1] for f in fixed], float).reshape(P, d)
+        with_past = tuple(range(max(0, P - t), P + self.H))   # starts at absolute times >= 0
+        from_now = tuple(range(P, P + self.H))
+        uncertified = self._margin(t, False)
+        attempts = []
+        if self._certifiable(t):
+            attempts.append(Attempt(self._margin(t, True), True, with_past, None))
+            attempts.append(Attempt(uncertified, False, with_past, "certificate not reachable"))
+        else:
+            attempts.append(Attempt(uncertified, False, with_past, None))
+        attempts.append(Attempt(uncertified, False, from_now, "past obligations dropped"))
+        return StepProblem(t, s, s_hat, zeta_hat, past_s, past_z, tuple(attempts))
+
+    def make_step(self, t: int, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> Plan:
+        """Plan at absolute step ``t`` (arguments as in :meth:`problem`) and remember the step's
+        own state and ζ_i as the past of the next steps; return the :class:`Plan`."""
+        problem = self.problem(t, s, s_hat, zeta_hat)
+        plan = self.solve(problem)
+        P = self.H - 1
+        self.history = (self.history + [(problem.s, problem.zeta_hat[self.i])])[-max(P, 1):]
+        return plan
+
+    def solve(self, problem: StepProblem) -> Plan:
+        """Solve ``problem`` in the model (its attempts in order) and return the :class:`Plan`;
+        the plan becomes the fallback and MIP start of the next solve."""
+        h, d, K = self.highs, self.sc.dim, self.K
+        s = problem.s
+        self._set_initial(s, problem.s_hat, problem.zeta_hat)
+        if self.H > 1:
+            ps = np.clip(problem.past_s, -self.sc.bound, self.sc.bound).ravel()
+            pz = np.clip(problem.past_z, -self.bz[0], self.bz[0]).ravel()
+            cols = np.concatenate([self.past_s.ravel(), self.past_z.ravel()]).astype(np.int32)
+            vals = np.concatenate([ps, pz])
+            h.changeColsBounds(len(cols), cols, vals, vals)
+
+        t0 = time.perf_counter()
+        solves = 0
+        for index, attempt in enumerate(problem.attempts):
+            self._sys.set_margin(h, attempt.margin)
+            self._own.set_starts(h, attempt.starts)
+            self._sys.set_starts(h, attempt.starts)
+            result, n = self._solve_rounds()
+            solves += n
+            if result.has_solution:
+                break
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        certifiable = attempt.certifiable
+
+        n_agents = self.sc.n
+        all_inputs = np.zeros((n_agents, K, d))
+        if result.has_solution:
+            x = result.x
+            all_inputs[self.planned] = x[self._inputs]
+            inputs = all_inputs[self.i]
+            states = x[self._own_s]
+            centroid = x[self._own_z]
+            fallback = None if result.status == "optimal" else f"HiGHS {result.status}: incumbent used"
+            status = result.status if attempt.note is None else f"{result.status} ({attempt.note})"
+            objective = float(result.objective)
+            self._previous_x = x
+        else:
+            if self.previous is not None:
+                inputs = np.vstack([self.previous[1:], np.zeros((1, d))])
+                fallback = f"HiGHS {result.status}: shifted previous plan"
+            else:
+                inputs = np.zeros((K, d))
+                fallback = f"HiGHS {result.status}: safe default u = 0"
+            all_inputs[self.i] = inputs
+            states = self._rollout(s, inputs)
+            centroid = np.full((K + 1, d), np.nan)
+            objective = math.nan
+            certifiable = False
+            status = result.status
+            self._previous_x = None
+        self.previous = inputs
+        robustness = float(self.me.formula.robustness_trace(states[:self.me.formula.horizon])[0])   # at j = 0
+        confidence = self._confidence(problem.t, centroid) if result.has_solution else 0.0
+        return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=centroid,
+                    status=status, fallback=fallback, certified=bool(certifiable and result.has_solution),
+                    confidence=confidence, robustness=robustness, objective=objective, solve_ms=solve_ms,
+                    all_inputs=all_inputs, milp_solves=solves, problem=problem,
+                    attempt=index)
+
+    def _solve_rounds(self) -> tuple[encoding.SolveResult, int]:
+        """Solve, adding violated tangent cuts until the cost is within h²/4 per scalar; return
+        the result and how many MILP solves it took."""
+        if self.strategy == "baseline":
+            solves = 0
+            while True:
+                result = encoding.solve(self.highs)
+                solves += 1
+                if self._cuts is None or not result.has_solution or not self._cuts.separate(self.highs, result.x):
+                    return result, solves
+        return self._solve_lp_first()
+
+    def _solve_lp_first(self) -> tuple[encoding.SolveResult, int]:
+        """The ``"lp-first"`` rounds (module docstring). After a MILP solve that needed new cuts,
+        the cuts are first converged with its binaries fixed, on the LP (hot-started pivots,
+        not MILP solves), and that point is the next MILP's start: usually one more MILP solve
+        closes the step, instead of one per round of cuts."""
+        twin, solves = self.highs, 0
+        start = None
+        while True:
+            result = encoding.solve(twin.lp)
+            if result.status == "infeasible":
+                return result, solves              # the relaxation is infeasible: so is the MILP
+            if result.status == "optimal" and not self._integral(result.x):
+                result = self._truth_fixed(result)
+            if not (result.status == "optimal" and self._integral(result.x)):
+                start = start or self._shifted_start()
+                if start is not None:
+                    twin.milp.setSolution(len(start[0]), start[0], start[1])
+                result = encoding.solve(twin.milp)
+                solves += 1
+            if self._cuts is None or not result.has_solution or not self._cuts.separate(twin, result.x):
+                return result, solves
+            x = self._converge_cuts(result.x)
+            start = (np.arange(x.size, dtype=np.int32), x)
+
+    def _truth_fixed(self, relaxed: encoding.SolveResult) -> encoding.SolveResult:
+        """The relaxation's optimum with its predicate indicators fixed to their truth values
+        on its signal (:meth:`FormulaEncoding.indicator_values`), re-solved as an LP: returned
+        when it is integral and its cost is the relaxation's within HiGHS' MIP gap (then it is
+        a MILP optimum: the relaxation's cost is a lower bound); else ``relaxed``."""
+        lp = self.highs.lp
+        parts = [enc.indicator_values(relaxed.x) for enc in (self._own, self._sys)]
+        cols = np.concatenate([c for c, _ in parts])
+        vals = np.concatenate([v for _, v in parts])
+        keep = np.isin(cols, self._binaries)
+        cols, vals = cols[keep], vals[keep]
+        if not cols.size:
+            return relaxed
+        _, _, _, lower, upper, _ = lp.getCols(cols.size, cols)
+        vals = np.clip(vals, lower, upper)
+        lp.changeColsBounds(cols.size, cols, vals, vals)
+        try:
+            fixed = encoding.solve(lp)
+        finally:
+            lp.changeColsBounds(cols.size, cols, lower, upper)
+        if fixed.status != "optimal" or not self._integral(fixed.x):
+            return relaxed
+        gap = max(self._mip_abs_gap, self._mip_rel_gap * abs(fixed.objective))
+        if fixed.objective - relaxed.objective > gap:
+            return relaxed
+        return fixed
+
+    def _converge_cuts(self, x: np.ndarray) -> np.ndarray:
+        """Fix the binaries at their values in ``x`` and add cuts on the LP until none is
+        violated; return that LP's solution (a feasible point of the MILP with every cut)."""
+        lp, b = self.highs.lp, self._binaries.astype(np.int32)
+        _, _, _, lower, upper, _ = lp.getCols(b.size, b)
+        fixed = np.clip(np.round(x[b]), lower, upper)
+        lp.changeColsBounds(b.size, b, fixed, fixed)
+        try:
+            while True:
+                result = encoding.solve(lp)
+                if not result.has_solution or not self._cuts.separate(self.highs, result.x):
+                    break
+        finally:
+            lp.changeColsBounds(b.size, b, lower, upper)
+        return result.x if result.has_solution else x
+
+    def _integral(self, x: np.ndarray) -> bool:
+        z = x[self._binaries]
+        return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
+
+    def _shifted_start(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The previous solution's leaf binaries one step on (the value at signal index j + 1 as
+        the one at j): a partial MIP start, which HiGHS completes or drops."""
+        if self._previous_x is None or not self._shift[0].size:
+            return None
+        return self._shift[0], np.round(self._previous_x[self._shift[1]])
+
+    def _rollout(self, s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        out = [s]
+        for u in inputs:
+            out.append(self.me.a * out[-1] + self.me.b * u)
+        return np.array(out)
+
+    def _confidence(self, t: int, centroid: np.ndarray) -> float:
+        """Lower bound on P(η ⊨ φ_s at t) if ζ̂_i follows the plan (THEORY §4 caveat: only j = 0 is realised)."""
+        rho = self._rho_from(t)
+        table = [error_bound.confidence_from_margin(leaf.robustness_trace(centroid), rho, self.rule)
+                 for leaf in self.phi_s.leaves()]
+
+        def p(leaf: int, k: int) -> float:
+            return float(table[leaf][k]) if k < len(centroid) else 0.0   # beyond the plan: depth −inf
+
+        return float(certificate.lower_bound(self.phi_s, p, 0))
+
+
+class CooperativeController(Controller):
+    """Every agent's inputs, predicted states ŝ_l and consensus copy ζ̂_l are columns (the paper's
+    notation): the model grows with n."""
+
+    def _plant(self, m: encoding.MILP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n, K, d, a, b = self.sc.n, self.K, self.sc.dim, self.a, self.b
+        ub_u = np.repeat(self.umax[:, None, None], K, axis=1).repeat(d, axis=2)
+        U = m.add_vars(n * K * d, -ub_u.ravel(), ub_u.ravel()).reshape(n, K, d)
+
+        # predicted states SH[l, k, d] (own row = the true planned state), consensus copy Z[l, k, d]
+        SH = np.empty((n, K + 1, d), dtype=int)
+        for l in range(n):
+            lim = np.repeat(self.bs[l][:, None], d, axis=1).ravel()
+            SH[l] = m.add_vars((K + 1) * d, -lim, lim).reshape(K + 1, d)
+        bz = np.tile(np.repeat(self.bz, d), n)
+        Z = m.add_vars(n * (K + 1) * d, -bz, bz).reshape(n, K + 1, d)
+
+        rows, cols, vals = [], [], []
+        r = 0
+        for l in range(n):
+            for k in range(K):
+                for c in range(d):   # ŝ_l[k+1] − a_l ŝ_l[k] − b_l u_l[k] = 0
+                    rows += [r, r, r]; cols += [SH[l, k + 1, c], SH[l, k, c], U[l, k, c]]
+                    vals += [1.0, -a[l], -b[l]]; r += 1
+        nz = np.nonzero(self.V)
+        for k in range(K):
+            for l in range(n):
+                sel = nz[1][nz[0] == l]
+                for c in range(d):   # ζ̂_l[k+1] − Σ_m V_lm ζ̂_m[k] − ŝ_l[k+1] + ŝ_l[k] = 0
+                    rows += [r] * (3 + len(sel)); cols += [Z[l, k + 1, c], SH[l, k + 1, c], SH[l, k, c]]
+                    cols += list(Z[sel, k, c]); vals += [1.0, -1.0, 1.0] + list(-self.V[l, sel]); r += 1
+        m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        self._SH, self._Z = SH, Z
+        return U, SH[self.i], Z[self.i]
+
+    def _set_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
+        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
+        cols = np.concatenate([self._SH.ravel(), self._Z.ravel()]).astype(np.int32)
+        lo, hi = np.concatenate([lo_s.ravel(), lo_z.ravel()]), np.concatenate([hi_s.ravel(), hi_z.ravel()])
+        self.highs.changeColsBounds(len(cols), cols, lo, hi)
+
+
+class OwnController(Controller):
+    """``others = "zero"``: only the own inputs, states and centroid estimate are columns.
+
+    With the others unforced, ŝ_l[k] = a_l^k ŝ_l[0] for l ≠ i, and unrolling the consensus
+    propagation gives agent i's own row as an affine map of its own planned states:
+
+        ζ̂_i[k] = (V^k ζ̂[0])_i + Σ_{l≠i} Σ_{m=1..k} (V^{k−m})_il (a_l^m − a_l^{m−1}) ŝ_l[0]
+                 + Σ_{m=1..k} (V^{k−m})_ii (s[m] − s[m−1]).
+
+    So the model holds one row per (k, d) for ζ̂_i (its last sum as coefficients, the rest as
+    the row's right-hand side, set every step) instead of the n(2H)d rows of every ŝ_l and ζ̂_l:
+    its size does not grow with n. The eliminated columns were fixed by the equations, and their
+    bounds (the reachable sets) are implied, so the feasible set in (u_i, s, ζ̂_i) and the
+    optimum are those of the full model. Column bounds and big-M are as in the full model.
+    """
+
+    def _plant(self, m: encoding.MILP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n, K, d, i, a, b = self.sc.n, self.K, self.sc.dim, self.i, self.a, self.b
+        U = m.add_vars(K * d, -self.umax[i], self.umax[i]).reshape(K, d)
+        S = m.add_vars((K + 1) * d, -np.repeat(self.bs[i], d), np.repeat(self.bs[i], d)).reshape(K + 1, d)
+        Z = m.add_vars((K + 1) * d, -np.repeat(self.bz, d), np.repeat(self.bz, d)).reshape(K + 1, d)
         rows, cols, vals = [], [], []
         r = 0
         for k in range(K):
@@ -218,150 +645,20 @@ class Controller:
         gain = (powers[1:] - powers[:-1]) * (np.arange(n) != i)                # (K, n), m = 1..K
         G = np.array([sum(Vp[k - mm, i] * gain[mm - 1] for mm in range(1, k + 1)) for k in range(1, K + 1)])
         self._zero_maps = (Vp[1:, i], G)                                       # two (K, n) matrices
-        return U, S, Z
+        return U[None], S, Z
 
-    def _set_own_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
-        """``others = "zero"``: fix s[0] and ζ̂_i[0], and set the affine map's constants."""
+    def _set_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
+        """Fix s[0] and ζ̂_i[0], bound the later ones by this step's reachable box, and set the
+        affine map's constants."""
         h, i = self.highs, self.i
         shat0 = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1])
         zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
-        cols = np.concatenate([self._own_s[0], self._own_z[0]]).astype(np.int32)
-        vals = np.concatenate([s, zeta0[i]])
-        h.changeColsBounds(len(cols), cols, vals, vals)
+        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
+        cols = np.concatenate([self._own_s.ravel(), self._own_z.ravel()]).astype(np.int32)
+        h.changeColsBounds(len(cols), cols, np.concatenate([lo_s[i].ravel(), lo_z[i].ravel()]),
+                           np.concatenate([hi_s[i].ravel(), hi_z[i].ravel()]))
         Vz, G = self._zero_maps
         rhs = (Vz @ zeta0 + G @ shat0).ravel()                                 # (K, d), k-major like the rows
         rows = self._zero_rows.astype(np.int32)
         if h.changeRowsBounds(len(rows), rows, rhs, rhs) != highspy.HighsStatus.kOk:
             raise RuntimeError("HiGHS rejected the consensus map's constants")
-
-    def _margins(self, t: int, certify: bool = True):
-        """(margin(leaf, j), certifiable) for the system spec at absolute step t.
-
-        ``j`` indexes the signal [past | plan], so plan step k = j − (H − 1). The past is not
-        certified (it happened) and needs only to have held (margin 0); the plan's samples need
-        r_min, and the confidence offsets when the certificate is possible for every start in
-        [t, t + H − 1].
-        """
-        P, rho, r_min = self.H - 1, self.rho, self.sc.system_r_min
-        offset = {}
-        for leaf, g in self.gammas.items():
-            for k in range(self.K + 1):
-                rk = rho[min(t + k, len(rho) - 1)]
-                offset[leaf, k] = max(r_min, float(error_bound.predicate_margin(rk, g, self.rule)))
-
-        def ok(leaf: int, k: int) -> bool:
-            return offset[leaf, k] <= self.depths[leaf]
-
-        certifiable = certify and all(certificate.possible(self.phi_s, ok, j) for j in range(self.H))
-
-        def margin(leaf: int, j: int) -> float:
-            k = j - P
-            if k < 0:
-                return 0.0   # the past: what the realised ζ_i did, not a depth it can still reach
-            if not certifiable:
-                return r_min
-            return offset[leaf, k] if ok(leaf, k) else math.inf
-        return margin, certifiable
-
-    # -- step -------------------------------------------------------------------------------
-
-    def make_step(self, t: int, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> Plan:
-        """Plan at absolute step ``t`` from the own state ``s`` (d,), the KF means ``s_hat`` (n, d)
-        and the consensus copy ``zeta_hat`` (n, d); return the :class:`Plan`."""
-        h, n, d = self.highs, self.sc.n, self.sc.dim
-        if self.SH is None:   # others = "zero": the own columns and the map's constants
-            self._set_own_initial(np.asarray(s, float), np.asarray(s_hat, float), np.asarray(zeta_hat, float))
-        else:
-            init_cols, init_vals = [self.SH[self.i, 0]], [np.asarray(s, float)]
-            for l in range(n):
-                if l != self.i:
-                    init_cols.append(self.SH[l, 0])
-                    init_vals.append(np.clip(s_hat[l], -self.bs[l, 0], self.bs[l, 0]))
-            init_cols.append(self.Z[:, 0].reshape(-1))
-            init_vals.append(np.clip(np.asarray(zeta_hat, float), -self.bz[0], self.bz[0]).reshape(-1))
-            cols = np.concatenate([np.ravel(c) for c in init_cols]).astype(np.int32)
-            vals = np.concatenate([np.ravel(v) for v in init_vals])
-            h.changeColsBounds(len(cols), cols, vals, vals)
-
-        P = self.H - 1
-        past = self.history[-P:] if P else []
-        pad = [(np.clip(np.asarray(s, float), -self.sc.bound, self.sc.bound), np.asarray(zeta_hat[self.i], float))] \
-            * (P - len(past))      # before t = 0: any value in bounds; no enforced start reads it
-        fixed = pad + past
-        if P:
-            ps = np.clip(np.array([f[0] for f in fixed]), -self.sc.bound, self.sc.bound).ravel()
-            pz = np.clip(np.array([f[1] for f in fixed]), -self.bz[0], self.bz[0]).ravel()
-            cols = np.concatenate([self.past_s.ravel(), self.past_z.ravel()]).astype(np.int32)
-            vals = np.concatenate([ps, pz])
-            h.changeColsBounds(len(cols), cols, vals, vals)
-        from_now = range(P, P + self.H)
-        with_past = range(max(0, P - t), P + self.H)   # starts at absolute times >= 0
-
-        margin, certifiable = self._margins(t)
-        t0 = time.perf_counter()
-        attempts = [(margin, certifiable, with_past, None)]
-        if certifiable:
-            attempts.append((self._margins(t, certify=False)[0], False, with_past, "certificate not reachable"))
-        attempts.append((attempts[-1][0], False, from_now, "past obligations dropped"))
-        note = None
-        for margin, certifiable, starts, note in attempts:
-            self._sys.set_margin(h, margin)
-            self._own.set_starts(h, starts)
-            self._sys.set_starts(h, starts)
-            result = self._solve()
-            if result.has_solution:
-                break
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        self.history = (self.history + [(np.asarray(s, float), np.asarray(zeta_hat[self.i], float))])[-max(P, 1):]
-
-        K = self.K
-        if result.has_solution:
-            x = result.x
-            inputs = x[self._own_u]
-            states = x[self._own_s]
-            centroid = x[self._own_z]
-            fallback = None if result.status == "optimal" else f"HiGHS {result.status}: incumbent used"
-            status = result.status if note is None else f"{result.status} ({note})"
-            self.previous = inputs
-            objective = float(result.objective)
-        else:
-            if self.previous is not None:
-                inputs = np.vstack([self.previous[1:], np.zeros((1, d))])
-                fallback = f"HiGHS {result.status}: shifted previous plan"
-            else:
-                inputs = np.zeros((K, d))
-                fallback = f"HiGHS {result.status}: safe default u = 0"
-            self.previous = inputs
-            states = self._rollout(np.asarray(s, float), inputs)
-            centroid = np.full((K + 1, d), np.nan)
-            objective = math.nan
-            certifiable = False
-            status = result.status
-        robustness = float(self.me.formula.robustness(states, 0))
-        confidence = self._confidence(t, centroid) if result.has_solution else 0.0
-        return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=centroid,
-                    status=status, fallback=fallback, certified=bool(certifiable and result.has_solution),
-                    confidence=confidence, robustness=robustness, objective=objective, solve_ms=solve_ms)
-
-    def _solve(self) -> encoding.SolveResult:
-        """Solve, adding violated tangent cuts until the cost is within h²/4 per scalar."""
-        while True:
-            result = encoding.solve(self.highs)
-            if self._cuts is None or not result.has_solution or not self._cuts.separate(self.highs, result.x):
-                return result
-
-    def _rollout(self, s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        out = [s]
-        for u in inputs:
-            out.append(self.me.a * out[-1] + self.me.b * u)
-        return np.array(out)
-
-    def _confidence(self, t: int, centroid: np.ndarray) -> float:
-        """Lower bound on P(η ⊨ φ_s at t) if ζ̂_i follows the plan (THEORY §4 caveat: only j = 0 is realised)."""
-        leaves = self.phi_s.leaves()
-
-        def p(leaf: int, k: int) -> float:
-            depth = float(leaves[leaf].robustness(centroid, k)) if k < len(centroid) else -math.inf
-            return error_bound.confidence_from_margin(depth, self.rho[min(t + k, len(self.rho) - 1)], self.rule)
-
-        return float(certificate.lower_bound(self.phi_s, p, 0))

@@ -254,9 +254,12 @@ class MILP:
         return sp.csc_array((v, (r, c)), shape=(self.num_rows, self.num_cols))
 
     def build(
-        self, time_limit: float | None = None, options: Mapping[str, object] | None = None
+        self, time_limit: float | None = None, options: Mapping[str, object] | None = None,
+        relaxed: bool = False,
     ) -> highspy.Highs:
-        """A ``highspy.Highs`` holding this model, passed in one ``passModel`` call."""
+        """A ``highspy.Highs`` holding this model, passed in one ``passModel`` call; with
+        ``relaxed``, its LP relaxation (every column continuous, integer columns keep their
+        bounds)."""
         A = self.matrix()
         lp = highspy.HighsLp()
         lp.num_col_, lp.num_row_ = self.num_cols, self.num_rows
@@ -267,7 +270,7 @@ class MILP:
         lp.a_matrix_.start_ = A.indptr.astype(np.int32)
         lp.a_matrix_.index_ = A.indices.astype(np.int32)
         lp.a_matrix_.value_ = A.data
-        if self._integer.any():
+        if self._integer.any() and not relaxed:
             kinds = (highspy.HighsVarType.kContinuous, highspy.HighsVarType.kInteger)
             lp.integrality_ = [kinds[int(flag)] for flag in self._integer]
         highs = highspy.Highs()
@@ -375,6 +378,8 @@ class _FaceRows:
     norm: np.ndarray  # ‖a‖
     b: np.ndarray
     xmax: np.ndarray  # max of a·x over the columns' bounds (+inf if a bound is infinite)
+    cols: np.ndarray  # (rows, w) the signal columns of a, padded with column 0
+    coef: np.ndarray  # (rows, w) their coefficients, padded with 0
 
     def coefficients(self, margins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M, row upper bound) of every row, given the margin of every (leaf, time).
@@ -445,23 +450,44 @@ class FormulaEncoding:
 
     def set_margin(self, highs: highspy.Highs, margin: Margin) -> None:
         """Change every margin of the model already in ``highs`` in place: predicate row
-        bounds, their big-M coefficients, and the bounds of pruned leaves."""
+        bounds, their big-M coefficients, and the bounds of pruned leaves. Only what differs
+        from the margins in the model is sent to HiGHS."""
         fn = _margin_function(margin)
         margins = np.array([fn(leaf, k) for leaf, k in self.leaf_columns], dtype=float)
+        changed = margins != self._margins
+        if not changed.any():
+            return
         faces = self._faces
         big_m, upper = faces.coefficients(margins)
         ok = highspy.HighsStatus.kOk
-        n = faces.rows.size
-        if n and highs.changeRowsBounds(n, faces.rows, np.full(n, -math.inf), upper) != ok:
+        sel = np.flatnonzero(changed[faces.leaf])
+        rows = faces.rows[sel]
+        if rows.size and highs.changeRowsBounds(rows.size, rows, np.full(rows.size, -math.inf), upper[sel]) != ok:
             raise RuntimeError("HiGHS rejected the new row bounds")
-        for row, col, m in zip(faces.rows.tolist(), faces.z.tolist(), big_m.tolist()):
+        for row, col, m in zip(rows.tolist(), faces.z[sel].tolist(), big_m[sel].tolist()):
             if highs.changeCoeff(row, col, m) != ok:
                 raise RuntimeError(f"HiGHS rejected the coefficient at ({row}, {col})")
-        cols = np.fromiter(self.leaf_columns.values(), dtype=np.int32, count=len(self.leaf_columns))
-        ub = np.where(np.isinf(margins), 0.0, self._leaf_upper)
+        entries = np.flatnonzero(changed)
+        cols = np.fromiter(self.leaf_columns.values(), dtype=np.int32, count=len(self.leaf_columns))[entries]
+        ub = np.where(np.isinf(margins[entries]), 0.0, self._leaf_upper[entries])
         if cols.size and highs.changeColsBounds(cols.size, cols, np.zeros(cols.size), ub) != ok:
             raise RuntimeError("HiGHS rejected the new column bounds")
         self._margins = margins
+
+    def indicator_values(self, x: np.ndarray, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+        """(columns, values): every predicate indicator set to the truth, on the signal in ``x``,
+        of the faces it switches (a·x <= b − r‖a‖ within ``tol``, at the current margins).
+
+        This is the assignment of the completeness argument (module docstring): if the signal
+        meets the formula with its margins, these indicators and the truth values of the other
+        nodes satisfy every row. The controller fixes them to turn an LP point into a MILP one."""
+        f = self._faces
+        r = self._margins[f.leaf]
+        holds = np.isfinite(r) & (np.sum(f.coef * x[f.cols], axis=1) <= f.b - np.where(np.isfinite(r), r, 0.0) * f.norm + tol)
+        cols, first = np.unique(f.z, return_inverse=True)
+        values = np.ones(cols.size)
+        np.minimum.at(values, first, holds.astype(float))   # an indicator holds iff all its faces do
+        return cols.astype(np.int32), values
 
 
 class _Encoder:
@@ -492,6 +518,7 @@ class _Encoder:
         self.leaf_margin: list[float] = []
         # One entry per predicate row: (row, z column, leaf key, ‖a‖, b, max a·x over the bounds).
         self.faces: list[tuple[int, int, int, float, float, float]] = []
+        self.face_terms: list[tuple[np.ndarray, np.ndarray]] = []   # (columns, coefficients) of a
 
     def _number(self, node: Formula) -> int:
         pos = len(self.nodes)
@@ -615,6 +642,7 @@ class _Encoder:
             xmax = float(np.sum(np.maximum(coef * self.col_lb[cols], coef * self.col_ub[cols])))
             r_row = self.row([(int(c), float(v)) for c, v in zip(cols, coef)], -math.inf, math.inf)
             self.faces.append((r_row, y, key, float(np.linalg.norm(a)), float(b), xmax))
+            self.face_terms.append((cols, coef))
         return z
 
     def finish(self, nnf: Formula, starts: tuple[int, ...], roots: dict[int, int]) -> FormulaEncoding:
@@ -623,6 +651,11 @@ class _Encoder:
         binaries = np.array(list(self.binary), dtype=np.int64)
         self.milp.set_integer(binaries)
         face = np.array(self.faces, dtype=float).reshape(-1, 6)
+        width = max((c.size for c, _ in self.face_terms), default=0)
+        face_cols = np.zeros((len(self.face_terms), width), dtype=np.int64)
+        face_coef = np.zeros((len(self.face_terms), width))
+        for k, (c, v) in enumerate(self.face_terms):
+            face_cols[k, : c.size], face_coef[k, : c.size] = c, v
         local_rows = face[:, 0].astype(np.int64)
         faces = _FaceRows(
             rows=(self.milp.num_rows + local_rows).astype(np.int32),
@@ -631,6 +664,8 @@ class _Encoder:
             norm=face[:, 3],
             b=face[:, 4],
             xmax=face[:, 5],
+            cols=face_cols,
+            coef=face_coef,
         )
         margins = np.array(self.leaf_margin, dtype=float)
         big_m, upper = faces.coefficients(margins)

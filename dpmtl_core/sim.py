@@ -43,13 +43,20 @@ def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
 
 
 def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
-             on_step: Callable[[int, list[StepRecord]], None] | None = None) -> RunResult:
-    """Run ``scenario`` (optionally with another length or seed) in this process."""
+             on_step: Callable[[int, list[StepRecord]], None] | None = None,
+             strategy: str = "lp-first",
+             on_core: Callable[[AgentCore], None] | None = None) -> RunResult:
+    """Run ``scenario`` (optionally with another length or seed) in this process.
+
+    ``on_step(t, records)`` is called after every step, and ``on_core(core)`` after each agent's
+    step with its core, for tools that look inside (``core.plan`` is the plan, and
+    ``core.plan.problem`` the controller's problem, of that step); ``strategy`` is the
+    controllers' solve strategy (:data:`dpmtl_core.controller.STRATEGIES`)."""
     if steps is not None or seed is not None:
         scenario = scenario.with_run(steps=steps, seed=seed)
     start = time.perf_counter()
     setup = Setup.of(scenario)
-    cores = {a.id: AgentCore(scenario, a.id, setup) for a in scenario.agents}
+    cores = {a.id: AgentCore(scenario, a.id, setup, strategy=strategy) for a in scenario.agents}
     records: list[StepRecord] = []
     events: list[Event] = []
     counts = {"published": 0, "gossip": 0, "rejected": 0}
@@ -68,6 +75,8 @@ def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = No
                 raise RuntimeError(f"step {t}: agent {i} is still waiting for {sorted(core.waiting_for)}")
             step.append(core.finish_step())
             events.extend(core.take_events())
+            if on_core is not None:
+                on_core(core)
         records.extend(step)
         if on_step is not None:
             on_step(t, step)

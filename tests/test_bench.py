@@ -16,7 +16,7 @@ import pytest
 from agents import bench
 from dpmtl_core import scenario, sim
 from dpmtl_core.agent_core import Setup
-from dpmtl_core.controller import Controller
+from dpmtl_core.controller import make_controller
 
 REPO = Path(__file__).resolve().parent.parent
 QUICK_TIMEOUT_S = 900.0   # the quick bench takes under two minutes on two idle cores
@@ -101,7 +101,7 @@ def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
     sc = run["scenario"]
     t, s, s_hat, zeta = run["inputs"][0]
     setup = Setup.of(sc)
-    ctrl = Controller(sc, 1, setup.design.V, setup.rho)
+    ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
     problem = base.problem_of(ctrl, t, s, s_hat, zeta)
     plan = ctrl.make_step(t, s, s_hat, zeta)
     assert plan.status == "optimal"
@@ -137,7 +137,7 @@ def test_zero_model_size_does_not_grow_with_n():
         sc = scenario.swarm(n, graph, rows=rows)
         assert sc.others == "zero"
         setup = Setup.of(sc)
-        c = Controller(sc, 1, setup.design.V, setup.rho)
+        c = make_controller(sc, 1, setup.design.V, setup.rho)
         sizes.add((c.num_rows, c.num_cols, c.num_binaries))
     assert len(sizes) == 1
 
@@ -150,7 +150,7 @@ def test_zero_model_has_the_full_models_optimum():
     sc = scenario.swarm(6, "grid", rows=2)
     setup = Setup.of(sc)
     t, s, s_hat, zeta = bench.t0_inputs(sc, setup, agent=2)
-    ctrl = Controller(sc, 2, setup.design.V, setup.rho)
+    ctrl = make_controller(sc, 2, setup.design.V, setup.rho)
     problem = base.problem_of(ctrl, t, s, s_hat, zeta)
     plan = ctrl.make_step(t, s, s_hat, zeta)
     res = base.solve(problem)
@@ -172,7 +172,7 @@ def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion(make):
     (with a ≠ 1 the others' unforced states move, so the map's constants carry their increments)."""
     sc = make()
     setup, (t, s, s_hat, zeta) = _t0(sc)
-    ctrl = Controller(sc, 1, setup.design.V, setup.rho)
+    ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
     plan = ctrl.make_step(t, s, s_hat, zeta)
     V, a = setup.design.V, np.array([ag.a for ag in sc.agents])
     shat = np.array(s_hat, float)

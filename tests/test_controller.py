@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from dpmtl_core import scenario
+from dpmtl_core import encoding, scenario, sim
 from dpmtl_core.agent_core import Setup
-from dpmtl_core.controller import Controller, reach_bounds
+from dpmtl_core.controller import Controller, make_controller, reach_bounds
 
 
 def _one_agent(formula: str, initial=(-1.0, -1.0), u_max=2.0, regions=None, steps=40, **controller):
@@ -47,7 +47,7 @@ def test_quadrant_minimum_energy_steady_state():
     the tangent-cut cost of one stage is 2 · 0.809375 with 33 cut points on [−2, 2]."""
     sc = _one_agent("G[0,15) in(Q3)")
     setup = Setup.of(sc)
-    c = Controller(sc, 1, setup.design.V, setup.rho)
+    c = make_controller(sc, 1, setup.design.V, setup.rho)
     plans = _steps(c, sc, 6)
     last = plans[-1]
     np.testing.assert_allclose(last.u, [-0.9, -0.9], atol=0.07)     # within one cut spacing
@@ -58,20 +58,24 @@ def test_quadrant_minimum_energy_steady_state():
     assert last.robustness == pytest.approx(0.1, abs=1e-6)
 
 
-def test_update_in_place_equals_rebuild():
+@pytest.mark.parametrize("strategy", ["baseline", "lp-first"])
+def test_update_in_place_equals_rebuild(strategy):
+    """A model updated in place solves the problem a fresh model solves, to the same cost. The
+    plans may differ where the optimum is tied (the kept model holds more lazy cuts, and
+    ``lp-first`` starts from the basis the previous step left)."""
     sc = scenario.load("case_study")
     setup = Setup.of(sc)
-    kept = Controller(sc, 3, setup.design.V, setup.rho)
+    kept = make_controller(sc, 3, setup.design.V, setup.rho, strategy)
     s = np.array(sc.agents[2].initial)
     s_hat = np.array([a.initial for a in sc.agents])
     zeta = s_hat + np.array([[1.0, -2.0], [0.5, 0.5], [0.0, 0.0], [-3.0, 1.0]])
     for t in range(3):
-        fresh = Controller(sc, 3, setup.design.V, setup.rho)
-        fresh.history = list(kept.history)
-        fresh.previous = kept.previous
-        a, b = kept.make_step(t, s, s_hat, zeta), fresh.make_step(t, s, s_hat, zeta)
-        np.testing.assert_array_equal(a.inputs, b.inputs)
-        assert a.objective == b.objective and a.status == b.status
+        problem = kept.problem(t, s, s_hat, zeta)
+        fresh = make_controller(sc, 3, setup.design.V, setup.rho, strategy)
+        a, b = kept.make_step(t, s, s_hat, zeta), fresh.solve(problem)
+        assert a.status == b.status == "optimal"
+        assert a.objective == pytest.approx(b.objective, rel=1e-9)
+        assert a.certified == b.certified
         s = 0.1 * s + 0.1 * a.u
         s_hat[2] = s
 
@@ -80,7 +84,7 @@ def test_infeasible_task_falls_back_to_default_then_shifted_plan():
     # x >= 50 within the horizon is out of reach from x = 0 with |u| <= 2 and a = b = 0.1
     sc = _one_agent("F[0,15) x >= 50", initial=(0.0, 0.0), regions={})
     setup = Setup.of(sc)
-    c = Controller(sc, 1, setup.design.V, setup.rho)
+    c = make_controller(sc, 1, setup.design.V, setup.rho)
     first = c.make_step(0, np.zeros(2), np.zeros((2, 2)), np.zeros((2, 2)))
     assert first.fallback is not None and "safe default" in first.fallback
     assert first.status == "infeasible"
@@ -90,7 +94,7 @@ def test_infeasible_task_falls_back_to_default_then_shifted_plan():
 def test_shifted_previous_plan_after_a_feasible_step():
     sc = _one_agent("G[0,15) in(Q3)")
     setup = Setup.of(sc)
-    c = Controller(sc, 1, setup.design.V, setup.rho)
+    c = make_controller(sc, 1, setup.design.V, setup.rho)
     good = c.make_step(0, np.array([-1.0, -1.0]), np.array([[-1.0, -1.0], [1.0, 1.0]]), np.zeros((2, 2)))
     assert good.fallback is None
     # a state outside Q3 makes G[0,15) in(Q3) infeasible at once: the shifted plan is applied
@@ -114,9 +118,95 @@ def test_certificate_is_recorded_only_once_reachable():
     """Case study, sound bound: uncertified at t = 0, certified once the margin fits in R2."""
     sc = scenario.load("case_study")
     setup = Setup.of(sc)
-    c = Controller(sc, 1, setup.design.V, setup.rho)
+    c = make_controller(sc, 1, setup.design.V, setup.rho)
     s_hat = np.array([a.initial for a in sc.agents]) * 0.0
     early = c.make_step(0, np.array([-0.1, -0.1]), s_hat, s_hat)
     assert not early.certified and early.confidence < sc.gamma_min
-    late = Controller(sc, 1, setup.design.V, setup.rho).make_step(40, np.array([-0.1, -0.1]), s_hat, s_hat)
+    late = make_controller(sc, 1, setup.design.V, setup.rho).make_step(40, np.array([-0.1, -0.1]), s_hat, s_hat)
     assert late.certified and late.confidence >= sc.gamma_min
+
+
+def _run_problems(name: str, steps: int, agent: int):
+    """The plans (with their problems) of ``agent`` over ``steps`` steps of a shipped scenario."""
+    plans = []
+    result = sim.simulate(scenario.load(name), steps=steps,
+                          on_core=lambda core: plans.append(core.plan) if core.id == agent else None)
+    return result, plans
+
+
+def _meets_constraints(sc, agent: int, plan) -> list[str]:
+    """What a plan violates of its problem's attempt (own dynamics, input bounds, φ_i at r_min and
+    φ_s with the attempt's margins at every enforced start), checked apart from the MILP."""
+    me, p = sc.agents[agent - 1], plan.problem
+    attempt = p.attempts[plan.attempt]
+    bad = []
+    if np.max(np.abs(plan.inputs)) > me.u_max + 1e-7:
+        bad.append("input bound")
+    rollout = [p.s]
+    for u in plan.inputs:
+        rollout.append(me.a * rollout[-1] + me.b * u)
+    if not np.allclose(rollout, plan.states, atol=1e-6):
+        bad.append("dynamics")
+    own = np.vstack([p.past_s, plan.states])
+    cen = np.vstack([p.past_z, plan.centroid])
+    for j in attempt.starts:
+        if me.formula.robustness(own, j) < sc.r_min - 1e-6:
+            bad.append(f"phi_i at start {j}")
+        relaxed = lambda leaf, k, m=attempt.margin: m(leaf, k) - 1e-6 if np.isfinite(m(leaf, k)) else m(leaf, k)
+        if not encoding.check_feasible(sc.system, cen, relaxed, j):
+            bad.append(f"phi_s at start {j}")
+    return bad
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2)])
+def test_plans_are_optimal_for_the_exact_milp(name, agent):
+    """Replayed steps (the first 60: the approach, the certificate's onset, the steady state):
+    the plan's cost equals the exact MILP's (every tangent cut of the grid, MIP gap 0) within the
+    tangent-cut bound N h²/4 plus HiGHS' MIP gap, the same attempt stands, and every plan meets
+    its constraints."""
+    result, plans = _run_problems(name, 60, agent)
+    sc = result.scenario
+    setup = Setup.of(sc)
+    exact = make_controller(sc, agent, setup.design.V, setup.rho, strategy="baseline", exact=True)
+    me = sc.agents[agent - 1]
+    h = 2 * me.u_max / (sc.cost_grid - 1)
+    planned = sc.n if sc.others == "cooperative" else 1
+    cut_bound = planned * 2 * sc.horizon * sc.dim * h * h / 4
+    assert len(plans) == 60 and not plans[0].certified
+    if name == "case_study":   # the certificate's onset is among the replayed steps
+        assert 0 < result.summary["certified_from_step"] < 60
+    for plan in plans:
+        ref = exact.solve(plan.problem)
+        t = plan.problem.t
+        assert plan.fallback is None and ref.fallback is None, t
+        assert plan.attempt == ref.attempt and plan.certified == ref.certified, t
+        gap = max(1e-6, 1e-4 * abs(ref.objective))
+        assert ref.objective - cut_bound - gap <= plan.objective <= ref.objective + gap, (t, plan.objective, ref.objective)
+        assert not _meets_constraints(sc, agent, plan), (t, _meets_constraints(sc, agent, plan))
+
+
+def test_reach_box_holds_every_trajectory_and_is_attained():
+    """The per-step column bounds contain ŝ and ζ̂ under any admissible inputs (random bang-bang
+    inputs), and for ŝ the box is attained (all inputs at +u_max)."""
+    for name in ("case_study", "centroid_goal"):
+        sc = scenario.load(name)
+        setup = Setup.of(sc)
+        c = make_controller(sc, 2, setup.design.V, setup.rho)
+        rng = np.random.default_rng(1)
+        n, K, d = sc.n, c.K, sc.dim
+        s, s_hat, zeta = rng.uniform(-5, 5, d), rng.uniform(-5, 5, (n, d)), rng.uniform(-5, 5, (n, d))
+        lo_s, hi_s, lo_z, hi_z = c._reach_box(s, s_hat, zeta)
+        a, b, umax = c.a[:, None], c.b[:, None], c.umax[:, None] * c.planned[:, None]
+        for trial in range(101):
+            sign = np.ones((n, K, d)) if trial == 0 else rng.choice([-1.0, 1.0], size=(n, K, d))
+            x, z = s_hat.copy(), zeta.copy()
+            x[c.i] = s
+            for k in range(K + 1):
+                assert np.all(lo_s[:, k] - 1e-9 <= x) and np.all(x <= hi_s[:, k] + 1e-9), (name, k)
+                assert np.all(lo_z[:, k] - 1e-9 <= z) and np.all(z <= hi_z[:, k] + 1e-9), (name, k)
+                if trial == 0:
+                    np.testing.assert_allclose(x[c.planned], np.minimum(hi_s[c.planned, k], hi_s[c.planned, k]), atol=1e-9)
+                if k < K:
+                    nxt = a * x + b * sign[:, k] * umax
+                    z, x = c.V @ z + nxt - x, nxt
