@@ -128,27 +128,6 @@ def stats(values: Sequence[float]) -> dict[str, float]:
             "count": int(a.size)}
 
 
-@contextlib.contextmanager
-def capture_inputs(agent: int) -> Iterator[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]]:
-    """Record (t, s, s_hat, zeta_hat) of every ``Controller.make_step`` call of ``agent`` in this
-    process, so the same per-step problems can be replayed."""
-    from dpmtl_core.controller import Controller
-
-    store: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
-    original = Controller.make_step
-
-    def recording(self, t, s, s_hat, zeta_hat):
-        if self.i == agent - 1:
-            store.append((int(t), np.array(s, float), np.array(s_hat, float), np.array(zeta_hat, float)))
-        return original(self, t, s, s_hat, zeta_hat)
-
-    Controller.make_step = recording
-    try:
-        yield store
-    finally:
-        Controller.make_step = original
-
-
 def _baseline_module():
     """``benchmarks/baseline_cvxpy.py``: imported as ``benchmarks.baseline_cvxpy`` from a checkout,
     else loaded from the source tree beside this package."""
@@ -168,66 +147,107 @@ def _baseline_module():
 
 # -------------------------------------------------------------------------- in process
 
-def case_study_inproc(steps: int) -> dict[str, Any]:
-    """The case study in process, with agent 1's controller inputs and each step's end time."""
+def case_study_inproc(steps: int, strategy: str = "lp-first") -> dict[str, Any]:
+    """The case study in process, with agent 1's plans (and their problems) and each step's end time."""
     from dpmtl_core import scenario, sim
 
     sc = scenario.load("case_study").with_run(steps=steps)
     ends: list[float] = []
+    plans: list[Any] = []
     start = time.perf_counter()
-    with capture_inputs(1) as inputs:
-        result = sim.simulate(sc, on_step=lambda t, recs: ends.append(time.perf_counter()))
+    result = sim.simulate(sc, strategy=strategy, on_step=lambda t, recs: ends.append(time.perf_counter()),
+                          on_core=lambda core: plans.append(core.plan) if core.id == 1 else None)
     wall = time.perf_counter() - start
-    return {"scenario": sc, "result": result, "inputs": inputs, "wall_s": wall,
+    return {"scenario": sc, "result": result, "plans": plans, "wall_s": wall, "strategy": strategy,
             "first_step_s": ends[0] - start, "step_ends": ends}
+
+
+def strategies_side_by_side(sc, plans: list[Any], steps: int) -> dict[str, Any]:
+    """Agent 1's recorded step problems solved by a fresh controller of each strategy, one
+    after the other on every step (same steps, same load): solve and step times, MILP solves,
+    and whether both reached the same optimum (the same attempt, costs within N h²/4 plus both
+    MIP gaps: both cut sets are lazy)."""
+    from dpmtl_core.agent_core import Setup
+    from dpmtl_core.controller import make_controller
+
+    base = _baseline_module()
+    setup = Setup.of(sc)
+    tol = base.tolerance(sc, 1)
+    ctrls = {name: make_controller(sc, 1, setup.design.V, setup.rho, name) for name in ("lp-first", "baseline")}
+    times: dict[str, dict[str, list[float]]] = {name: {"solve": [], "step": [], "milp": []} for name in ctrls}
+    same, worst, matches = 0, 0.0, True
+    for run_plan in plans[:steps]:
+        got = {}
+        for name, c in ctrls.items():
+            t0 = time.perf_counter()
+            got[name] = c.solve(run_plan.problem)
+            times[name]["step"].append((time.perf_counter() - t0) * 1e3)
+            times[name]["solve"].append(got[name].solve_ms)
+            times[name]["milp"].append(got[name].milp_solves)
+        new, old = got["lp-first"], got["baseline"]
+        matches = matches and np.array_equal(new.u, run_plan.u)
+        gap = max(1e-6, 1e-4 * abs(old.objective)) + max(1e-6, 1e-4 * abs(new.objective))
+        diff = abs(new.objective - old.objective) if math.isfinite(old.objective) else 0.0
+        worst = max(worst, diff)
+        same += int(new.attempt == old.attempt and new.certified == old.certified and diff <= tol + gap)
+    out: dict[str, Any] = {"steps": len(times["lp-first"]["solve"]), "tolerance": tol,
+                           "same_optimum_steps": same, "max_objective_diff": worst,
+                           "lp_first_replay_matches_run": bool(matches)}
+    for name, t in times.items():
+        out[name] = {"solve_ms": stats(t["solve"]), "step_ms": stats(t["step"]),
+                     "milp_solves": int(sum(t["milp"])), "total_s": float(sum(t["step"]) / 1e3)}
+    out["ratio_median"] = out["baseline"]["solve_ms"]["median"] / out["lp-first"]["solve_ms"]["median"]
+    out["ratio_total"] = out["baseline"]["total_s"] / out["lp-first"]["total_s"]
+    return out
 
 
 def controller_section(run: dict[str, Any], sizes: Sizes) -> tuple[dict[str, Any], dict[str, Any]]:
     """Sections ``controller`` and ``baseline`` from the in-process case-study run."""
     from dpmtl_core.agent_core import Setup
-    from dpmtl_core.controller import Controller
+    from dpmtl_core.controller import make_controller
 
     base = _baseline_module()
-    sc, result, inputs = run["scenario"], run["result"], run["inputs"]
+    sc, result, plans = run["scenario"], run["result"], run["plans"]
     setup = Setup.of(sc)
     V, rho = setup.design.V, setup.rho
     builds = []
     for _ in range(3):
         t0 = time.perf_counter()
-        fresh = Controller(sc, 1, V, rho)
+        fresh = make_controller(sc, 1, V, rho)
         builds.append((time.perf_counter() - t0) * 1e3)
     own = [r.solve_ms for r in result.records if r.agent == 1]
-    applied = {r.t: r.u for r in result.records if r.agent == 1}
 
-    kept = Controller(sc, 1, V, rho)
-    update, rebuild, diffs, matches, compared = [], [], [], True, []
-    for t, s, s_hat, zeta in inputs[: sizes.replay_steps]:
-        history, previous = list(kept.history), kept.previous
-        problem = base.problem_of(kept, t, s, s_hat, zeta) if t in sizes.baseline_t else None
+    _log(f"controller: both strategies on agent 1's {min(len(plans), sizes.case_steps)} steps")
+    strategies = strategies_side_by_side(sc, plans, sizes.case_steps)
+    _log("controller: update in place against rebuild, and the cvxpy baseline")
+    kept = make_controller(sc, 1, V, rho)
+    update, rebuild, diffs, compared = [], [], [], []
+    for run_plan in plans[: max(sizes.replay_steps, max(sizes.baseline_t, default=-1) + 1)]:
+        problem = run_plan.problem
         t0 = time.perf_counter()
-        plan = kept.make_step(t, s, s_hat, zeta)
-        update.append((time.perf_counter() - t0) * 1e3)
-        matches = matches and tuple(float(x) for x in plan.u) == tuple(applied[t])
+        plan = kept.solve(problem)
+        if problem.t < sizes.replay_steps:
+            update.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
-        other = Controller(sc, 1, V, rho)
+        other = make_controller(sc, 1, V, rho)
         built = time.perf_counter()
-        other.history, other.previous = history, previous
-        again = other.make_step(t, s, s_hat, zeta)
-        rebuild.append((time.perf_counter() - t0) * 1e3)
-        diffs.append(abs(plan.objective - again.objective))
-        if problem is not None:
-            compared.append(_compare(base, sc, problem, plan, kept, (built - t0) * 1e3))
+        again = other.solve(problem)
+        if problem.t < sizes.replay_steps:
+            rebuild.append((time.perf_counter() - t0) * 1e3)
+            diffs.append(abs(plan.objective - again.objective))
+        if problem.t in sizes.baseline_t:
+            compared.append(_compare(base, sc, problem, plan, fresh, (built - t0) * 1e3))
     controller = {
-        "scenario": sc.name, "agent": 1, "steps": sc.steps,
+        "scenario": sc.name, "agent": 1, "steps": sc.steps, "strategy": run["strategy"],
         "rows": fresh.num_rows, "cols": fresh.num_cols, "binaries": fresh.num_binaries,
-        "rows_after_cuts": int(kept.highs.getNumRow()),
+        "rows_after_cuts": int(kept.highs.milp.getNumRow() if hasattr(kept.highs, "milp") else kept.highs.getNumRow()),
         "build_ms": float(np.median(builds)),
         "solve_ms": stats(own),
         "solve_ms_all_agents": stats([r.solve_ms for r in result.records]),
+        "strategies": strategies,
         "replay_steps": len(update),
         "update_ms": stats(update), "rebuild_ms": stats(rebuild),
         "rebuild_over_update": float(np.median(rebuild) / np.median(update)),
-        "replay_matches_run": bool(matches),
         "replay_max_objective_diff": float(max((d for d in diffs if math.isfinite(d)), default=0.0)),
     }
     rows = [c for c in compared if c is not None]
@@ -243,27 +263,18 @@ def controller_section(run: dict[str, Any], sizes: Sizes) -> tuple[dict[str, Any
     return controller, baseline
 
 
-def _planned_inputs(controller) -> np.ndarray:
-    """(n, 2H, d): every agent's inputs in the controller's last solution (0 for the unplanned)."""
-    x = np.asarray(controller.highs.getSolution().col_value)
-    if controller.U is not None:
-        return x[controller.U]
-    out = np.zeros((controller.sc.n, controller.K, controller.sc.dim))
-    out[controller.i] = x[controller._own_u]
-    return out
-
-
-def _compare(base, sc, problem, plan, controller, ours_build_ms: float) -> dict[str, Any] | None:
+def _compare(base, sc, step, plan, controller, ours_build_ms: float) -> dict[str, Any] | None:
     """One baseline row; None when our first attempt did not stand (then the problems differ).
 
     When cvxpy ends without a solution (its time limit), our plan is put into the cvxpy model
     (``fix_inputs``): ``ours_feasible_in_cvxpy`` and ``ours_objective_in_cvxpy`` say whether the two
     formulations agree on it."""
+    problem = base.problem_of(sc, 1, controller.V, step)
     if plan.status != "optimal":
         _log(f"baseline: t = {problem.t} skipped (controller status {plan.status!r})")
         return None
     _log(f"baseline: solving t = {problem.t} with cvxpy")
-    ours_inputs = _planned_inputs(controller)
+    ours_inputs = plan.all_inputs
     res = base.solve(problem)
     tol = base.tolerance(sc, problem.agent)
     have = math.isfinite(res.objective)
@@ -294,59 +305,45 @@ def _compare(base, sc, problem, plan, controller, ours_build_ms: float) -> dict[
     return row
 
 
-class _Grabbed(Exception):
-    """Carries the inputs of a ``make_step`` call that was stopped before it solved."""
+def t0_inputs(sc, agent: int = 1) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """(t, s, s_hat, zeta_hat) that agent ``agent``'s controller gets at step 0. The estimates
+    before the first plan do not depend on the controller, so step 0 runs with the others
+    unforced (``others = "zero"``: cheap at any n)."""
+    from dpmtl_core import scenario, sim
 
-
-def t0_inputs(sc, setup, agent: int = 1) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """(t, s, s_hat, zeta_hat) that agent ``agent``'s controller gets at step 0 (the cores run
-    step 0's messages; the step is stopped before its solve)."""
-    from dpmtl_core import sim
-    from dpmtl_core.agent_core import AgentCore
-    from dpmtl_core.controller import Controller
-
-    cores = {a.id: AgentCore(sc, a.id, setup) for a in sc.agents}
-    sim.deliver(cores, [m for c in cores.values() for m in c.start_step()])
-    original = Controller.make_step
-
-    def grab(self, t, s, s_hat, zeta_hat):
-        raise _Grabbed(int(t), np.array(s, float), np.array(s_hat, float), np.array(zeta_hat, float))
-
-    Controller.make_step = grab
-    try:
-        cores[agent].finish_step()
-    except _Grabbed as g:
-        return g.args
-    finally:
-        Controller.make_step = original
-    raise RuntimeError("the core did not call its controller")
+    raw = sc.resolved()
+    raw["controller"]["others"] = "zero"
+    plans: list[Any] = []
+    sim.simulate(scenario.from_mapping(raw, sc.source, short_run_ok=True), steps=1,
+                 on_core=lambda core: plans.append(core.plan.problem) if core.id == agent else None)
+    p = plans[0]
+    return p.t, p.s, p.s_hat, p.zeta_hat
 
 
 def sweep_point(n: int, others: str) -> None:
     """One point of ``controller_vs_n`` (run in a child process): JSON lines on stdout."""
     from dpmtl_core import scenario
     from dpmtl_core.agent_core import Setup
-    from dpmtl_core.controller import Controller
+    from dpmtl_core.controller import make_controller
 
     with StdoutToStderr():
         sc = scenario.swarm(n, "ring", others=others).with_run(steps=2)
         setup = Setup.of(sc)
         t0 = time.perf_counter()
-        c = Controller(sc, 1, setup.design.V, setup.rho)
+        c = make_controller(sc, 1, setup.design.V, setup.rho)
         build_ms = (time.perf_counter() - t0) * 1e3
     print(json.dumps({"n": n, "others": others, "rows": c.num_rows, "cols": c.num_cols,
                       "binaries": c.num_binaries, "build_ms": build_ms}), flush=True)
     with StdoutToStderr():
-        t, s, s_hat, zeta = t0_inputs(sc, setup)
+        problem = c.problem(*t0_inputs(sc))
         t0 = time.perf_counter()
-        plan = c.make_step(t, s, s_hat, zeta)
+        plan = c.solve(problem)
         cold_ms = (time.perf_counter() - t0) * 1e3
-        c.history = []
         t0 = time.perf_counter()
-        warm = c.make_step(t, s, s_hat, zeta)
+        warm = c.solve(problem)
         warm_ms = (time.perf_counter() - t0) * 1e3
     print(json.dumps({"solve_ms": cold_ms, "warm_solve_ms": warm_ms, "status": plan.status,
-                      "warm_status": warm.status, "rows_after_cuts": int(c.highs.getNumRow()),
+                      "warm_status": warm.status, "rows_after_cuts": int(c.highs.milp.getNumRow()),
                       "objective": plan.objective}), flush=True)
 
 
@@ -510,7 +507,7 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path)
     """One ``swarm`` run over Zenoh (see the module docstring)."""
     from dpmtl_core import gossip, scenario
     from dpmtl_core.agent_core import Setup
-    from dpmtl_core.controller import Controller
+    from dpmtl_core.controller import make_controller
 
     full = scenario.swarm(n, graph, rows=rows)
     sc = full.with_run(steps=sizes.scale_steps)
@@ -523,7 +520,7 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path)
         sdp.append((time.perf_counter() - t0) * 1e3)
     with StdoutToStderr():
         setup = Setup.of(sc)
-        ctrl = Controller(sc, 1, setup.design.V, setup.rho)
+        ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
     _log(f"scale: {sc.name} ({sc.n} processes, {sc.steps} steps, others = {sc.others})")
     net = run_over_zenoh(sc, str(path), workdir, sizes.run_timeout_s)
     recs = net["records"]
@@ -591,8 +588,18 @@ def table(res: dict[str, Any]) -> list[str]:
         [f"update in place ({c['replay_steps']} steps)", c["update_ms"]["median"], c["update_ms"]["p95"], c["update_ms"]["max"]],
         [f"rebuild every step ({c['replay_steps']} steps)", c["rebuild_ms"]["median"], c["rebuild_ms"]["p95"], c["rebuild_ms"]["max"]],
     ])
-    lines.append(f"rebuild / update (median) {c['rebuild_over_update']:.2f}; build once {c['build_ms']:.1f} ms; "
-                 f"replay matches the run: {_fmt(c['replay_matches_run'])}")
+    lines.append(f"rebuild / update (median) {c['rebuild_over_update']:.2f}; build once {c['build_ms']:.1f} ms")
+    st = c["strategies"]
+    lines += ["", f"1b. The solve strategies side by side: agent 1's {st['steps']} recorded steps, each solved by both, "
+                  "one after the other"]
+    lines += _grid(["ms", "solve median", "p95", "max", "step median", "p95", "max", "MILP solves", "total s"], [
+        [name, st[name]["solve_ms"]["median"], st[name]["solve_ms"]["p95"], st[name]["solve_ms"]["max"],
+         st[name]["step_ms"]["median"], st[name]["step_ms"]["p95"], st[name]["step_ms"]["max"],
+         st[name]["milp_solves"], st[name]["total_s"]] for name in ("baseline", "lp-first")])
+    lines.append(f"baseline / lp-first: median solve {st['ratio_median']:.1f}, total {st['ratio_total']:.1f}; "
+                 f"same optimum on {st['same_optimum_steps']} of {st['steps']} steps (max |diff| "
+                 f"{st['max_objective_diff']:.2g}, tolerance N h²/4 = {st['tolerance']:.3g}); "
+                 f"the lp-first replay repeats the run: {_fmt(st['lp_first_replay_matches_run'])}")
     lines += ["", "2. Against the cvxpy baseline (same per-step problem)"]
     lines += _grid(["t", "ours build", "ours solve", "cvxpy build", "cvxpy solve", "ours bin", "cvxpy bin",
                     "ours obj", "cvxpy obj", "|diff|", "tol", "same"],

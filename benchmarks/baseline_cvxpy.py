@@ -22,7 +22,7 @@ What is the same as the controller: the planned agents (``controller.others``), 
 the consensus propagation with V, the initial values (the others' estimates and the consensus
 copy clipped to ±2·S0, as the controller does), the margins per (leaf, sample) and the enforced
 starts — at step t the starts whose absolute time is ≥ 0, over the signal [realised past | plan]
-(the controller's "memory of the past"). :func:`problem_of` reads them from a controller, so a
+(the controller's "memory of the past"). :func:`problem_of` reads them from the controller's step problem, so a
 comparison at any t solves the controller's own first attempt.
 
 Run alone: ``python benchmarks/baseline_cvxpy.py`` solves the case study's agent 1 at t = 0
@@ -104,21 +104,13 @@ def tolerance(sc: Scenario, agent: int) -> float:
     return int(planned.sum()) * 2 * sc.horizon * sc.dim * h * h / 4
 
 
-def problem_of(controller, t: int, s, s_hat, zeta_hat) -> StepProblem:
-    """The problem ``controller.make_step(t, s, s_hat, zeta_hat)`` solves in its first attempt,
-    read from the controller *before* that call (its history holds the realised past)."""
-    c = controller
-    P, d = c.H - 1, c.sc.dim
-    past = c.history[-P:] if P else []
-    pad = [(np.asarray(s, float), np.asarray(zeta_hat[c.i], float))] * (P - len(past))
-    fixed = pad + list(past)
-    past_s = np.array([f[0] for f in fixed], float).reshape(P, d)
-    past_z = np.array([f[1] for f in fixed], float).reshape(P, d)
-    margin_sys, _ = c._margins(t)
-    r_min = c.sc.r_min
-    return StepProblem(c.sc, c.i + 1, c.V, t, np.asarray(s, float), np.asarray(s_hat, float),
-                       np.asarray(zeta_hat, float), past_s, past_z,
-                       tuple(range(max(0, P - t), P + c.H)), lambda leaf, j: r_min, margin_sys)
+def problem_of(sc: Scenario, agent: int, V: np.ndarray, step) -> StepProblem:
+    """The first attempt of a controller's step problem (``dpmtl_core.controller.StepProblem``,
+    from ``Controller.problem`` or ``Plan.problem``) as the problem both formulations solve."""
+    first = step.attempts[0]
+    r_min = sc.r_min
+    return StepProblem(sc, agent, np.asarray(V, float), step.t, step.s, step.s_hat, step.zeta_hat,
+                       step.past_s, step.past_z, first.starts, lambda leaf, j: r_min, first.margin)
 
 
 # --------------------------------------------------------------------------------------------
@@ -357,7 +349,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from dpmtl_core import scenario
     from dpmtl_core.agent_core import Setup
-    from dpmtl_core.controller import Controller
+    from dpmtl_core.controller import make_controller
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--scenario", default="case_study")
@@ -369,10 +361,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     # At t = 0 the estimates are what the estimator gives before any output is heard: the
     # simulator's values are what the bench uses; here the exact initial states stand in.
     t0 = time.perf_counter()
-    ctrl = Controller(sc, args.agent, setup.design.V, setup.rho)
+    ctrl = make_controller(sc, args.agent, setup.design.V, setup.rho)
     build_ms = (time.perf_counter() - t0) * 1e3
-    problem = problem_of(ctrl, 0, s0[args.agent - 1], s0, s0)
-    plan = ctrl.make_step(0, s0[args.agent - 1], s0, s0)
+    step = ctrl.problem(0, s0[args.agent - 1], s0, s0)
+    problem = problem_of(sc, args.agent, setup.design.V, step)
+    plan = ctrl.solve(step)
     base = solve(problem)
     print(f"{'':18} {'ours (highspy)':>16} {'cvxpy + HIGHS':>16}")
     print(f"{'build ms':18} {build_ms:16.1f} {base.construct_ms + base.compile_ms:16.1f}")

@@ -5,8 +5,10 @@
 1. The whole in-process run of ``--steps`` steps: wall time, and per agent the per-step solve
    time (median, p95, max) and the MILP size (rows, columns, binaries).
 2. Build once and update in place against rebuilding the model every step: agent 1's recorded
-   inputs (its own state, the KF means and the consensus copy the run gave its controller) of the
-   first ``--rebuild-steps`` steps are replayed both ways.
+   step problems (its own state, the KF means and the consensus copy the run gave its controller)
+   of the first ``--rebuild-steps`` steps are replayed both ways.
+3. The solve strategies side by side (``lp-first`` against the MILP-every-round ``baseline``) on
+   every recorded step.
 
 This is section 1 of ``python launch.py bench`` (``agents/bench.py``), which also compares with
 the cvxpy baseline, runs over Zenoh and measures scale.
@@ -45,8 +47,14 @@ def main() -> None:
     for name, key in (("update in place    ", "update_ms"), ("rebuild every step ", "rebuild_ms")):
         st = c[key]
         print(f"{name}  {st['median']:8.1f} {st['p95']:8.1f} {st['max']:8.1f}")
-    print(f"ratio rebuild / update (median): {c['rebuild_over_update']:.2f}; "
-          f"the replay applied the recorded inputs: {c['replay_matches_run']}")
+    st = c["strategies"]
+    print(f"ratio rebuild / update (median): {c['rebuild_over_update']:.2f}")
+    print(f"solve ms, the same {st['steps']} steps   median      p95      max   MILP solves")
+    for name in ("baseline", "lp-first"):
+        t = st[name]["solve_ms"]
+        print(f"{name:20} {t['median']:8.1f} {t['p95']:8.1f} {t['max']:8.1f} {st[name]['milp_solves']:8d}")
+    print(f"ratio baseline / lp-first (median): {st['ratio_median']:.1f}; same optimum on "
+          f"{st['same_optimum_steps']} of {st['steps']} steps")
 
 
 if __name__ == "__main__":

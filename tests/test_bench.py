@@ -60,7 +60,12 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
         assert set(c[key]) == STATS and c[key]["count"] > 0
     assert c["rows"] > 0 and c["cols"] > 0 and c["binaries"] > 0 and c["rows_after_cuts"] >= c["rows"]
     assert c["replay_steps"] == bench.QUICK.replay_steps and c["rebuild_over_update"] > 0
-    assert c["replay_matches_run"]
+    st = c["strategies"]        # the old strategy beside the new one, on the same steps
+    assert st["steps"] == bench.QUICK.case_steps and st["same_optimum_steps"] == st["steps"]
+    assert st["lp_first_replay_matches_run"] and st["ratio_median"] > 0
+    for name in ("lp-first", "baseline"):
+        assert set(st[name]["solve_ms"]) == STATS and st[name]["solve_ms"]["count"] == st["steps"]
+    assert st["baseline"]["milp_solves"] >= st["steps"] > 0     # the old path solves a MILP every step
 
     rows = res["baseline"]["rows"]
     assert [r["t"] for r in rows] == [0] and set(rows[0]) == BASELINE_KEYS
@@ -99,11 +104,11 @@ def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
     base = _baseline()
     run = bench.case_study_inproc(1)
     sc = run["scenario"]
-    t, s, s_hat, zeta = run["inputs"][0]
+    step = run["plans"][0].problem
     setup = Setup.of(sc)
     ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
-    problem = base.problem_of(ctrl, t, s, s_hat, zeta)
-    plan = ctrl.make_step(t, s, s_hat, zeta)
+    problem = base.problem_of(sc, 1, setup.design.V, step)
+    plan = ctrl.solve(step)
     assert plan.status == "optimal"
     assert tuple(plan.u) == run["result"].records[0].u      # the same step the run took
     res = base.solve(problem)
@@ -127,8 +132,7 @@ def test_baseline_tolerance_and_planned_agents():
 # --------------------------------------------------------------- others = "zero" at any size
 
 def _t0(sc):
-    setup = Setup.of(sc)
-    return setup, bench.t0_inputs(sc, setup)
+    return Setup.of(sc), bench.t0_inputs(sc)
 
 
 def test_zero_model_size_does_not_grow_with_n():
@@ -149,10 +153,11 @@ def test_zero_model_has_the_full_models_optimum():
     base = _baseline()
     sc = scenario.swarm(6, "grid", rows=2)
     setup = Setup.of(sc)
-    t, s, s_hat, zeta = bench.t0_inputs(sc, setup, agent=2)
+    step_inputs = bench.t0_inputs(sc, agent=2)
     ctrl = make_controller(sc, 2, setup.design.V, setup.rho)
-    problem = base.problem_of(ctrl, t, s, s_hat, zeta)
-    plan = ctrl.make_step(t, s, s_hat, zeta)
+    step = ctrl.problem(*step_inputs)
+    problem = base.problem_of(sc, 2, setup.design.V, step)
+    plan = ctrl.solve(step)
     res = base.solve(problem)
     assert plan.status == res.status == "optimal"
     assert abs(res.objective - plan.objective) <= base.tolerance(sc, 2)
