@@ -270,14 +270,17 @@ class Controller:
         G = np.zeros((K + 1, n, n))
         for k in range(1, K + 1):
             G[k] = sum(Vp[k - q] * step[q - 1][None, :] for q in range(1, k + 1))
+        # The plant is time-invariant, so u_l[j]'s response is u_l[0]'s delayed by j, and the
+        # radius at k sums the magnitudes of u_l[0]'s response at 1..k.
         Rs, Rz = np.zeros((n, K + 1)), np.zeros((n, K + 1))
         for l in np.flatnonzero(self.planned):
-            for j in range(K):        # a unit input u_l[j] moves ŝ_l[k] by a_l^(k−1−j) b_l, k > j
-                sh = np.where(np.arange(K + 1) > j, self.a[l] ** np.maximum(np.arange(K + 1) - 1 - j, 0) * self.b[l], 0.0)
-                Rs[l] += np.abs(sh) * self.umax[l]
-                dz = np.diff(sh, prepend=0.0)                              # ŝ_l[k] − ŝ_l[k−1]
-                z = np.array([Vp[k - np.arange(1, k + 1), :, l].T @ dz[1:k + 1] for k in range(K + 1)])
-                Rz += np.abs(z.T) * self.umax[l]
+            sh, z = np.zeros(K + 1), np.zeros((K + 1, n))
+            for k in range(K):        # a unit u_l[0]: ŝ_l[1] = b_l, then ŝ_l[k+1] = a_l ŝ_l[k]
+                sh[k + 1] = self.b[l] if k == 0 else self.a[l] * sh[k]
+                z[k + 1] = self.V @ z[k]
+                z[k + 1, l] += sh[k + 1] - sh[k]
+            Rs[l] += self.umax[l] * np.cumsum(np.abs(sh))
+            Rz += self.umax[l] * np.cumsum(np.abs(z), axis=0).T
         self._unforced = (powers, Vp, G)
         self._radius = (Rs, Rz)
 

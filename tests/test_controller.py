@@ -206,7 +206,7 @@ def test_reach_box_holds_every_trajectory_and_is_attained():
                 assert np.all(lo_s[:, k] - 1e-9 <= x) and np.all(x <= hi_s[:, k] + 1e-9), (name, k)
                 assert np.all(lo_z[:, k] - 1e-9 <= z) and np.all(z <= hi_z[:, k] + 1e-9), (name, k)
                 if trial == 0:
-                    np.testing.assert_allclose(x[c.planned], np.minimum(hi_s[c.planned, k], hi_s[c.planned, k]), atol=1e-9)
+                    np.testing.assert_allclose(x[c.planned], hi_s[c.planned, k], atol=1e-9)
                 if k < K:
                     nxt = a * x + b * sign[:, k] * umax
                     z, x = c.V @ z + nxt - x, nxt
