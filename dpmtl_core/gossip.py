@@ -10,6 +10,14 @@ and E[WᵀW] = V because every W_ij is a symmetric projection; the mean-square d
 like λ2(V)^k. P is chosen by Boyd's SDP (minimise λ2(V) over P supported on the graph, DESIGN D6),
 or uniformly over neighbours for comparison.
 
+The SDP has structure: with w_ij = P_ij + P_ji, V = I − L(w)/(2n), so it maximises the algebraic
+connectivity of a weighted Laplacian whose weights split into a row-stochastic P. Off the known
+eigenvector 1 the LMI is a sum of rank-one terms, one per edge, so an interior-point method needs
+only (n−1)×(n−1) dense matrices and a sparse Newton system of the size of the arcs (:func:`_ipm`),
+where a generic conic solver carries an n²×n² block: on the 8×8 grid 0.29 s of CPU against 3 s
+for SCS through cvxpy (see :data:`DEFAULT_SOLVER`). Every answer comes with a dual bound that proves its
+λ2 optimal to 1e-8. The cvxpy path stays selectable by solver name; cvxpy is imported only then.
+
 Every agent computes P itself from the public graph, and every agent derives the same schedule
 (the active agent of each step and the uniform draw behind the partner choice) from the scenario
 seed, so no coordinator is needed (DESIGN §3 step 3, D2). Dead neighbours are skipped by
@@ -25,22 +33,29 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from numbers import Integral, Real
 
-import cvxpy as cp
 import numpy as np
-import scipy.sparse as sp
 
 from dpmtl_core.seeding import generator
 
-#: SDP solvers :func:`optimal_gossip` can use, with the options it passes to each.
+#: SDP solvers :func:`optimal_gossip` can use, with the options it passes to each. ``"IPM"`` is
+#: the structured interior-point method of this module (no cvxpy); the others go through cvxpy.
 SDP_SOLVERS: dict[str, dict[str, float]] = {
+    "IPM": {"tol": 1e-10, "max_iters": 100},
     "SCS": {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iters": 100_000},
     "CLARABEL": {},
 }
 
-#: The solver used when none is named. SCS at the tolerances above reaches Clarabel's λ2 to about
-#: 1e-9 on the test graphs and is as fast on small ones, and 5-10 times faster on larger ones
-#: (8×8 grid: about 1.2 s against 6-11 s on 2 cores; see benchmarks/bench_gossip.py).
-DEFAULT_SOLVER = "SCS"
+#: The solver used when none is named. IPM stops once a dual bound proves λ2 within 1e-10 of the
+#: optimum where rounding allows (it raises if the proof is worse than 1e-8); its λ2 is never
+#: above SCS's or Clarabel's on the test graphs, and within 3e-8 of them. 8×8 grid, median of 5
+#: runs on 2 cores shared with 3-7 other jobs (benchmarks/bench_gossip.py): IPM 0.29 s of CPU in
+#: about 14 Newton steps (0.4-1.0 s wall), SCS through cvxpy 2.5-3.0 s of CPU (4-6 s wall; about
+#: 0.15 s of it is cvxpy's canonicalisation, the rest the solve, so calling SCS without cvxpy
+#: would not help), Clarabel 6-11 s.
+DEFAULT_SOLVER = "IPM"
+
+#: The largest proven λ2 − λ2* IPM may return (the proof is :func:`_lambda2_lower_bound`).
+_GAP_TOL = 1e-8
 
 #: Tolerance on the row sums of a given P.
 _ROW_SUM_TOL = 1e-9
@@ -197,29 +212,175 @@ def _sdp_solver(solver: str | None) -> str:
     name = DEFAULT_SOLVER if solver is None else solver
     if name not in SDP_SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SDP_SOLVERS)} (or None), got {solver!r}")
-    if name not in cp.installed_solvers():
-        raise ValueError(f"solver {name!r} is not installed; installed: {', '.join(cp.installed_solvers())}")
+    if name != "IPM":
+        import cvxpy as cp
+
+        if name not in cp.installed_solvers():
+            raise ValueError(f"solver {name!r} is not installed; installed: {', '.join(cp.installed_solvers())}")
     return name
 
 
-def optimal_gossip(
-    adjacency: object, solver: str | None = None, labels: Sequence[object] | None = None
-) -> GossipDesign:
-    """Boyd's fastest-gossip SDP: minimise s over P subject to
+def _edges(adj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(tails, edge, lo, hi, Q): the arcs (i, j) in np.nonzero order (tails i), the edge of each,
+    the edges as node pairs lo < hi, and Q, an orthonormal basis of 1⊥ (n × (n−1)).
 
-    P ≥ 0, P_ij = 0 off the graph and on the diagonal, Σ_j P_ij = 1, V(P) − 11ᵀ/n ⪯ s I.
-
-    P has one variable per arc of the graph, so it is zero off the graph by construction. The
-    solver's P is then cleaned (negatives clipped to 0, rows renormalised) and V and λ2 are
-    recomputed exactly from the cleaned P, so the design is always valid and λ2 is the true value
-    of the returned P. ``solver`` is a key of :data:`SDP_SOLVERS`; None means :data:`DEFAULT_SOLVER`.
-
-    The optimal P need not be unique (V depends on P only through P + Pᵀ); the one returned is
-    the solver's, the same on every call with the same solver and inputs.
+    Q is a Householder reflection without its first column, so with q_e = Qᵀ(e_i − e_j),
+    Qᵀ L(w) Q = Σ_e w_e q_e q_eᵀ is the Laplacian of w_ij = P_ij + P_ji off its known eigenvector 1.
     """
-    name = _sdp_solver(solver)
-    start = time.perf_counter()
-    adj = check_adjacency(adjacency, labels)
+    n = adj.shape[0]
+    tails, heads = np.nonzero(adj)
+    lo, hi = np.nonzero(np.triu(adj))
+    index = np.zeros((n, n), dtype=np.int64)
+    index[lo, hi] = index[hi, lo] = np.arange(len(lo))
+    v = np.full(n, 1 / math.sqrt(n))
+    v[0] -= 1.0
+    Q = (np.eye(n) - 2 * np.outer(v, v) / (v @ v))[:, 1:]
+    return tails, index[tails, heads], lo, hi, Q
+
+
+def _quad(Y: np.ndarray, lo: np.ndarray, hi: np.ndarray, Q: np.ndarray, diagonal: bool) -> np.ndarray:
+    """q_eᵀ Y q_f for all edges e, f (or only e = f): entries of QYQᵀ, as q_e = Qᵀ(e_i − e_j)."""
+    Yt = Q @ Y @ Q.T
+    if diagonal:
+        return Yt[lo, lo] - Yt[lo, hi] - Yt[hi, lo] + Yt[hi, hi]
+    a, b = np.ix_(lo, lo), np.ix_(hi, hi)
+    return Yt[a] - Yt[lo[:, None], hi[None, :]] - Yt[hi[:, None], lo[None, :]] + Yt[b]
+
+
+def _psd_step(L_inv: np.ndarray, dM: np.ndarray) -> float:
+    """The largest α with M + α dM ⪰ 0, for M = LLᵀ ≻ 0 given by L⁻¹."""
+    T = L_inv @ dM @ L_inv.T
+    lowest = np.linalg.eigvalsh((T + T.T) / 2)[0]
+    return math.inf if lowest >= 0 else -1.0 / lowest
+
+
+def _lp_step(v: np.ndarray, dv: np.ndarray) -> float:
+    """The largest α with v + α dv ≥ 0, for v > 0."""
+    neg = dv < 0
+    return float(np.min(-v[neg] / dv[neg])) if neg.any() else math.inf
+
+
+def _ipm(adj: np.ndarray, tol: float, max_iters: float) -> tuple[np.ndarray, np.ndarray]:
+    """Primal–dual interior-point method for the gossip SDP in its structured form; (p, X).
+
+    With p the arc probabilities and w_e = P_ij + P_ji on edge e = {i, j}:
+
+    primal: max μ s.t. S = Σ_e w_e q_e q_eᵀ − μ I ⪰ 0, Σ_j P_ij = 1, p ≥ 0 (λ2 = 1 − μ/(2n));
+    dual:   min Σ_i ν_i s.t. ν_i ≥ q_eᵀ X q_e for every arc (i, j) of edge e, X ⪰ 0, tr X = 1.
+
+    Both start strictly feasible (p uniform, X = I/(n−1)) and Newton steps keep the linear
+    constraints, so the gap Σ_i ν_i − μ = ⟨X, S⟩ + zᵀp (z the slacks) bounds the error in μ. The
+    LMI's terms are rank one, so the HKM Schur matrix is (BᵀXB) ∘ (BᵀS⁻¹B) with B = [q_e], edges ×
+    edges, read off QXQᵀ and QS⁻¹Qᵀ; the rest of the Newton system (arcs, row sums, w = Eᵀp) is
+    sparse, so it is factorised sparse: no (n²)×(n²) block (what makes a generic conic solver slow
+    here) and no dense factorisation larger than n. Mehrotra predictor–corrector; stops once
+    :func:`_lambda2_lower_bound` proves the λ2 of the current p within tol of the optimum, or when
+    the proof has not improved for three steps, and returns the best-proven (p, X).
+    """
+    import scipy.sparse as sp  # here, like cvxpy: an agent handed its design imports neither
+    import scipy.sparse.linalg as spla
+
+    n = adj.shape[0]
+    tails, edge, lo, hi, Q = _edges(adj)
+    N, m, A = n - 1, len(lo), len(tails)
+    eye = np.eye(N)
+
+    def lmi(w: np.ndarray, mu: float) -> np.ndarray:  # Qᵀ L(w) Q − μ I
+        L = np.zeros((n, n))
+        L[lo, hi] = L[hi, lo] = -w
+        L[np.diag_indices(n)] = np.bincount(lo, w, n) + np.bincount(hi, w, n)
+        return Q.T @ L @ Q - mu * eye
+
+    # the Newton system's sparsity: unknowns (Δp, Δw, Δμ, Δν, Δu), u = M Δw − h Δμ
+    W0, U0, V0, L0 = A, A + m, A + m + 1, A + m + 1 + n
+    arcs, edges = np.arange(A), np.arange(m)
+    dense_r, dense_c = (W0 + a.ravel() for a in np.meshgrid(edges, edges, indexing="ij"))
+    rows = np.concatenate([arcs, arcs, V0 + tails, arcs, L0 + edge, W0 + edges, L0 + edges,
+                           dense_r, W0 + edges, np.full(m, U0), [U0]])
+    cols = np.concatenate([arcs, V0 + tails, arcs, L0 + edge, arcs, L0 + edges, W0 + edges,
+                           dense_c, np.full(m, U0), W0 + edges, [U0]])
+    fixed = np.concatenate([np.ones(4 * A), -np.ones(2 * m)])
+
+    p = 1.0 / adj.sum(axis=1)[tails]
+    mu = float(np.linalg.eigvalsh(lmi(np.bincount(edge, p, m), 0.0))[0]) - 1.0
+    X, nu, z = eye / N, np.full(n, 1.0 + 2.0 / N), np.ones(A)  # q_eᵀ X q_e = |q_e|²/N = 2/N
+    best, since = (math.inf, p, X), 0
+    for _ in range(int(max_iters)):
+        S = lmi(np.bincount(edge, p, m), mu)
+        gap = float(np.sum(X * S) + z @ p)
+        if gap <= 2e3 * n * tol:  # the proof, not the gap, decides: at the end the dual drifts
+            lambda2 = 1.0 - float(np.linalg.eigvalsh(S)[0] + mu) / (2 * n)
+            proof = lambda2 - _lambda2_lower_bound(adj, X)
+            best, since = ((proof, p, X), 0) if proof < best[0] else (best, since + 1)
+            if proof <= tol or since >= 3:
+                break
+        S_inv = np.linalg.inv(S)
+        M = _quad(X, lo, hi, Q, False) * _quad(S_inv, lo, hi, Q, False)
+        h = _quad((X @ S_inv + S_inv @ X) / 2, lo, hi, Q, True)
+        r_a = _quad(X, lo, hi, Q, True)[edge] - nu[tails] + z  # dual residuals: rounding only
+        r_t, r_p = float(np.trace(X)) - 1.0, 1.0 - np.bincount(tails, p, n)
+        values = np.concatenate([z / p, fixed, M.ravel(), -h, -h, [np.sum(X * S_inv)]])
+        K = sp.csc_matrix((values, (rows, cols)), shape=(L0 + m, L0 + m))
+        try:
+            lu = spla.splu(K)
+        except RuntimeError:  # singular in floating point: the end of the path
+            break
+
+        def newton(R: np.ndarray, r_lp: np.ndarray) -> tuple[np.ndarray, ...]:
+            # Newton step for XS = R + XS, z∘p = r_lp + z∘p, keeping the linear constraints
+            Km = R @ S_inv
+            Km = (Km + Km.T) / 2
+            k_lp = r_lp / p
+            g = r_a + _quad(Km, lo, hi, Q, True)[edge] + k_lp
+            zeros = np.zeros(m)
+            rhs = np.concatenate([g, zeros, [-r_t - np.trace(Km)], r_p, zeros])
+            sol = lu.solve(rhs)
+            sol += lu.solve(rhs - K @ sol)  # one step of iterative refinement
+            dp, dw, dmu, dnu = sol[:A], sol[W0:U0], sol[U0], sol[V0:L0]
+            dS = lmi(dw, dmu)
+            dX = Km - X @ dS @ S_inv
+            return dp, dmu, dnu, dS, (dX + dX.T) / 2, k_lp - z / p * dp
+
+        try:
+            S_L, X_L = np.linalg.inv(np.linalg.cholesky(S)), np.linalg.inv(np.linalg.cholesky(X))
+            dp, _, _, dS, dX, dz = newton(-X @ S, -z * p)
+            ap = min(1.0, _psd_step(S_L, dS), _lp_step(p, dp))
+            ad = min(1.0, _psd_step(X_L, dX), _lp_step(z, dz))
+            affine = float(np.sum((X + ad * dX) * (S + ap * dS)) + (z + ad * dz) @ (p + ap * dp))
+            target = (affine / gap) ** 3 * gap / (N + A)
+            dp, dmu, dnu, dS, dX, dz = newton(target * eye - X @ S - dX @ dS, target - z * p - dz * dp)
+            ap = min(1.0, 0.95 * _psd_step(S_L, dS), 0.95 * _lp_step(p, dp))
+            ad = min(1.0, 0.95 * _psd_step(X_L, dX), 0.95 * _lp_step(z, dz))
+        except np.linalg.LinAlgError:  # rounding at the end of the path
+            break
+        p, mu = p + ap * dp, mu + ap * dmu
+        X, nu, z = X + ad * dX, nu + ad * dnu, z + ad * dz
+    return (best[1], best[2]) if best[0] < math.inf else (p, X)
+
+
+def _lambda2_lower_bound(adj: np.ndarray, X: np.ndarray) -> float:
+    """A lower bound on the optimal λ2 from any symmetric X (weak duality, see :func:`_ipm`).
+
+    X is shifted by a multiple of I until X ⪰ 0 and scaled to tr X = 1, and ν_i set to the max over
+    the edges e at i of q_eᵀ X q_e,
+    which makes (X, ν) dual feasible, so μ* ≤ Σ_i ν_i and λ2* ≥ 1 − Σ_i ν_i/(2n).
+    """
+    n = adj.shape[0]
+    tails, edge, lo, hi, Q = _edges(adj)
+    N = n - 1
+    X = (X + X.T) / 2
+    shift = max(0.0, -float(np.linalg.eigvalsh(X)[0]))
+    X = (X + shift * np.eye(N)) / (np.trace(X) + shift * N)
+    nu = np.zeros(n)
+    np.maximum.at(nu, tails, _quad(X, lo, hi, Q, True)[edge])
+    return 1.0 - float(nu.sum()) / (2 * n)
+
+
+def _cvxpy_sdp(adj: np.ndarray, name: str) -> np.ndarray:
+    """p (one entry per arc, in np.nonzero order) from the SDP in P, built and solved by cvxpy."""
+    import cvxpy as cp
+    import scipy.sparse as sp
+
     n = adj.shape[0]
     rows, cols = np.nonzero(adj)
     arcs = len(rows)
@@ -237,10 +398,48 @@ def optimal_gossip(
     problem.solve(solver=name, **SDP_SOLVERS[name])
     if problem.status != cp.OPTIMAL:
         raise RuntimeError(f"gossip SDP: solver {name} returned status {problem.status!r}")
+    return p.value
+
+
+def optimal_gossip(
+    adjacency: object, solver: str | None = None, labels: Sequence[object] | None = None
+) -> GossipDesign:
+    """Boyd's fastest-gossip SDP: minimise s over P subject to
+
+    P ≥ 0, P_ij = 0 off the graph and on the diagonal, Σ_j P_ij = 1, V(P) − 11ᵀ/n ⪯ s I.
+
+    With w_ij = P_ij + P_ji, V = I − L(w)/(2n), so this maximises the algebraic connectivity of
+    L(w). ``solver`` is a key of :data:`SDP_SOLVERS`; None means :data:`DEFAULT_SOLVER`.
+    ``"IPM"`` solves the structured form (:func:`_ipm`) and checks a dual certificate: it raises
+    RuntimeError unless the returned λ2 is provably within 1e-8 of the optimum. ``"SCS"`` and
+    ``"CLARABEL"`` build the SDP in P with cvxpy (imported only then). P has one variable per arc
+    of the graph, so it is zero off the graph by construction. The solver's P is then cleaned
+    (negatives clipped to 0, rows renormalised) and V and λ2 are recomputed exactly from the
+    cleaned P, so the design is always valid and λ2 is the true value of the returned P.
+
+    The optimal P need not be unique (V depends on P only through P + Pᵀ); the one returned is
+    the solver's, the same on every call with the same solver and inputs.
+    """
+    name = _sdp_solver(solver)
+    start = time.perf_counter()
+    adj = check_adjacency(adjacency, labels)
+    n = adj.shape[0]
+    rows, cols = np.nonzero(adj)
+    if name == "IPM":
+        p, X = _ipm(adj, **SDP_SOLVERS[name])
+    else:
+        p = _cvxpy_sdp(adj, name)
     P_opt = np.zeros((n, n))
-    P_opt[rows, cols] = np.maximum(p.value, 0.0)
+    P_opt[rows, cols] = np.maximum(p, 0.0)
     P_opt /= P_opt.sum(axis=1, keepdims=True)
-    return _design(P_opt, "sdp", name, time.perf_counter() - start)
+    bound = _lambda2_lower_bound(adj, X) if name == "IPM" else None
+    design = _design(P_opt, "sdp", name, time.perf_counter() - start)
+    if bound is not None and design.lambda2 - bound > _GAP_TOL:
+        raise RuntimeError(
+            f"gossip SDP: IPM certifies λ2 = {design.lambda2!r} only within "
+            f"{design.lambda2 - bound:.3g} of the optimum"
+        )
+    return design
 
 
 def _check_int(name: str, value: object, minimum: int) -> int:

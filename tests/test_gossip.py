@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2
 
+from dpmtl_core import gossip
 from dpmtl_core.gossip import (
     DEFAULT_SOLVER,
     SDP_SOLVERS,
@@ -162,13 +164,98 @@ def test_sdp_optima(solver, adj, optimum, uniform):
     assert design.lambda2 <= uniform_gossip(adj).lambda2 + 1e-9
 
 
-@pytest.mark.parametrize(("solver", "tol"), [("SCS", 1e-6), ("CLARABEL", 1e-4)])
+@pytest.mark.parametrize(("solver", "tol"), [("IPM", 1e-6), ("SCS", 1e-6), ("CLARABEL", 1e-4)])
 def test_path_sdp_probabilities(solver, tol):
     expected = np.array([[0, 1, 0, 0], [0.2, 0, 0.8, 0], [0, 0.8, 0, 0.2], [0, 0, 1, 0]])
     np.testing.assert_allclose(optimal_gossip(PATH4, solver=solver).P, expected, atol=tol)
 
 
-@pytest.mark.parametrize("adj", [C4, K4, STAR, PATH4, cycle(6), grid(3, 3)], ids=["C4", "K4", "star", "P4", "C6", "3x3"])
+def random_connected(seed: int, n: int, extra: float) -> np.ndarray:
+    """A seeded random connected graph: a random spanning tree plus each other edge w.p. extra."""
+    rng = generator(seed, "monte_carlo")
+    order = rng.permutation(n)
+    adj = np.zeros((n, n))
+    for k in range(1, n):
+        i, j = order[k], order[rng.integers(k)]
+        adj[i, j] = adj[j, i] = 1
+    more = np.triu(rng.random((n, n)) < extra, 1)
+    return np.maximum(adj, more + more.T)
+
+
+PATH6 = from_edges(6, [(k, k + 1) for k in range(1, 6)])
+STAR6 = from_edges(6, [(1, k) for k in range(2, 7)])
+AGREEMENT = [C4, cycle(5), cycle(16), PATH6, STAR6, grid(3, 3), random_connected(1, 12, 0.2), random_connected(2, 16, 0.15)]
+AGREEMENT_IDS = ["C4", "C5", "ring16", "P6", "star6", "3x3", "random12", "random16"]
+
+
+@pytest.mark.parametrize("adj", AGREEMENT, ids=AGREEMENT_IDS)
+def test_ipm_agrees_with_the_cvxpy_path(adj):
+    new, old = optimal_gossip(adj, solver="IPM"), optimal_gossip(adj, solver="SCS")
+    assert new.lambda2 == pytest.approx(old.lambda2, abs=1e-7)
+    assert new.lambda2 <= old.lambda2 + gossip._GAP_TOL  # IPM's answer is proven; SCS's is not better
+    assert new.lambda2 <= uniform_gossip(adj).lambda2 + 1e-12
+
+
+@pytest.mark.parametrize("adj", AGREEMENT, ids=AGREEMENT_IDS)
+def test_ipm_answer_is_proven_by_a_dual_bound(adj):
+    p, X = gossip._ipm(check_adjacency(adj), **SDP_SOLVERS["IPM"])
+    bound = gossip._lambda2_lower_bound(adj, X)
+    design = optimal_gossip(adj)
+    assert bound <= design.lambda2 <= bound + gossip._GAP_TOL
+    # any X gives a valid bound: never above the optimum
+    n = len(adj)
+    for seed in range(3):
+        Y = generator(seed, "monte_carlo").standard_normal((n - 1, n - 1))
+        assert gossip._lambda2_lower_bound(adj, Y) <= design.lambda2 + 1e-12
+    assert gossip._lambda2_lower_bound(adj, np.eye(n - 1)) <= design.lambda2 + 1e-12
+
+
+def test_ipm_refuses_an_unproven_answer(monkeypatch):
+    monkeypatch.setitem(SDP_SOLVERS, "IPM", {"tol": 1e-10, "max_iters": 2})
+    with pytest.raises(RuntimeError, match=r"IPM certifies λ2 = .* only within"):
+        optimal_gossip(grid(3, 3))
+
+
+def test_known_optima_of_the_benchmark_graphs():
+    assert optimal_gossip(C4).lambda2 == pytest.approx(0.75, abs=1e-9)
+    assert optimal_gossip(cycle(16)).lambda2 == pytest.approx(1 - (1 - math.cos(math.pi / 8)) / 16, abs=1e-9)
+    assert optimal_gossip(cycle(16)).lambda2 == pytest.approx(0.995242, abs=5e-7)
+
+
+_IMPORT_CHILD = """
+import sys
+import dpmtl_core.gossip as g
+before = "cvxpy" in sys.modules
+d = g.optimal_gossip([[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]])
+print(before, "cvxpy" in sys.modules, d.lambda2)
+"""
+
+
+def test_the_default_path_never_imports_cvxpy():
+    out = subprocess.run([sys.executable, "-c", _IMPORT_CHILD], capture_output=True, text=True, check=True).stdout
+    assert out.split()[:2] == ["False", "False"]
+
+
+_BITS_CHILD = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from test_gossip import grid
+from dpmtl_core.gossip import optimal_gossip
+print(optimal_gossip(grid(3, 4)).P.tobytes().hex())
+"""
+
+
+def test_ipm_gives_the_same_bits_in_another_process():
+    here = str(Path(__file__).resolve().parent)
+    out = subprocess.run([sys.executable, "-c", _BITS_CHILD, here], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == optimal_gossip(grid(3, 4)).P.tobytes().hex()
+
+
+@pytest.mark.parametrize(
+    "adj",
+    [C4, K4, STAR, PATH4, cycle(6), grid(3, 3), random_connected(3, 10, 0.3), np.array([[0, 1], [1, 0]])],
+    ids=["C4", "K4", "star", "P4", "C6", "3x3", "random10", "K2"],
+)
 def test_sdp_design_is_valid_and_consistent(adj):
     design = optimal_gossip(adj)
     P = design.P
@@ -198,8 +285,12 @@ def test_grid_8x8_beats_uniform():
 @pytest.mark.slow
 def test_grid_8x8_solvers_agree():
     adj = grid(8, 8)
+    ipm = optimal_gossip(adj, solver="IPM")
     scs, clarabel = optimal_gossip(adj, solver="SCS"), optimal_gossip(adj, solver="CLARABEL")
     assert scs.lambda2 == pytest.approx(clarabel.lambda2, abs=1e-8)
+    assert ipm.lambda2 == pytest.approx(scs.lambda2, abs=1e-7)
+    assert ipm.lambda2 == pytest.approx(clarabel.lambda2, abs=1e-7)
+    assert ipm.lambda2 <= min(scs.lambda2, clarabel.lambda2) + gossip._GAP_TOL
 
 
 # --- schedule ------------------------------------------------------------------------------------
@@ -311,7 +402,7 @@ def test_bad_adjacency(adjacency, labels, message):
 @pytest.mark.parametrize(
     ("call", "message"),
     [
-        (lambda: optimal_gossip(C4, solver="MOSEK"), r"solver must be one of SCS, CLARABEL \(or None\), got 'MOSEK'"),
+        (lambda: optimal_gossip(C4, solver="MOSEK"), r"solver must be one of IPM, SCS, CLARABEL \(or None\), got 'MOSEK'"),
         (lambda: expected_W(np.ones(3)), r"P must be a square matrix with n >= 2, got shape \(3,\)"),
         (lambda: expected_W(-C4 / 2), r"P must have finite, non-negative entries"),
         (lambda: expected_W(C4 / 2 + np.eye(4) / 2), r"P must be zero on the diagonal"),
