@@ -39,6 +39,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+from dpmtl_core import __version__
 from dpmtl_core.scenario import Scenario, ScenarioError
 
 EXIT_OK = 0
@@ -478,6 +479,7 @@ def _parser() -> argparse.ArgumentParser:
                     f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale.",
         epilog="exit status: 0 done, 1 failed, 2 bad command line or scenario, "
                "130 interrupted (Ctrl-C), 143 terminated (SIGTERM)")
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     p.add_argument("--scenario", default="case_study", metavar="NAME|PATH",
                    help="a shipped scenario name or a scenario file, .toml or .json (default: case_study)")
     p.add_argument("--steps", type=int, metavar="N", help="run N steps instead of the scenario's run.steps")

@@ -1,6 +1,7 @@
 """Small helpers at the Zenoh edge: session configs from ``broker_config/`` and an embedded router.
 
-The JSON5 files in ``broker_config/`` hold every setting of the router and of the agent clients,
+The JSON5 files in ``broker_config/`` (package data, installed as ``agents.broker_config`` and
+found with ``importlib.resources``, so a wheel and a checkout read the same files) hold every setting of the router and of the agent clients,
 each explained there (client mode, no scouting, a 2 s lease: DESIGN D8); this module only loads
 them and applies the per-run overrides (endpoints, lease, credentials) through
 ``zenoh.Config.insert_json5``, so no JSON5 parser is needed. Nothing else lives here: sessions,
@@ -13,13 +14,27 @@ import json
 import os
 import socket
 from collections.abc import Mapping
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-#: The Zenoh configs, found beside the ``agents`` package.
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "broker_config"
+#: The package that holds the Zenoh configs (the top-level ``broker_config/``, mapped into
+#: ``agents`` by the build, see pyproject.toml).
+CONFIG_PACKAGE = "agents.broker_config"
+
+
+def _config_dir() -> Path:
+    """The directory of the installed configs (``zenoh.Config.from_file`` reads a file path)."""
+    try:
+        return Path(str(resources.files(CONFIG_PACKAGE)))
+    except ModuleNotFoundError:  # a source tree run without installing it: the same files
+        return Path(__file__).resolve().parent.parent / "broker_config"
+
+
+#: The directory of the Zenoh configs.
+CONFIG_DIR = _config_dir()
 ROUTER_CONFIG = CONFIG_DIR / "router.json5"
 AGENT_CONFIG = CONFIG_DIR / "agent.json5"
 #: Link lease (ms) on both ends: a hung node is noticed in about this long.
