@@ -10,6 +10,8 @@ from dpmtl_core import scenario, sim
 from dpmtl_core.agent_core import AgentCore, Setup
 from dpmtl_core.messages import GossipReply, GossipRequest, Output
 
+pytestmark = pytest.mark.core
+
 
 def _drive(sc, steps: int, rng: np.random.Generator | None):
     """Run the cores like the simulator, but deliver each step's messages in a random order and

@@ -47,6 +47,7 @@ BASELINE_KEYS = {"t", "ours_build_ms", "ours_solve_ms", "ours_objective", "ours_
 STATS = {"median", "p95", "max", "count"}
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_quick_bench_writes_a_table_of_finite_figures(quick):
     res, stdout = quick
@@ -92,6 +93,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
 
 # ------------------------------------------------------------------------------ the baseline
 
+@pytest.mark.core
 @pytest.mark.slow
 def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
     """Case study, agent 1, t = 0, on the inputs the simulator gives its controller: the textbook
@@ -114,6 +116,7 @@ def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
     assert res.binaries > ctrl.num_binaries
 
 
+@pytest.mark.core
 def test_baseline_tolerance_and_planned_agents():
     base = _baseline()
     sc = scenario.load("case_study")
@@ -131,6 +134,7 @@ def _t0(sc):
     return setup, bench.t0_inputs(sc, setup)
 
 
+@pytest.mark.core
 def test_zero_model_size_does_not_grow_with_n():
     sizes = set()
     for n, graph, rows in [(5, "ring", None), (8, "grid", 2), (16, "ring", None), (32, "grid", 4)]:
@@ -142,6 +146,7 @@ def test_zero_model_size_does_not_grow_with_n():
     assert len(sizes) == 1
 
 
+@pytest.mark.core
 @pytest.mark.slow
 def test_zero_model_has_the_full_models_optimum():
     """The eliminated model against the full one written out with cvxpy (every ŝ_l and ζ̂_l, the
@@ -165,6 +170,7 @@ def _case_study_zero():
     return scenario.from_mapping(raw, "case_study, others = zero")
 
 
+@pytest.mark.core
 @pytest.mark.parametrize("make", [lambda: scenario.swarm(8, "ring"), _case_study_zero],
                          ids=["swarm-8 (a = 1)", "case study (a = 0.1)"])
 def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion(make):
@@ -190,6 +196,7 @@ def test_zero_model_predicts_the_consensus_copy_like_the_full_recursion(make):
 
 # ------------------------------------------------------------------------------ the generator
 
+@pytest.mark.core
 @pytest.mark.parametrize("n, graph, rows, shape", [(8, "grid", 2, (2, 4)), (32, "grid", 4, (4, 8)),
                                                   (16, "grid", None, (4, 4)), (6, "grid", 1, (1, 6))])
 def test_swarm_grids_of_any_shape(n, graph, rows, shape):
@@ -200,6 +207,7 @@ def test_swarm_grids_of_any_shape(n, graph, rows, shape):
     assert str(shape[0]) + "x" + str(shape[1]) in sc.description
 
 
+@pytest.mark.core
 def test_swarm_rejects_bad_shapes():
     with pytest.raises(ValueError, match="square number of agents, got 8"):
         scenario.swarm(8, "grid")
@@ -209,6 +217,7 @@ def test_swarm_rejects_bad_shapes():
         scenario.swarm(8, "ring", rows=2)
 
 
+@pytest.mark.core
 def test_swarm_controller_mode_by_size():
     assert scenario.swarm(4).others == "cooperative"
     assert scenario.swarm(5).others == "zero"
@@ -216,6 +225,7 @@ def test_swarm_controller_mode_by_size():
     assert scenario.swarm(32, others="cooperative").others == "cooperative"
 
 
+@pytest.mark.core
 @pytest.mark.parametrize("n", [2, 5, 8, 32])
 def test_swarm_tasks_are_reachable_and_compatible(n):
     """Every agent can reach its goal box (with r_min) within the window at full speed, and every
@@ -234,6 +244,7 @@ def test_swarm_tasks_are_reachable_and_compatible(n):
     assert sc.system_text == f"F[0,{window}) in(Centre)"
 
 
+@pytest.mark.core
 @pytest.mark.slow
 def test_swarm_of_six_meets_every_task_in_process():
     sc = scenario.swarm(6, "ring", steps=12)
@@ -246,6 +257,7 @@ def test_swarm_of_six_meets_every_task_in_process():
 
 # ------------------------------------------------------------------------------ helpers
 
+@pytest.mark.core
 def test_check_finite_and_stats():
     assert bench.check_finite({"a": [1, 2.0, {"b": True, "c": "x"}]}) == []
     assert bench.check_finite({"a": [1, math.nan], "b": None, "c": {"d": math.inf}}) == ["a[1]", "b", "c.d"]
@@ -254,6 +266,7 @@ def test_check_finite_and_stats():
     assert bench.stats([])["count"] == 0
 
 
+@pytest.mark.core
 def test_proc_status_reads_this_process():
     st = bench._proc_status(os.getpid())
     assert st["VmHWM"] >= st["VmRSS"] * 0.5 > 1.0

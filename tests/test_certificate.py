@@ -6,6 +6,8 @@ import pytest
 
 from dpmtl_core import certificate, mtl
 
+pytestmark = pytest.mark.core
+
 REGIONS = {"R": mtl.Box((-1.0, -1.0), (1.0, 1.0)), "Q": mtl.Box((-float("inf"), -float("inf")), (0.0, 0.0))}
 
 

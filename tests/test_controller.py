@@ -11,6 +11,8 @@ from dpmtl_core import scenario
 from dpmtl_core.agent_core import Setup
 from dpmtl_core.controller import Controller, reach_bounds
 
+pytestmark = pytest.mark.core
+
 
 def _one_agent(formula: str, initial=(-1.0, -1.0), u_max=2.0, regions=None, steps=40, **controller):
     """A scenario of two agents (the smallest connected graph) where agent 1 carries the test formula."""

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.core
+
 CORE = sorted((Path(__file__).resolve().parent.parent / "dpmtl_core").glob("*.py"))
 
 

@@ -21,7 +21,9 @@ from dpmtl_core.encoding import (
     solve,
 )
 from dpmtl_core.mtl import Box, InRegion, parse
-from tests.test_mtl import CASE_STUDY, Q3, REGIONS, formula_and_signal
+from tests.strategies import CASE_STUDY, Q3, REGIONS, formula_and_signal
+
+pytestmark = pytest.mark.core
 
 A_DYN = B_DYN = 0.1
 #: Tolerances under which a row violated by 1e-6 counts as violated (as in check_feasible).

@@ -38,6 +38,8 @@ from dpmtl_core.error_bound import (
 from dpmtl_core.estimation import KalmanFilter, gossip_round, unknown_input_noise
 from dpmtl_core.seeding import generator
 
+pytestmark = pytest.mark.core
+
 CASE = BoundConstants(n=4, lambda2=0.75, a=0.1, b=0.1, u_max=2.0, s0_bound=100.0)
 Y0 = (200.0, 142.127)  # ‖(I − J)s_d[0]‖₂ of the case study, d1 and d2
 S0 = np.array([[-100.0, -100.0], [100.0, 100.0], [-100.0, 10.0], [100.0, -10.0]])

@@ -23,6 +23,8 @@ from dpmtl_core.estimation import (
 )
 from dpmtl_core.seeding import generator
 
+pytestmark = pytest.mark.core
+
 SIGMA = 0.0679  # σ_LNP for Δ = 0.1, ε = log 8, δ = 0.25 (THEORY §10)
 ALL = np.array([True])
 

@@ -32,9 +32,8 @@ from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
-from tests.test_security import RUN_TIMEOUT_S, Launched
+from tests.support import ROOT, RUN_TIMEOUT_S, Launched
 
-ROOT = Path(__file__).resolve().parent.parent
 LEASE_MS = zenoh_io.DEFAULT_LEASE_MS
 EXIT_TIMEOUT_S = 60.0
 #: Steps of the runs here: enough for a fault in the middle and several steps after it.
@@ -94,6 +93,7 @@ def wait_steps(run: Launched, done: int, steps: int = STEPS) -> int:
 
 # ---------------------------------------------------------------- a dead agent, via the launcher
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_killed_agent_is_named_in_the_summary_and_the_others_finish(tmp_path):
     """``launch.py``: agent 2 is SIGKILLed once step FAULT_AFTER is recorded. Its neighbours (1
@@ -139,15 +139,6 @@ def test_a_killed_agent_is_named_in_the_summary_and_the_others_finish(tmp_path):
 
 
 # ------------------------------------------------------- hung agents, with an in-process recorder
-
-@pytest.fixture(scope="module")
-def router():
-    session, endpoint = zenoh_io.open_router(lease_ms=LEASE_MS)
-    try:
-        yield endpoint
-    finally:
-        session.close()
-
 
 class Run:
     """A run with the recorder in this process and one process per agent: events are timed as
@@ -211,6 +202,7 @@ def watch_token(endpoint: str, run_id: str, agent: int) -> tuple[zenoh.Session, 
     return session, q
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_hung_agent_is_noticed_after_about_one_lease(router, tmp_path):
     """SIGSTOP agent 2 after step FAULT_AFTER: its token goes after about one lease (the router
@@ -248,6 +240,7 @@ def test_a_hung_agent_is_noticed_after_about_one_lease(router, tmp_path):
     assert {x["agent"] for x in summary["lost_agents"]} == {2}
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(router, tmp_path):
     """Agent 2 announces a 60 s lease, so its token outlives a SIGSTOP: only the barrier time-out
@@ -301,6 +294,7 @@ def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(route
 
 # ------------------------------------------------------------------ the launcher stopped or crashed
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_sigterm_stops_every_agent_and_keeps_a_readable_log(tmp_path):
     """SIGTERM (what a batch system or ``kill`` sends) mid-run: status 143, no agent process left,
@@ -331,6 +325,7 @@ def test_sigterm_stops_every_agent_and_keeps_a_readable_log(tmp_path):
     assert not log.truncated and whole_steps(log.records) >= summary["steps"]
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_crashed_launcher_leaves_a_readable_log_and_no_agent_waits_forever(tmp_path):
     """SIGKILL of the launcher (a crash: no clean-up at all). The run log is read up to the last

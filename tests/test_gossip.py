@@ -57,6 +57,7 @@ V_C4 = np.array(
 # --- V = E[W] ------------------------------------------------------------------------------------
 
 
+@pytest.mark.core
 def test_c4_uniform_design_is_the_checklist_matrix():
     design = uniform_gossip(C4)
     np.testing.assert_array_equal(design.P, C4 / 2)
@@ -66,6 +67,7 @@ def test_c4_uniform_design_is_the_checklist_matrix():
     assert (design.method, design.solver) == ("uniform", "none")
 
 
+@pytest.mark.core
 def test_c4_closed_form_with_D_equal_2I():
     P = C4 / 2
     D = np.diag(P.sum(axis=1) + P.sum(axis=0))
@@ -73,17 +75,20 @@ def test_c4_closed_form_with_D_equal_2I():
     np.testing.assert_allclose(expected_W(P), np.eye(4) - D / 8 + (P + P.T) / 8, atol=1e-15)
 
 
+@pytest.mark.core
 def test_c4_brute_force_moments():
     mean, second = enumerate_moments(C4 / 2)
     np.testing.assert_allclose(mean, V_C4, atol=1e-12)
     np.testing.assert_allclose(second, V_C4, atol=1e-12)
 
 
+@pytest.mark.core
 def test_alternating_vector_is_eigenvector_with_one_half():
     x = np.array([1.0, -1.0, 1.0, -1.0])
     np.testing.assert_allclose(uniform_gossip(C4).V @ x, 0.5 * x, atol=1e-15)
 
 
+@pytest.mark.core
 def test_averaging_matrix_is_a_symmetric_projection():
     W = averaging_matrix(5, 1, 3)
     np.testing.assert_allclose(W, W.T)
@@ -108,6 +113,7 @@ def graph_and_P(draw):
     return adj, weights / weights.sum(axis=1, keepdims=True)
 
 
+@pytest.mark.core
 @settings(max_examples=60, deadline=None)
 @given(graph_and_P())
 def test_closed_form_equals_brute_force_on_random_designs(case):
@@ -122,6 +128,7 @@ def test_closed_form_equals_brute_force_on_random_designs(case):
     assert eig[0] >= -1e-12 and eig[-1] == pytest.approx(1.0, abs=1e-12) and eig[-2] < 1 - 1e-12
 
 
+@pytest.mark.core
 @pytest.mark.parametrize(("n", "value"), [(5, 0.8618034), (6, 0.9166667), (8, 0.9633883)])
 def test_cycle_closed_form(n, value):
     closed = 1 - (1 - math.cos(2 * math.pi / n)) / n
@@ -130,6 +137,7 @@ def test_cycle_closed_form(n, value):
     assert optimal_gossip(cycle(n)).lambda2 == pytest.approx(closed, abs=1e-7)
 
 
+@pytest.mark.core
 def test_averaging_time_bounds():
     lo, hi = averaging_time_bounds(0.01, 0.75)
     assert lo == pytest.approx(8.00, abs=5e-3)
@@ -139,6 +147,7 @@ def test_averaging_time_bounds():
 # --- Boyd's SDP ----------------------------------------------------------------------------------
 
 
+@pytest.mark.core
 def test_c4_sdp_gives_exactly_the_uniform_design():
     design = optimal_gossip(C4)
     np.testing.assert_allclose(design.P, C4 / 2, atol=1e-6)
@@ -148,6 +157,7 @@ def test_c4_sdp_gives_exactly_the_uniform_design():
     assert design.solve_s > 0
 
 
+@pytest.mark.core
 @pytest.mark.parametrize("solver", list(SDP_SOLVERS))
 @pytest.mark.parametrize(
     ("adj", "optimum", "uniform"),
@@ -162,12 +172,14 @@ def test_sdp_optima(solver, adj, optimum, uniform):
     assert design.lambda2 <= uniform_gossip(adj).lambda2 + 1e-9
 
 
+@pytest.mark.core
 @pytest.mark.parametrize(("solver", "tol"), [("SCS", 1e-6), ("CLARABEL", 1e-4)])
 def test_path_sdp_probabilities(solver, tol):
     expected = np.array([[0, 1, 0, 0], [0.2, 0, 0.8, 0], [0, 0.8, 0, 0.2], [0, 0, 1, 0]])
     np.testing.assert_allclose(optimal_gossip(PATH4, solver=solver).P, expected, atol=tol)
 
 
+@pytest.mark.core
 @pytest.mark.parametrize("adj", [C4, K4, STAR, PATH4, cycle(6), grid(3, 3)], ids=["C4", "K4", "star", "P4", "C6", "3x3"])
 def test_sdp_design_is_valid_and_consistent(adj):
     design = optimal_gossip(adj)
@@ -180,12 +192,14 @@ def test_sdp_design_is_valid_and_consistent(adj):
     assert not P.flags.writeable and not design.V.flags.writeable
 
 
+@pytest.mark.core
 def test_sdp_is_deterministic():
     first, second = optimal_gossip(grid(3, 3)), optimal_gossip(grid(3, 3))
     np.testing.assert_array_equal(first.P, second.P)
     assert first.lambda2 == second.lambda2
 
 
+@pytest.mark.core
 def test_grid_8x8_beats_uniform():
     adj = grid(8, 8)
     design = optimal_gossip(adj)
@@ -195,6 +209,7 @@ def test_grid_8x8_beats_uniform():
     assert design.lambda2 < uniform - 5e-5
 
 
+@pytest.mark.core
 @pytest.mark.slow
 def test_grid_8x8_solvers_agree():
     adj = grid(8, 8)
@@ -205,6 +220,7 @@ def test_grid_8x8_solvers_agree():
 # --- schedule ------------------------------------------------------------------------------------
 
 
+@pytest.mark.core
 def test_schedule_reproducible_and_prefix_stable():
     a = GossipSchedule.from_seed(42, 4, 500)
     b = GossipSchedule.from_seed(42, 4, 500)
@@ -236,6 +252,7 @@ def test_schedule_identical_in_another_process():
     assert partners == [s.partner(t, [0, 0.5, 0, 0.5], [True] * 4) for t in range(200)]
 
 
+@pytest.mark.core
 def test_active_agent_is_uniform():
     n, steps = 5, 50_000
     counts = np.bincount(GossipSchedule.from_seed(7, n, steps).active_indices, minlength=n)
@@ -243,6 +260,7 @@ def test_active_agent_is_uniform():
     assert statistic < chi2.ppf(0.999, n - 1)
 
 
+@pytest.mark.core
 def test_draws_do_not_depend_on_liveness():
     s = GossipSchedule.from_seed(3, 4, 300)
     before = s.draws.copy()
@@ -251,6 +269,7 @@ def test_draws_do_not_depend_on_liveness():
     np.testing.assert_array_equal(s.draws, before)
 
 
+@pytest.mark.core
 def test_partner_is_a_live_neighbour_with_the_right_frequencies():
     steps = 20_000
     s = GossipSchedule.from_seed(11, 4, steps)
@@ -263,6 +282,7 @@ def test_partner_is_a_live_neighbour_with_the_right_frequencies():
     np.testing.assert_allclose(freq, expected, atol=5 * math.sqrt(0.25 / steps))
 
 
+@pytest.mark.core
 def test_partner_inverse_cdf_is_renormalised_over_live_neighbours():
     row = [0.0, 0.2, 0.3, 0.5]
     s = GossipSchedule(n=4, active_indices=np.zeros(4, dtype=int), draws=np.array([0.0, 0.28, 0.29, 0.999]))
@@ -272,6 +292,7 @@ def test_partner_inverse_cdf_is_renormalised_over_live_neighbours():
     assert [s.partner(t, row, everyone) for t in range(4)] == [1, 2, 2, 3]  # boundaries at 0.2 and 0.5
 
 
+@pytest.mark.core
 def test_partner_none_when_no_live_neighbour():
     s = GossipSchedule.from_seed(0, 4, 10)
     assert s.partner(5, [0, 0.5, 0, 0.5], [True, False, True, False]) is None
@@ -299,6 +320,7 @@ def test_partner_none_when_no_live_neighbour():
         (C4, [1, 2, 3], r"labels must name all 4 nodes, got 3 labels"),
     ],
 )
+@pytest.mark.core
 def test_bad_adjacency(adjacency, labels, message):
     with pytest.raises(ValueError, match=message):
         check_adjacency(adjacency, labels)
@@ -335,6 +357,7 @@ def test_bad_adjacency(adjacency, labels, message):
         (lambda: GossipSchedule(n=3, active_indices=np.array([0, 1]), draws=np.array([0.1])), r"same length"),
     ],
 )
+@pytest.mark.core
 def test_other_bad_input(call, message):
     with pytest.raises(ValueError, match=message):
         call()

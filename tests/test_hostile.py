@@ -24,12 +24,9 @@ import json
 import math
 import os
 import queue
-import subprocess
-import sys
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 
 import msgpack
 import pytest
@@ -41,10 +38,10 @@ from agents.protocol import ProtocolContext, ProtocolError
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
-from tests.test_security import ROOT, RUN_TIMEOUT_S, Launched, comparable
+from tests.support import SMOKE_STEPS, Launched, comparable
 
-#: Steps of the flooded run (a smoke run: fewer than the horizon, which the launcher allows).
-STEPS = 5
+#: Steps of the flooded run (those of the in-process reference run, ``inproc_records``).
+STEPS = SMOKE_STEPS
 N = 4
 #: Upper bound on the flood rate (messages per second, all kinds together). The agents' loop
 #: handles several thousand rejections a second; the cap keeps the backlog of each agent, and so
@@ -150,6 +147,7 @@ def bad_truth(j: int) -> list[tuple[str, bytes]]:
 HUGE = b"\x00" * (1 << 20)
 
 
+@pytest.mark.core
 def test_every_flood_message_is_rejected():
     """The flood's own check: nothing in it is acceptable (else it could change the run)."""
     for j in range(1, N + 1):
@@ -256,19 +254,9 @@ class Flooder:
         self.hijacker.close()
 
 
-@pytest.fixture(scope="module")
-def clean_records(tmp_path_factory) -> list[str]:
-    out = tmp_path_factory.mktemp("clean")
-    proc = subprocess.run([sys.executable, "launch.py", "--transport", "inproc", "--steps", str(STEPS),
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
-                          stdin=subprocess.DEVNULL)
-    assert proc.returncode == 0, proc.stderr
-    (run_dir,) = [d for d in out.iterdir() if not d.is_symlink()]
-    return comparable(run_dir)
-
-
+@pytest.mark.zenoh
 @pytest.mark.slow
-def test_a_flooded_run_gives_the_clean_records(tmp_path, clean_records, record_property):
+def test_a_flooded_run_gives_the_clean_records(tmp_path, inproc_records, record_property):
     run = Launched("--steps", str(STEPS), out=tmp_path / "runs")
     flooder = None
     try:
@@ -286,7 +274,7 @@ def test_a_flooded_run_gives_the_clean_records(tmp_path, clean_records, record_p
     print(f"\nflood: {dict(flooder.sent)} in {flooder.elapsed:.1f} s = {rate:.0f} messages/s; "
           f"{flooder.replies_sent} bad gossip replies")
     assert status == 0, run.text
-    assert comparable(run_dir) == clean_records
+    assert comparable(run_dir) == inproc_records
 
     log = read_run(run_dir)
     assert not log.truncated

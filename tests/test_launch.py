@@ -205,6 +205,7 @@ def _comparable(run_dir: Path) -> list[dict]:
     return [r.comparable() for r in records]
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_zenoh_run_gives_the_inproc_records(tmp_path):
     _zenoh_runtime()
@@ -233,6 +234,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_sigint_stops_every_agent_and_keeps_the_log(tmp_path):
     _zenoh_runtime()

@@ -70,6 +70,7 @@ def _lines(stream, out: queue.Queue) -> None:
     out.put(None)
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.netns
 def test_agents_on_two_hosts_match_the_in_process_run(hosts, tmp_path):

@@ -19,6 +19,8 @@ from dpmtl_core.privacy import (
 )
 from dpmtl_core.seeding import generator
 
+pytestmark = pytest.mark.core
+
 LOG = math.log
 
 

@@ -15,6 +15,8 @@ from agents import protocol as P
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
 from dpmtl_core.messages import EVENT_KINDS, Event, GossipReply, GossipRequest, Output, StepRecord
 
+pytestmark = pytest.mark.core
+
 CTX = ProtocolContext.of(4, 2, 100)
 RUN = "case-study_1"
 

@@ -13,6 +13,8 @@ from agents.protocol import ProtocolContext, encode
 from agents.runlog import RunLogError, RunLogWriter, read_run, write_summary
 from dpmtl_core.messages import Event, StepRecord
 
+pytestmark = pytest.mark.core
+
 CTX = ProtocolContext.of(2, 2, 10)
 SCENARIO = {"name": "tiny", "graph": {"edges": [[1, 2]]}, "run": {"steps": 10, "seed": 7}}
 

@@ -41,15 +41,6 @@ CENTROID_STEPS = 15    # likewise (H = 15)
 
 # ------------------------------------------------------------------------------------ helpers
 
-@pytest.fixture(scope="module")
-def router():
-    session, endpoint = zenoh_io.open_router()
-    try:
-        yield endpoint
-    finally:
-        session.close()
-
-
 def agent_command(agent: int, scenario_arg: str, run_id: str, endpoint: str, sc: scenario.Scenario,
                   *extra: str) -> list[str]:
     return [sys.executable, "-m", "agents", "--id", str(agent), "--scenario", scenario_arg,
@@ -192,6 +183,7 @@ def case_sim(case_study) -> sim.RunResult:
     return sim.simulate(case_study)
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_case_study_over_zenoh_gives_the_simulators_records(case_net, case_sim):
     assert_same_records(case_net.records, case_sim.records)
@@ -211,6 +203,7 @@ def test_case_study_over_zenoh_gives_the_simulators_records(case_net, case_sim):
         json.dumps(case_net.summary, allow_nan=False))
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messages(router, tmp_path):
     """The cooperative scenario (optimal gossip from the SDP, computed in every process), while a
@@ -250,6 +243,8 @@ def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messa
 
 # --------------------------------------------------------------------- what the wire carries
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_the_wire_carries_only_protocol_keys_and_noisy_outputs(case_net):
     sc, run_id = case_net.scenario, "case-net"
     ctx = P.ProtocolContext.for_scenario(sc)
@@ -304,6 +299,8 @@ def replay_zeta(sc: scenario.Scenario, outputs: dict[tuple[int, int], Output | S
     return zeta
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_public_zeta_is_reproduced_from_the_wire_alone(case_net):
     """D3 on real traffic: ỹ and the partner fields seen on the wire are all a replay needs to
     reproduce every ζ an agent computed, hence every ζ it sent (ζ_i[t−1] goes out in the exchange
@@ -355,6 +352,7 @@ def simulate_prefix(sc: scenario.Scenario, steps: int) -> list[StepRecord]:
     return records
 
 
+@pytest.mark.core
 def test_true_state_zeta_is_not_reproducible_from_public_information(case_study):
     """In the paper's "true-state" mode the same replay fails: ζ carries the private state.
     (The replay is exact in public mode: see the test above, on real traffic.)"""
@@ -372,6 +370,8 @@ def test_true_state_zeta_is_not_reproducible_from_public_information(case_study)
 
 # --------------------------------------------------------------------------------- faults
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_a_missing_neighbour_times_out_at_the_start_and_the_run_goes_on(router, tmp_path):
     """Barrier time-out rule: agent 4 never comes; its neighbours (1 and 3) publish a
     barrier_timeout event naming it after --barrier-timeout seconds, drop it, and finish."""
@@ -390,6 +390,8 @@ def test_a_missing_neighbour_times_out_at_the_start_and_the_run_goes_on(router, 
     assert run.summary["recorder"]["agents_gone"] == [4]
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_a_killed_agent_is_dropped_and_the_others_finish(router, tmp_path, case_study):
     """Liveliness: agent 2 is SIGKILLed once step 2 is recorded; its neighbours record it lost,
     the others finish every step."""

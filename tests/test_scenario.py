@@ -18,6 +18,8 @@ import pytest
 from dpmtl_core import mtl
 from dpmtl_core.scenario import Scenario, ScenarioError, from_mapping, load, shipped, swarm
 
+pytestmark = pytest.mark.core
+
 CASE_TEXT = (resources.files("dpmtl_core.scenarios") / "case_study.toml").read_text(encoding="utf-8")
 
 

@@ -38,19 +38,17 @@ from agents import zenoh_io
 from agents.protocol import KeyKind
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core.messages import Event, GossipReply, Output, StepRecord
+from tests.support import ROOT, SMOKE_STEPS, Launched, comparable
 
-ROOT = Path(__file__).resolve().parent.parent
 RUN = "sec-test"
 N = 4
 WAIT_S = 5.0
-#: Upper bound on one whole launcher run (start-up of four agent processes included).
-RUN_TIMEOUT_S = 600.0
-#: Steps of the launcher runs here (a smoke run: fewer than the horizon, which the launcher allows).
-STEPS = 4
+STEPS = SMOKE_STEPS
 
 
 # ------------------------------------------------------------------------------ credentials
 
+@pytest.mark.core
 def test_credentials_are_fresh_private_files(tmp_path):
     run_dir = tmp_path / "runs" / RUN
     sr = S.make_secure_run(run_dir, RUN, N)
@@ -80,6 +78,7 @@ def test_credentials_are_fresh_private_files(tmp_path):
         sr.agent_credentials(N + 1)
 
 
+@pytest.mark.core
 def test_credential_files_that_others_can_read_or_that_are_malformed_are_refused(tmp_path):
     sr = S.make_secure_run(tmp_path, RUN, 1)
     path = sr.agent_credentials(1)
@@ -102,6 +101,7 @@ def test_credential_files_that_others_can_read_or_that_are_malformed_are_refused
         S.client_credentials(tmp_path)
 
 
+@pytest.mark.core
 def test_bad_arguments_are_refused(tmp_path):
     with pytest.raises(ValueError, match="run id"):
         S.make_secure_run(tmp_path, "a/b", 2)
@@ -120,6 +120,7 @@ def _normalized(section: dict) -> dict:
     return json.loads(config.get_json("access_control"))
 
 
+@pytest.mark.core
 def test_the_template_is_what_the_code_generates():
     """broker_config/secure_router.json5 documents the rules: its example (run "example", one
     agent) is exactly what access_control() generates, and the rest is what the router uses."""
@@ -133,6 +134,7 @@ def test_the_template_is_what_the_code_generates():
     assert json.loads(template.get_json("transport/link/tx/lease")) == zenoh_io.DEFAULT_LEASE_MS
 
 
+@pytest.mark.core
 def test_rules_are_per_flow_and_writes_are_per_agent():
     """No rule lets a message through on both flows except liveliness watching, and every
     ingress put, declaration or token is tied to one agent's (or the recorder's) own keys."""
@@ -248,6 +250,7 @@ def wait_for(q: queue.Queue, pred, what: str) -> list:
             return got
 
 
+@pytest.mark.zenoh
 @pytest.mark.parametrize("login", ["wrong password", "unknown user", "no credentials", "recorder's user, agent's password"])
 def test_a_client_without_valid_credentials_cannot_connect(secure, login):
     sr, endpoint = secure
@@ -261,6 +264,7 @@ def test_a_client_without_valid_credentials_cannot_connect(secure, login):
     zenoh.open(S.client_config(endpoint, sr.agent_credentials(1))).close()
 
 
+@pytest.mark.zenoh
 def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     attacker, observer, recorder = clients.open(1), clients.open(3), clients.open("recorder")
     seen = collect(observer, f"dpmtl/{RUN}/agent/*/y")
@@ -295,6 +299,7 @@ def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     assert [x for x in drain(truth) if x[1] != b"truth control 2"] == []
 
 
+@pytest.mark.zenoh
 def test_an_agent_cannot_answer_another_agents_gossip_queries(clients):
     attacker, victim, requester = clients.open(1), clients.open(2), clients.open(3)
     # Keys of the queries the attacker's session got on its forbidden queryables. (A query the
@@ -345,6 +350,7 @@ def test_an_agent_cannot_answer_another_agents_gossip_queries(clients):
             th.join(WAIT_S)
 
 
+@pytest.mark.zenoh
 def test_an_agent_cannot_show_another_agent_alive(clients):
     attacker, watcher = clients.open(1), clients.open("recorder")
     tokens: queue.Queue = queue.Queue()
@@ -367,6 +373,7 @@ def test_an_agent_cannot_show_another_agent_alive(clients):
     wait_for(tokens, lambda x: x == (P.alive_key(RUN, 2), zenoh.SampleKind.PUT), "agent 2's own token")
 
 
+@pytest.mark.zenoh
 def test_only_the_recorder_receives_the_truth_stream(clients):
     publisher, nosy, recorder = clients.open(1), clients.open(2), clients.open("recorder")
     nosy_seen: queue.Queue = queue.Queue()
@@ -387,84 +394,6 @@ def test_only_the_recorder_receives_the_truth_stream(clients):
 
 
 # ------------------------------------------------------------------ the launcher, attacked
-
-class Launched:
-    """``launch.py`` run as a subprocess, its stderr read line by line on a thread."""
-
-    def __init__(self, *args: str, out: Path, env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen([sys.executable, "launch.py", *args, "--out", str(out)], cwd=ROOT,
-                                     text=True, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, env=env)
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.stderr: list[str] = []
-        self.stdout = ""
-        self._threads = [threading.Thread(target=self._pump, daemon=True),
-                         threading.Thread(target=self._read_stdout, daemon=True)]
-        for th in self._threads:
-            th.start()
-
-    def _pump(self) -> None:
-        for line in self.proc.stderr:
-            self.stderr.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    def _read_stdout(self) -> None:
-        self.stdout = self.proc.stdout.read()
-
-    def wait_for(self, pattern: str, timeout: float = RUN_TIMEOUT_S) -> re.Match:
-        """The first stderr line from now on matching ``pattern``."""
-        deadline = time.monotonic() + timeout
-        while True:
-            line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.0))
-            assert line is not None, "the launcher ended early:\n" + "".join(self.stderr)
-            if m := re.search(pattern, line):
-                return m
-
-    def started(self) -> tuple[str, str, Path]:
-        """(router endpoint, run id, run directory) once the recorder is recording."""
-        endpoint = self.wait_for(r"router: listening on (\S+)")[1]
-        m = self.wait_for(r"run (\S+): recording into (.+?)/?$")
-        return endpoint, m[1], Path(m[2])
-
-    def finish(self, timeout: float = RUN_TIMEOUT_S) -> int:
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            for th in self._threads:
-                th.join(WAIT_S)
-            for pipe in (self.proc.stdout, self.proc.stderr):
-                if not any(th.is_alive() for th in self._threads):
-                    pipe.close()
-
-    def signal(self, signum: int) -> None:
-        self.proc.send_signal(signum)
-
-    @property
-    def text(self) -> str:
-        return "".join(self.stderr)
-
-
-def comparable(run_dir: Path) -> list[str]:
-    records = sorted(read_run(run_dir).records, key=lambda r: (r.t, r.agent))
-    return [json.dumps(r.comparable(), sort_keys=True) for r in records]
-
-
-@pytest.fixture(scope="module")
-def inproc_records(tmp_path_factory) -> list[str]:
-    out = tmp_path_factory.mktemp("inproc")
-    proc = subprocess.run([sys.executable, "launch.py", "--transport", "inproc", "--steps", str(STEPS),
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
-                          stdin=subprocess.DEVNULL)
-    assert proc.returncode == 0, proc.stderr
-    (run_dir,) = [d for d in out.iterdir() if not d.is_symlink()]
-    records = comparable(run_dir)
-    assert len(records) == N * STEPS
-    return records
-
 
 class Attacker:
     """A client that, while a run goes, tries everything agent 1's login must not allow (or, in
@@ -567,6 +496,7 @@ def attacked_run(tmp_path: Path, secure: bool) -> tuple[Launched, int, Path, Att
     return run, status, run_dir, attacker, passwords
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_secure_run_under_attack_gives_the_inproc_records(tmp_path, inproc_records):
     """``launch.py --secure`` with an attacker holding agent 1's login: the records are those of
@@ -590,6 +520,7 @@ def test_a_secure_run_under_attack_gives_the_inproc_records(tmp_path, inproc_rec
         assert not any(password in text for text in texts), f"{user}'s password leaked"
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_the_same_attack_changes_a_default_run(tmp_path, inproc_records):
     """Positive control of the test above: without the secure profile the attack works (the
@@ -604,6 +535,7 @@ def test_the_same_attack_changes_a_default_run(tmp_path, inproc_records):
     assert forged or changed & {1, 3}, changed
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_secure_runs_print_remote_commands_with_credentials(tmp_path):
     """``--spawn none --secure``: the command printed for each remote agent carries its own
@@ -657,6 +589,7 @@ needs_tls = pytest.mark.skipif(importlib.util.find_spec("cryptography") is None,
                                reason="TLS is optional: the cryptography package is not installed")
 
 
+@pytest.mark.core
 @needs_tls
 def test_tls_certificates_are_made_per_run(tmp_path):
     from cryptography import x509
@@ -712,6 +645,7 @@ def _credential_dir(tmp: Path, cred: Path, ca: Path, cert: Path, key: Path) -> P
     return tmp / cred.name
 
 
+@pytest.mark.zenoh
 @needs_tls
 def test_over_tls_the_rules_hold_and_certificates_are_checked(tls_secure, tmp_path):
     sr, endpoint = tls_secure
@@ -756,6 +690,7 @@ def test_over_tls_the_rules_hold_and_certificates_are_checked(tls_secure, tmp_pa
     zenoh.open(S.client_config(endpoint, sr.agent_credentials(1))).close()
 
 
+@pytest.mark.core
 def test_tls_files_missing_beside_the_credentials_are_named(tmp_path):
     sr = S.make_secure_run(tmp_path, RUN, 1)  # no certificates
     with pytest.raises(ValueError, match="ca.pem: no such file"):
@@ -763,6 +698,7 @@ def test_tls_files_missing_beside_the_credentials_are_named(tmp_path):
     assert "transport/link/tls" not in S.client_overrides(sr.agent_credentials(1), "tcp/127.0.0.1:7447")
 
 
+@pytest.mark.zenoh
 @needs_tls
 @pytest.mark.slow
 def test_a_secure_run_over_mutual_tls_gives_the_inproc_records(tmp_path, inproc_records):

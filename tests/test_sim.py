@@ -13,6 +13,8 @@ import pytest
 
 from dpmtl_core import scenario, sim
 
+pytestmark = pytest.mark.core
+
 GOLDEN = Path(__file__).parent / "golden" / "case_study_40.json"
 
 #: The golden file is compared to this relative tolerance (plus an absolute floor for values near

@@ -42,18 +42,9 @@ def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier) -> None:
         listener.undeclare()
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[tuple[zenoh.Session, str]]:
-    session, endpoint = zenoh_io.open_router()
-    try:
-        yield session, endpoint
-    finally:
-        session.close()
-
-
 @pytest.fixture
 def clients(router) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    _, endpoint = router
+    endpoint = router
     opened = []
     try:
         for _ in range(2):
@@ -64,6 +55,7 @@ def clients(router) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
             session.close()
 
 
+@pytest.mark.core
 def test_config_files_say_what_the_design_says():
     for path, mode in [(zenoh_io.ROUTER_CONFIG, "router"), (zenoh_io.AGENT_CONFIG, "client")]:
         config = zenoh_io.load_config(path)
@@ -73,6 +65,7 @@ def test_config_files_say_what_the_design_says():
         assert setting(config, "transport/link/tx/lease") == 2000
 
 
+@pytest.mark.core
 def test_overrides():
     router = zenoh_io.router_config("tcp/127.0.0.1:7000", lease_ms=1500)
     assert setting(router, "listen/endpoints") == ["tcp/127.0.0.1:7000"]
@@ -86,6 +79,7 @@ def test_overrides():
                    "transport/auth/usrpwd")["user"] is None
 
 
+@pytest.mark.core
 def test_bad_overrides_are_refused():
     with pytest.raises(ValueError, match="both user and password"):
         zenoh_io.client_config("tcp/127.0.0.1:7000", user="agent1")
@@ -106,17 +100,20 @@ def test_free_port_is_bindable():
         assert s.getsockname()[1] == port
 
 
+@pytest.mark.zenoh
 def test_router_on_a_taken_endpoint_fails(router):
-    _, endpoint = router
+    endpoint = router
     with pytest.raises(zenoh.ZError):
         zenoh_io.open_router(endpoint)
 
 
+@pytest.mark.zenoh
 def test_client_without_router_fails_at_once():
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_io.client_config(f"tcp/127.0.0.1:{zenoh_io.free_port()}"))
 
 
+@pytest.mark.zenoh
 def test_output_reaches_a_subscriber(clients):
     publisher, subscriber = clients
     received: queue.Queue = queue.Queue()
@@ -137,6 +134,7 @@ def test_output_reaches_a_subscriber(clients):
         sub.undeclare()
 
 
+@pytest.mark.zenoh
 def test_gossip_query_reaches_a_queryable_and_the_reply_decodes(clients):
     requester, responder = clients
     queries: queue.Queue = queue.Queue()
@@ -167,8 +165,9 @@ def test_gossip_query_reaches_a_queryable_and_the_reply_decodes(clients):
         queryable.undeclare()
 
 
+@pytest.mark.zenoh
 def test_liveliness_token_appears_and_disappears_when_its_session_closes(router, clients):
-    _, endpoint = router
+    endpoint = router
     watcher_session, _ = clients
     alive = P.alive_key(RUN, 3)
     changes: queue.Queue = queue.Queue()
