@@ -240,25 +240,54 @@ def test_a_hung_agent_is_noticed_after_about_one_lease(router, tmp_path):
     assert {x["agent"] for x in summary["lost_agents"]} == {2}
 
 
+def watch_outputs(endpoint: str, run_id: str) -> tuple[zenoh.Session, dict[tuple[int, int], float]]:
+    """A session timing the arrival of every agent's outputs: (agent, t) -> time."""
+    session = zenoh.open(zenoh_io.client_config(endpoint))
+    ctx = P.ProtocolContext.of(4, 2, STEPS - 1)
+    arrivals: dict[tuple[int, int], float] = {}
+
+    def arrived(sample: zenoh.Sample) -> None:
+        at = time.monotonic()
+        _, agent = P.parse_key(run_id, str(sample.key_expr))
+        arrivals.setdefault((agent, P.decode_output(agent, sample.payload.to_bytes(), ctx).t), at)
+
+    session.declare_subscriber(P.agent_wildcard(run_id, P.KeyKind.OUTPUT), arrived)
+    return session, arrivals
+
+
+#: What this process's clock may add to, or take from, the agents' own timing: a message's trip
+#: through the router to this process, and a loaded machine's delay in running an agent whose
+#: deadline has passed. The agents' promises are exact; only their observation here is not.
+OBSERVED_S = 2.0
+
+
 @pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(router, tmp_path):
     """Agent 2 announces a 60 s lease, so its token outlives a SIGSTOP: only the barrier time-out
     can save its neighbours. They publish a ``barrier_timeout`` event (phase "step") naming it, go
     on without it, and finish. Continued after the others are done (and the recorder is gone),
-    agent 2 does not wait forever either."""
+    agent 2 does not wait forever either.
+
+    The window is the agents' rule (``agents/agent.py``): a neighbour j still missing from step t
+    times out ``barrier + slack`` after the later of j's own output of step t and the last message
+    it heard from agent 2. That last message can come well before the SIGSTOP (agent 2 may sit
+    in its own barrier for a while), so the window counts from the outputs seen on the wire, not
+    from the signal."""
     barrier = 4.0
     # the agents' rule: barrier time-out + slack (solve time limit + gossip time-out, barrier / 2)
     expected = barrier + scenario.load("case_study").time_limit_s + barrier / 2
     extra = {i: ("--barrier-timeout", str(barrier)) for i in (1, 3, 4)}
     extra[2] = ("--barrier-timeout", str(barrier), "--lease-ms", "60000")
+    watcher, arrivals = watch_outputs(router, "hung-long-2")
     run = Run(router, tmp_path, "hung-long-2", extra)
     try:
         run.wait_step(FAULT_AFTER)
         stopped_at = time.monotonic()
         os.kill(run.procs[2].pid, signal.SIGSTOP)
-        at, timeout_event = run.wait_event(lambda e: e.kind == "barrier_timeout", RUN_TIMEOUT_S)
-        waited = at - stopped_at
+        at, timeout_event = run.wait_event(lambda e: e.kind == "barrier_timeout" and 2 in e.detail["missing"],
+                                           RUN_TIMEOUT_S)
+        seen = arrivals.copy()  # before SIGCONT below lets agent 2 publish again
         codes = {i: run.procs[i].wait(RUN_TIMEOUT_S) for i in (1, 3, 4)}
         assert codes == {1: 0, 3: 0, 4: 0}, {i: run.log(i)[-2000:] for i in (1, 3, 4)}
         summary = run.recorder.close()
@@ -266,11 +295,21 @@ def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(route
         os.kill(run.procs[2].pid, signal.SIGCONT)
         code2 = run.procs[2].wait(barrier + EXIT_TIMEOUT_S)
     finally:
+        watcher.close()
         run.close()
-    print(f"\nbarrier time-out event {waited:.1f} s after SIGSTOP (time-out with slack {expected:g} s)")
+    j, t = timeout_event.agent, timeout_event.t
+    last_of_2 = max(at2 for (a, _), at2 in seen.items() if a == 2)
+    own = seen[(j, t)]
+    print(f"\nbarrier time-out event of agent {j} at t = {t}: {at - max(own, last_of_2):.2f} s after the later "
+          f"of its output and agent 2's last ({at - stopped_at:.2f} s after SIGSTOP; time-out with slack "
+          f"{expected:g} s)")
     assert timeout_event.detail["missing"] == [2] and timeout_event.detail["phase"] == "step"
-    assert timeout_event.agent in (1, 3) and timeout_event.detail["waited_s"] >= expected - 0.01
-    assert expected - 1.0 <= waited <= 2 * expected + 5.0, waited
+    assert j in (1, 3) and timeout_event.detail["waited_s"] >= expected - 0.01  # from its own output, exactly
+    assert max(t2 for a, t2 in seen if a == 2) < t  # agent 2 stopped before its output of step t
+    # Never before the time-out counted from agent 2's last message (its last output, or later) ...
+    assert at >= max(own, last_of_2) + expected - OBSERVED_S, (at - max(own, last_of_2), expected)
+    # ... and at most one time-out after the later of j's output and the stop (2 is silent since).
+    assert at <= max(own, stopped_at) + expected + OBSERVED_S, (at - max(own, stopped_at), expected)
     log = read_run(run.run_dir)
     timeouts = {(e.agent, tuple(e.detail["missing"])) for e in log.events if e.kind == "barrier_timeout"}
     lost = {(e.agent, e.detail["neighbour"]) for e in log.events if e.kind == "neighbour_lost"}
