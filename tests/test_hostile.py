@@ -16,6 +16,13 @@ be accepted in the default profile and could change the results; keeping such fo
 the secure profile's job (``tests/test_security.py`` attacks a run with exactly those). For the
 same reason there are no in-range past steps here: an agent ignores a neighbour's output for a
 step it has finished without counting it, since a late duplicate is not an attack.
+
+The flood is as fast as the agents reject it, and no faster (``BACKLOG``): an agent's loop takes
+its messages in arrival order, so a flood it cannot keep up with delays its real messages
+without bound, and a gossip request that waits in the partner's inbox past the gossip time-out
+(half the barrier time-out) makes the requester publish without a partner. Both sides then skip
+the exchange consistently, but the records differ from the clean run's and the runtime records
+no event for an abandoned exchange; that limit of the agent is not what this test measures.
 """
 
 from __future__ import annotations
@@ -43,11 +50,17 @@ from tests.support import SMOKE_STEPS, Launched, comparable
 #: Steps of the flooded run (those of the in-process reference run, ``inproc_records``).
 STEPS = SMOKE_STEPS
 N = 4
-#: Upper bound on the flood rate (messages per second, all kinds together). The agents' loop
-#: handles several thousand rejections a second; the cap keeps the backlog of each agent, and so
-#: the wait of its neighbours, far below the barrier time-out (30 s) on a loaded 2-core machine.
-#: DPMTL_FLOOD_RATE overrides it (e.g. to measure how much flood a machine takes).
+#: Upper bound on the flood rate (messages per second, all kinds together). DPMTL_FLOOD_RATE
+#: overrides it (e.g. to measure how much flood a machine takes).
 MAX_RATE = float(os.environ.get("DPMTL_FLOOD_RATE", "3000"))
+#: Most flood messages an agent may have received and not yet rejected (the flooder counts the
+#: agents' ``bad_message`` events, which anyone reads in the default profile). An agent handles
+#: its inbox in order, so a real message (a neighbour's output, a gossip request or reply) waits
+#: behind at most this many rejections, whatever the machine's speed. Without the bound the flood
+#: outruns a loaded agent, the backlog grows without limit, and once a gossip request waits longer
+#: than the gossip time-out the exchange is abandoned: the records change (a partner is null),
+#: and no event says why (see the module docstring).
+BACKLOG = 256
 #: A 1 MiB payload (far beyond the 16 KiB limit) is sent once every this many rounds.
 HUGE_EVERY = 20
 CASE = scenario.load("case_study").with_run(steps=STEPS)
@@ -174,8 +187,9 @@ def test_every_flood_message_is_rejected():
 
 
 class Flooder:
-    """Floods a run's keys from its own session until closed; a second session hijacks the
-    gossip queryables and answers the agents' real requests with bad replies."""
+    """Floods a run's keys from its own session until closed, keeping every agent's backlog of
+    unrejected flood messages under ``BACKLOG``; a second session hijacks the gossip queryables
+    and answers the agents' real requests with bad replies."""
 
     def __init__(self, endpoint: str, run_id: str) -> None:
         self.run_id = run_id
@@ -184,13 +198,52 @@ class Flooder:
         self.sent = Counter()
         self.replies_sent = 0
         self.elapsed = 0.0
+        self.waits = 0                   # rounds held back until the agents caught up
         self._stop = threading.Event()
         self._queries: queue.Queue = queue.Queue()
+        self._changed = threading.Condition()
+        self._delivered = Counter()      # agent -> flood messages the router delivers to it
+        self._rejected = Counter()       # agent -> its bad_message events seen so far
+        self._alive: set[int] = set()
+        # Up before the flood: every rejection is counted, and the flood starts once every agent
+        # has declared its token, which it does after its subscribers and queryable.
+        self.session.declare_subscriber(P.agent_wildcard(run_id, P.KeyKind.TRUTH), self._on_truth)
+        self.session.liveliness().declare_subscriber(P.agent_wildcard(run_id, P.KeyKind.ALIVE), self._on_alive,
+                                                     history=True)
         self.hijacker.declare_queryable(P.agent_wildcard(run_id, P.KeyKind.GOSSIP), self._queries.put)
         self._threads = [threading.Thread(target=self._flood, daemon=True),
                          threading.Thread(target=self._hijack, daemon=True)]
         for th in self._threads:
             th.start()
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            _, agent = P.parse_key(self.run_id, str(sample.key_expr))
+            item = P.decode_truth(agent, sample.payload.to_bytes(), CTX)
+        except ProtocolError:
+            return  # the flood's own bad truth messages
+        if isinstance(item, Event) and item.kind == "bad_message":
+            with self._changed:
+                self._rejected[item.agent] += 1
+                self._changed.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            _, agent = P.parse_key(self.run_id, str(sample.key_expr))
+        except ProtocolError:
+            return
+        with self._changed:
+            (self._alive.add if sample.kind == zenoh.SampleKind.PUT else self._alive.discard)(agent)
+            self._changed.notify_all()
+
+    def _wait(self, pred) -> bool:
+        """Wait until ``pred()`` (under the lock) or the flood is stopped; False if stopped."""
+        with self._changed:
+            while not pred():
+                if self._stop.is_set():
+                    return False
+                self._changed.wait(0.1)  # wakes on every counted rejection; the timeout sees stop
+        return not self._stop.is_set()
 
     def _flood(self) -> None:
         s, run = self.session, self.run_id
@@ -199,9 +252,32 @@ class Flooder:
         requests = {i: bad_requests(i) for i in range(1, N + 1)}
         truth = {j: bad_truth(j) for j in range(1, N + 1)}
         ignore = zenoh.handlers.Callback(lambda reply: None)
+
+        def per_round(huge: bool) -> Counter:
+            """Flood messages one round delivers to each agent: the outputs on its neighbours'
+            keys (it subscribes to those) and the requests to its own queryable."""
+            load = Counter()
+            for j in range(1, N + 1):
+                for i in CASE.neighbours(j):
+                    load[i] += len(outputs[j]) + huge
+                load[j] += len(requests[j]) + huge
+            return load
+
+        if not self._wait(lambda: len(self._alive) == N):
+            return
         start = time.monotonic()
         rounds = 0
         while not self._stop.is_set():
+            huge = rounds % HUGE_EVERY == 0
+            load = per_round(huge)
+            ready = lambda: all(self._delivered[i] + load[i] - self._rejected[i] <= BACKLOG for i in load)
+            with self._changed:
+                behind = not ready()
+            self.waits += behind
+            if behind and not self._wait(ready):
+                break
+            with self._changed:
+                self._delivered.update(load)
             for j in range(1, N + 1):
                 for _, payload in outputs[j]:
                     s.put(P.output_key(run, j), payload, congestion_control=block)
@@ -212,7 +288,7 @@ class Flooder:
                 for _, payload in truth[j]:
                     s.put(P.truth_key(run, j), payload, congestion_control=block)
                 self.sent["truth"] += len(truth[j])
-                if rounds % HUGE_EVERY == 0:
+                if huge:
                     s.put(P.output_key(run, j), HUGE, congestion_control=block)
                     s.get(P.gossip_key(run, j), ignore, payload=HUGE, timeout=1.0)
                     self.sent["huge"] += 2
@@ -248,6 +324,8 @@ class Flooder:
 
     def close(self) -> None:
         self._stop.set()
+        with self._changed:
+            self._changed.notify_all()
         for th in self._threads:
             th.join(10)
         self.session.close()
@@ -272,7 +350,7 @@ def test_a_flooded_run_gives_the_clean_records(tmp_path, inproc_records, record_
     record_property("flood_messages", sum(flooder.sent.values()))
     record_property("flood_rate_per_s", round(rate))
     print(f"\nflood: {dict(flooder.sent)} in {flooder.elapsed:.1f} s = {rate:.0f} messages/s; "
-          f"{flooder.replies_sent} bad gossip replies")
+          f"{flooder.replies_sent} bad gossip replies; {flooder.waits} rounds waited for the agents")
     assert status == 0, run.text
     assert comparable(run_dir) == inproc_records
 
