@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 from scipy.stats import norm
@@ -134,16 +134,16 @@ def test_analytic_meets_balle_wang_condition_with_equality(epsilon, delta, sensi
     assert balle_wang_delta(sigma, epsilon, sensitivity) == pytest.approx(delta, rel=1e-9)
 
 
+def increasing(values: st.SearchStrategy[float]) -> st.SearchStrategy[tuple[float, float]]:
+    """Two of ``values``, the first smaller (drawn in order: an assume() on two free draws
+    discards three in four and can fail Hypothesis's filtering health check)."""
+    return st.tuples(values, values).map(sorted).filter(lambda p: p[0] < p[1] * (1 - 1e-9)).map(tuple)
+
+
 @settings(max_examples=100, deadline=None)
-@given(
-    epsilons,
-    epsilons,
-    classic_deltas,
-    classic_deltas,
-    st.sampled_from(["classic", "analytic"]),
-)
-def test_sigma_decreases_in_epsilon_and_delta(e1, e2, d1, d2, mechanism):
-    assume(e1 < e2 * (1 - 1e-9) and d1 < d2 * (1 - 1e-9))
+@given(increasing(epsilons), increasing(classic_deltas), st.sampled_from(["classic", "analytic"]))
+def test_sigma_decreases_in_epsilon_and_delta(eps, deltas, mechanism):
+    (e1, e2), (d1, d2) = eps, deltas
     assert gaussian_sigma(e1, d1, 1.0, mechanism) > gaussian_sigma(e2, d1, 1.0, mechanism)
     assert gaussian_sigma(e1, d1, 1.0, mechanism) > gaussian_sigma(e1, d2, 1.0, mechanism)
 
