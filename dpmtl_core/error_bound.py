@@ -51,7 +51,6 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
 
 from dpmtl_core.estimation import PublicModel, kalman_gain
 
@@ -95,9 +94,17 @@ def _check_probabilities(name: str, p: ArrayLike) -> FloatArray:
 
 
 def _geometric_sum(lam: float, e: FloatArray) -> FloatArray:
-    """S[t] = Σ_{k=1}^t λ^{t−k} e[k−1] for t = 0 … len(e) along axis 0 (S[0] = 0)."""
-    s = lfilter([1.0], [1.0, -lam], e, axis=0)
-    return np.concatenate([np.zeros((1,) + e.shape[1:]), s], axis=0)
+    """S[t] = Σ_{k=1}^t λ^{t−k} e[k−1] for t = 0 … len(e) along axis 0 (S[0] = 0).
+
+    The recursion S[t] = e[t−1] + λ S[t−1], evaluated in this order: the same operations, hence
+    the same bits, as ``scipy.signal.lfilter([1], [1, −λ], e, axis=0)`` (tested), without
+    importing scipy.signal (seconds of an agent's start-up).
+    """
+    e = np.asarray(e, dtype=float)
+    s = np.zeros((e.shape[0] + 1,) + e.shape[1:])
+    for t in range(e.shape[0]):
+        s[t + 1] = e[t] + lam * s[t]
+    return s
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,9 +25,7 @@ from dataclasses import dataclass
 from numbers import Integral, Real
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import erfcx, log_ndtr
-from scipy.stats import norm
+from scipy.special import erfcx, log_ndtr, ndtri
 
 from dpmtl_core.seeding import generator
 
@@ -81,7 +79,7 @@ def balle_wang_delta(sigma: float, epsilon: float, sensitivity: float) -> float:
 
 def _classic_kappa(epsilon: float, delta: float) -> float:
     """κ(ε, δ) = (K + sqrt(K² + 2ε)) / (2ε), K = Q⁻¹(δ) (Le Ny–Pappas)."""
-    k = float(norm.isf(delta))
+    k = float(-ndtri(delta))  # scipy.stats.norm.isf(δ) exactly, without importing scipy.stats
     return (k + math.sqrt(k * k + 2.0 * epsilon)) / (2.0 * epsilon)
 
 
@@ -91,6 +89,8 @@ def _analytic_kappa(epsilon: float, delta: float) -> float:
     Upper end of the bracket: twice the classic κ at min(δ, ¼), where δ_BW < min(δ, ¼) ≤ δ because
     the classic condition is sufficient. The lower end steps down from there.
     """
+    from scipy.optimize import brentq  # here: only the analytic mechanism needs scipy.optimize
+
     log_delta = math.log(delta)
 
     def excess(log_x: float) -> float:

@@ -475,3 +475,20 @@ def test_scenario_rho_and_the_certificate_start_in_both_consensus_modes() -> Non
     assert public[-1, 0] == pytest.approx(6.21, abs=0.01)  # vs 5.971 on true states
     paper = scenario_rho(scenario_stub("true-state", "paper"), 0.75, steps=20)
     printed(paper[[15], 0], [9.52], 2)
+
+
+def test_geometric_sum_gives_lfilters_bits() -> None:
+    """The numpy recursion that replaced scipy.signal.lfilter (an import of seconds) gives the
+    same float64 values bit for bit, for the contractions used and beyond."""
+    from scipy.signal import lfilter
+
+    from dpmtl_core.error_bound import _geometric_sum
+
+    rng = generator(7, "test")
+    for lam in (0.0, 0.1, float(np.sqrt(0.75)), 0.75, 0.999261, 1.0, 1.3):
+        for shape in ((1,), (531,), (531, 2), (40, 3)):
+            e = rng.random(shape) * 10.0 ** rng.integers(-3, 4)
+            expected = np.concatenate([np.zeros((1,) + shape[1:]), lfilter([1.0], [1.0, -lam], e, axis=0)])
+            got = _geometric_sum(lam, e)
+            assert got.shape == expected.shape and got.tobytes() == expected.tobytes(), (lam, shape)
+    assert _geometric_sum(0.5, np.zeros((0, 2))).tolist() == [[0.0, 0.0]]

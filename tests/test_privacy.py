@@ -223,3 +223,14 @@ def test_gaussian_sigma_rejects_bad_input(args, message):
 def test_other_bad_input(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_the_classic_constant_is_norm_isf_exactly():
+    """Q⁻¹(δ) is computed as −ndtri(δ) (scipy.stats costs an agent a second to import): the same
+    float as scipy.stats.norm.isf(δ), so σ and every record are unchanged."""
+    from dpmtl_core.privacy import _classic_kappa
+
+    for delta in (1e-300, 1e-12, 1e-5, 0.01, 0.05, 0.1, 0.25, 0.4999):
+        for eps in (0.1, LOG(3), LOG(6), 5.0):
+            k = float(norm.isf(delta))
+            assert _classic_kappa(eps, delta) == (k + math.sqrt(k * k + 2.0 * eps)) / (2.0 * eps)
