@@ -15,6 +15,7 @@ Keys (prefix ``dpmtl/<run>/``, DESIGN §6)::
     agent/<i>/alive    liveliness token of agent i
     recorder/alive     liveliness token of the recorder
     truth/<i>          publication of agent i's StepRecords and Events (read by the recorder only)
+    setup              queryable of the recorder: the reply is the run's Setup (no request payload)
 
 Payloads are msgpack maps ``{"v": 1, "kind": <kind>, <fields>...}`` with kinds ``output``,
 ``gossip_request``, ``gossip_reply``, ``step`` (a StepRecord) and ``event`` (an Event, whose
@@ -22,6 +23,11 @@ own kind travels as ``event``). Never pickle. The id that the key vouches for is
 ``Output.sender``, ``GossipRequest.target`` (the queryable's owner: a request goes to the
 target's key and the reply comes back on it), ``GossipReply.sender``, ``StepRecord.agent`` and
 ``Event.agent``.
+
+The setup (:class:`dpmtl_core.agent_core.Setup`: the gossip design and ρ, computed once by the
+launcher) travels as ``{"kind": "setup", <Setup.to_wire() fields, "v" among them>}``; it is bigger than
+the other payloads (ρ has a row per step), so its size limit follows from the scenario
+(:func:`setup_payload_limit`), and :func:`decode_setup` checks it with ``Setup.from_wire``.
 """
 
 from __future__ import annotations
@@ -32,12 +38,15 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
 
 from dpmtl_core.messages import EVENT_KINDS, Event, GossipReply, GossipRequest, Output, StepRecord
+
+if TYPE_CHECKING:  # the agent core is imported only where a setup is decoded
+    from dpmtl_core.agent_core import Setup
 
 #: Schema version carried by every payload as ``"v"``.
 VERSION = 1
@@ -95,6 +104,7 @@ class KeyKind(StrEnum):
     ALIVE = "alive"
     TRUTH = "truth"
     RECORDER_ALIVE = "recorder_alive"
+    SETUP = "setup"
 
 
 _RUN_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -145,6 +155,11 @@ def recorder_alive_key(run: str) -> str:
     return f"{ROOT}/{validate_run_id(run)}/recorder/alive"
 
 
+def setup_key(run: str) -> str:
+    """Key of the recorder's setup queryable: a get on it returns the run's setup."""
+    return f"{ROOT}/{validate_run_id(run)}/setup"
+
+
 def agent_wildcard(run: str, kind: KeyKind) -> str:
     """Key expression matching ``kind`` for every agent, e.g. ``dpmtl/<run>/agent/*/y``."""
     run = validate_run_id(run)
@@ -163,6 +178,8 @@ def parse_key(run: str, key: str) -> tuple[KeyKind, int | None]:
     rest = chunks[2:]
     if rest == ["recorder", "alive"]:
         return KeyKind.RECORDER_ALIVE, None
+    if rest == ["setup"]:
+        return KeyKind.SETUP, None
     if len(rest) == 2 and rest[0] == "truth":
         kind, chunk = KeyKind.TRUTH, rest[1]
     elif len(rest) == 3 and rest[0] == "agent" and rest[2] in _AGENT_SUFFIXES:
@@ -491,3 +508,46 @@ def decode_truth(key_agent_id: int | None, payload: bytes,
                  ctx: ProtocolContext) -> StepRecord | Event:
     """Whatever travels on ``truth/<key_agent_id>``: a :class:`StepRecord` or an :class:`Event`."""
     return _decode(payload, ("step", "event"), ctx, key_agent_id)
+
+
+# -------------------------------------------------------------------------------------- setup
+
+def setup_payload_limit(scenario: Any) -> int:
+    """The largest setup payload of ``scenario`` accepted: room for P, V (n × n) and ρ
+    ((steps + 2H + 1) × d) at 9 bytes per float plus list headers, and 4 KiB for the rest."""
+    n, rows = int(scenario.n), int(scenario.steps) + 2 * int(scenario.horizon) + 1
+    return 4096 + 10 * (2 * n * (n + 1) + rows * (int(scenario.dim) + 1))
+
+
+def encode_setup(setup: "Setup") -> bytes:
+    """The payload of the setup queryable's reply: ``Setup.to_wire()`` (whose ``v`` is the
+    setup's schema version) with ``kind`` ``setup``."""
+    return msgpack.packb({"kind": "setup", **setup.to_wire()}, use_bin_type=True)
+
+
+def decode_setup(payload: bytes, scenario: Any) -> "Setup":
+    """The :class:`~dpmtl_core.agent_core.Setup` of ``scenario`` in a setup reply, checked by
+    ``Setup.from_wire``; ProtocolError naming the field and the reason otherwise."""
+    from dpmtl_core.agent_core import Setup, SetupError
+
+    if not isinstance(payload, (bytes, bytearray)):
+        raise ProtocolError(f"payload is {type(payload).__name__}, not bytes")
+    limit = setup_payload_limit(scenario)
+    if len(payload) > limit:
+        raise ProtocolError(f"setup: payload of {len(payload)} bytes exceeds {limit} for this scenario")
+    n, rows = int(scenario.n), int(scenario.steps) + 2 * int(scenario.horizon) + 1
+    try:
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_str_len=4 * MAX_TEXT, max_bin_len=0,
+                            max_ext_len=0, max_map_len=MAX_ITEMS, max_array_len=max(n, rows, MAX_ITEMS))
+    except Exception as e:  # msgpack raises several types
+        why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+        raise ProtocolError(f"setup: not a valid msgpack payload ({why})") from None
+    if type(m) is not dict:
+        raise ProtocolError(f"setup: payload is a msgpack {type(m).__name__}, not a map")
+    kind = m.pop("kind", None)
+    if kind != "setup":
+        raise ProtocolError(f"kind {kind!r} where setup was expected")
+    try:
+        return Setup.from_wire(m, scenario)
+    except SetupError as e:
+        raise ProtocolError(str(e)) from None

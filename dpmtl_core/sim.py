@@ -43,12 +43,17 @@ def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
 
 
 def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
-             on_step: Callable[[int, list[StepRecord]], None] | None = None) -> RunResult:
-    """Run ``scenario`` (optionally with another length or seed) in this process."""
+             on_step: Callable[[int, list[StepRecord]], None] | None = None,
+             setup: Setup | None = None) -> RunResult:
+    """Run ``scenario`` (optionally with another length or seed) in this process.
+
+    ``setup``: the run's :class:`Setup` if already computed (for this scenario, length and
+    seed); :meth:`Setup.of` the scenario otherwise.
+    """
     if steps is not None or seed is not None:
         scenario = scenario.with_run(steps=steps, seed=seed)
     start = time.perf_counter()
-    setup = Setup.of(scenario)
+    setup = Setup.of(scenario) if setup is None else setup
     cores = {a.id: AgentCore(scenario, a.id, setup) for a in scenario.agents}
     records: list[StepRecord] = []
     events: list[Event] = []

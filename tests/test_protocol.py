@@ -64,6 +64,8 @@ def test_keys_are_built_and_parsed_back():
                         (P.alive_key, KeyKind.ALIVE), (P.truth_key, KeyKind.TRUTH)]:
         assert P.parse_key(RUN, build(RUN, 12)) == (kind, 12)
     assert P.parse_key(RUN, P.recorder_alive_key(RUN)) == (KeyKind.RECORDER_ALIVE, None)
+    assert P.setup_key(RUN) == "dpmtl/case-study_1/setup"
+    assert P.parse_key(RUN, P.setup_key(RUN)) == (KeyKind.SETUP, None)
 
 
 def test_wildcards():
@@ -95,7 +97,7 @@ def test_bad_agent_ids_are_refused(agent):
     "dpmtl/case-study_1/agent/1/y/extra", "dpmtl/case-study_1/truth", "dpmtl/case-study_1/truth/x",
     "dpmtl/case-study_1/recorder/y", "dpmtl/case-study_1/agent/99999999999/y",
     "other/case-study_1/agent/1/y",
-    "dpmtl/case-study_1", "",
+    "dpmtl/case-study_1", "", "dpmtl/case-study_1/setup/x",
 ])
 def test_foreign_keys_are_rejected(key):
     with pytest.raises(ProtocolError):
@@ -525,3 +527,40 @@ def test_truncated_valid_messages_are_rejected(data):
     for decode in DECODERS:
         with pytest.raises(ProtocolError):
             decode(key_agent, payload[:cut], ctx)
+
+
+# ------------------------------------------------------------------------------------- setup
+
+@pytest.fixture(scope="module")
+def setup_of_case():
+    from dpmtl_core import scenario
+    from dpmtl_core.agent_core import Setup
+
+    sc = scenario.load("case_study").with_run(steps=4)
+    return sc, Setup.of(sc)
+
+
+def test_a_setup_payload_round_trips_exactly(setup_of_case):
+    sc, setup = setup_of_case
+    payload = P.encode_setup(setup)
+    assert len(payload) <= P.setup_payload_limit(sc)
+    assert msgpack.unpackb(payload)["kind"] == "setup"
+    back = P.decode_setup(payload, sc)
+    assert back.digest() == setup.digest() and back.design.V.tobytes() == setup.design.V.tobytes()
+
+
+def test_bad_setup_payloads_are_rejected_with_a_reason(setup_of_case):
+    sc, setup = setup_of_case
+    wire = {"kind": "setup", **setup.to_wire()}
+    cases = [
+        (b"\xc1", "not a valid msgpack payload"),
+        (pack([1, 2]), "not a map"),
+        (pack({**wire, "kind": "output"}), "kind 'output' where setup was expected"),
+        (pack({**wire, "P": [[1.0, 0.0, 0.0, 0.0]] * 4}), "setup: P: P[0, 0] = 1.0, but the diagonal must be 0"),
+        (pack({**wire, "rho": wire["rho"][:-1]}), "setup: rho: expected"),
+        (b"\x80" + b"\x00" * P.setup_payload_limit(sc), "exceeds"),
+    ]
+    for payload, reason in cases:
+        with pytest.raises(ProtocolError) as e:
+            P.decode_setup(payload, sc)
+        assert reason in e.value.reason, (reason, e.value.reason)
