@@ -2,7 +2,8 @@
 
     python -m agents --id I --scenario S --run-id R --connect ENDPOINT
                      [--steps N] [--seed N] [--config FILE] [--credentials FILE]
-                     [--barrier-timeout S] [--lease-ms MS] [--log-level LEVEL]
+                     [--barrier-timeout S] [--lease-ms MS] [--setup served|compute]
+                     [--log-level LEVEL]
 
 ``--scenario`` is a shipped scenario name (``case_study``, ...) or a ``.toml``/``.json`` file;
 ``--steps`` and ``--seed`` override the scenario's run length and root seed (every agent of a run
@@ -14,6 +15,9 @@ file of a secure run (one ``user:password`` line, mode 0600; see ``agents/securi
 neighbours at the start, and (plus the controller's time limit and the gossip time-out, counted
 from the neighbour's last message) for a neighbour's output of a step, before it carries on
 without them: see :mod:`agents.agent`. ``--lease-ms`` (default 2000) is the Zenoh lease.
+``--setup`` (default ``served``): use the gossip design and error bound the run's recorder serves
+(computed once by the launcher; the agent computes its own only if none is served in time), or
+``compute`` them here and stop if they differ from the served ones (see :mod:`agents.agent`).
 
 Exit status: 0 after the last step; 1 when the run failed (no router, no recorder, an internal
 error); 2 for a bad command line or scenario, reported on one line before Zenoh is opened;
@@ -86,6 +90,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--barrier-timeout", type=_seconds, default=None, metavar="S",
                    help="seconds to wait for the recorder, neighbours and their outputs (default 30)")
     p.add_argument("--lease-ms", type=_positive_int, default=None, metavar="MS", help="Zenoh lease in ms (default 2000)")
+    p.add_argument("--setup", choices=("served", "compute"), default="served",
+                   help="served: use the gossip design and error bound the recorder serves (default); "
+                        "compute: compute them here and stop if they differ from the served ones")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr (default INFO)")
     return p
@@ -135,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         kwargs["barrier_timeout"] = args.barrier_timeout
     try:
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
-                               credentials=args.credentials, lease_ms=lease_ms, **kwargs)
+                               credentials=args.credentials, lease_ms=lease_ms, setup_mode=args.setup,
+                               **kwargs)
     except KeyboardInterrupt:
         return 130
 

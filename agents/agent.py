@@ -34,9 +34,31 @@ that is over, is answered with an error reply and dropped, so the requester's ge
 When ``core.ready`` the loop calls ``finish_step()``, publishes the record and the core's events
 on the truth key, and starts the next step, until ``core.done``.
 
-**Start.** The agent starts step 0 only when every neighbour and the recorder are alive
-(liveliness tokens). Messages that arrive meanwhile (a neighbour that started first) are fed to
-the core, which keeps them for their step.
+**Setup.** Before it declares anything the agent needs the run's
+:class:`~dpmtl_core.agent_core.Setup` (the gossip design P, V, λ2 and the error bound ρ). The
+launcher computes it once, and its recorder serves it on the queryable ``setup``
+(:mod:`agents.recorder`). The agent waits for the recorder's liveliness token (at most
+``barrier_timeout``), gets the setup once, checks it (``Setup.from_wire``) and builds its core
+from it: every host then runs with the launcher's V and ρ bit for bit, whatever its own solver
+and BLAS, and the agent never imports cvxpy or solves the SDP. ``setup_mode``:
+
+* ``"served"`` (default): use the served setup. If none is served within ``barrier_timeout``,
+  or the reply is malformed (rejected with its reason, a ``bad_message`` event of kind
+  ``setup``), the agent computes its own (``Setup.of``) and goes on.
+* ``"compute"``: compute its own, and compare it with the served one when there is one: if V or
+  ρ differ by more than :data:`~dpmtl_core.agent_core.AGREEMENT_TOL` (relative), the agent
+  stops with exit status 1 and says where they differ.
+
+The ``start`` event records where the setup came from (``setup``), its digest
+(``setup_digest``: equal to the run log header's when it is the launcher's, bit for bit) and
+which of :data:`HEAVY_MODULES` the process had imported when it was ready (``heavy_imports``).
+If two different setups are served for the run, the agent stops (exit 1): it cannot tell which
+is the launcher's.
+
+**Start.** With its core built the agent declares its keys and, last, its token, then starts
+step 0 only when every neighbour and the recorder are alive (liveliness tokens). Messages that
+arrive meanwhile (a neighbour that started first) are fed to the core, which keeps them for
+their step.
 
 **Faults (D10).**
 
@@ -82,6 +104,7 @@ import dataclasses
 import logging
 import os
 import queue
+import sys
 import time
 from typing import Any
 
@@ -104,6 +127,14 @@ DEFAULT_BARRIER_TIMEOUT_S = 30.0
 LOSS_GRACE_S = 0.25
 #: Longest reason text put into a ``bad_message`` event (reasons may quote received data).
 _MAX_REASON = 300
+#: Where an agent's setup may come from (see the module docstring).
+SETUP_MODES = ("served", "compute")
+#: Modules a step does not need; the ``start`` event lists those the process had imported.
+HEAVY_MODULES = ("cvxpy", "scipy.signal", "scipy.stats", "scipy.optimize", "matplotlib")
+
+
+class SetupConflict(Exception):
+    """The served setup and this agent's own (or two served ones) differ: the run cannot go on."""
 
 
 def client_session_config(connect: str, lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
@@ -132,15 +163,15 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
               lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
               barrier_timeout: float = DEFAULT_BARRIER_TIMEOUT_S,
               gossip_timeout: float | None = None,
-              setup: Setup | None = None) -> int:
+              setup_mode: str = "served") -> int:
     """Run agent ``agent_id`` of ``scenario`` (its ``steps`` and ``seed`` already applied) in run
     ``run_id`` as a client of the router at ``connect``; return the exit status (0: all steps done).
 
     ``config``: a Zenoh client config file to use instead of ``broker_config/agent.json5``
     (``connect`` and ``lease_ms`` still override its endpoint and lease). ``credentials``: the
     agent's credential file in the secure profile (:mod:`agents.security`). ``barrier_timeout``
-    (s): see the module docstring; ``gossip_timeout`` (s) defaults to half of it. ``setup``
-    (the gossip design, schedule and ρ) is computed from the scenario when not given.
+    (s): see the module docstring; ``gossip_timeout`` (s) defaults to half of it.
+    ``setup_mode``: ``"served"`` or ``"compute"`` (see the module docstring).
     """
     if not 1 <= agent_id <= scenario.n:
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
@@ -150,28 +181,120 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
     gossip_timeout = barrier_timeout / 2 if gossip_timeout is None else gossip_timeout
     if not gossip_timeout > 0:
         raise ValueError(f"gossip_timeout must be > 0, got {gossip_timeout!r}")
+    if setup_mode not in SETUP_MODES:
+        raise ValueError(f"setup_mode must be one of {', '.join(SETUP_MODES)}, got {setup_mode!r}")
     zconfig = client_session_config(connect, lease_ms, config, credentials)
-    # The core first (the gossip design and the controller take a moment): the agent shows up
-    # alive only when it can compute.
-    core = AgentCore(scenario, agent_id, setup)
+    own = Setup.of(scenario) if setup_mode == "compute" else None
     try:
         session = zenoh.open(zconfig)
     except zenoh.ZError as e:
         log.error("agent %d: cannot connect to the router at %s: %s", agent_id, connect, e)
         return EXIT_FAILED
-    runtime = _Runtime(session, core, run_id, barrier_timeout, gossip_timeout)
+    runtime = None
     try:
+        try:
+            got = obtain_setup(session, scenario, agent_id, run_id, barrier_timeout, own)
+        except SetupConflict as e:
+            log.error("agent %d: %s", agent_id, e)
+            return EXIT_FAILED
+        if got is None:
+            log.error("agent %d: the recorder of run %s is not alive after %.1f s; giving up",
+                      agent_id, run_id, barrier_timeout)
+            return EXIT_FAILED
+        setup, source, rejected = got
+        # The core before the token (the controller takes a moment): the agent shows up alive
+        # only when it can compute.
+        core = AgentCore(scenario, agent_id, setup)
+        for reason in rejected:
+            core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
+        info = {"setup": source, "setup_digest": setup.digest()}
+        runtime = _Runtime(session, core, run_id, barrier_timeout, gossip_timeout, info)
         return runtime.run()
     finally:
-        runtime.shutdown()
+        if runtime is not None:
+            runtime.shutdown()
+        else:
+            session.close()
+
+
+def obtain_setup(session: zenoh.Session, scenario: Scenario, agent_id: int, run_id: str, timeout: float,
+                 own: Setup | None = None) -> tuple[Setup, str, list[str]] | None:
+    """The setup agent ``agent_id`` runs with, where it came from (in words) and the reasons for
+    which served setups were rejected; None if the recorder is not alive within ``timeout`` s.
+
+    Waits for the recorder's token, then gets the setup it serves (within ``timeout``). ``own``:
+    the agent's own setup (``setup_mode="compute"``), checked against the served one and used.
+    Without ``own``, the served setup is used, or, if none valid is served, one computed here.
+    SetupConflict if the served setup and ``own`` (or two served ones) differ.
+    """
+    alive: queue.Queue[zenoh.SampleKind] = queue.Queue()
+    watch = session.liveliness().declare_subscriber(P.recorder_alive_key(run_id), lambda s: alive.put(s.kind),
+                                                    history=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if alive.get(timeout=max(deadline - time.monotonic(), 0.0)) == zenoh.SampleKind.PUT:
+                    break
+            except queue.Empty:
+                return None
+    finally:
+        watch.undeclare()
+    replies: queue.Queue[zenoh.Reply | None] = queue.Queue()
+    key = P.setup_key(run_id)
+    session.get(key, zenoh.handlers.Callback(replies.put, lambda: replies.put(None)), timeout=timeout,
+                consolidation=zenoh.ConsolidationMode.NONE)
+    served: dict[str, Setup] = {}
+    rejected: list[str] = []
+    end = time.monotonic() + timeout + LOSS_GRACE_S  # the get ends by itself; this only guards that
+    while True:
+        try:
+            reply = replies.get(timeout=max(end - time.monotonic(), 0.0))
+        except queue.Empty:
+            break
+        if reply is None:
+            break
+        if reply.ok is None:
+            err = reply.err
+            rejected.append("setup: error reply: " + (err.payload.to_bytes().decode("utf-8", "replace")[:_MAX_REASON]
+                                                        if err is not None else "?"))
+            continue
+        try:
+            if str(reply.ok.key_expr) != key:
+                raise ProtocolError(f"setup reply on {str(reply.ok.key_expr)!r}, not {key!r}")
+            setup = P.decode_setup(reply.ok.payload.to_bytes(), scenario)
+        except ProtocolError as e:
+            rejected.append(e.reason)
+            continue
+        served.setdefault(setup.digest(), setup)
+    for reason in rejected:
+        log.warning("agent %d: rejected a served setup: %s", agent_id, reason)
+    if len(served) > 1:
+        raise SetupConflict(f"{len(served)} different setups are served for run {run_id}: "
+                            f"is another recorder serving this run id?")
+    theirs = next(iter(served.values()), None)
+    if theirs is None:
+        why = "the served setup was rejected" if rejected else "none served"
+        if own is None:
+            log.warning("agent %d: %s: computing the setup here", agent_id, why)
+            own = Setup.of(scenario)
+        return own, f"computed ({why})", rejected
+    if own is None:
+        return theirs, "served", rejected
+    why = own.disagreement(theirs)
+    if why is not None:
+        raise SetupConflict(f"the setup computed here disagrees with the served one: {why}. "
+                            f"Run without --setup compute to use the served setup.")
+    return own, "computed, agrees with the served one", rejected
 
 
 class _Runtime:
     """The loop of one agent process (see the module docstring)."""
 
     def __init__(self, session: zenoh.Session, core: AgentCore, run: str, barrier_timeout: float,
-                 gossip_timeout: float) -> None:
+                 gossip_timeout: float, setup_info: dict[str, Any]) -> None:
         self.session, self.core, self.run_id = session, core, run
+        self.setup_info = setup_info
         self.me = core.id
         self.sc = core.sc
         self.ctx = ProtocolContext.for_scenario(self.sc)
@@ -232,14 +355,16 @@ class _Runtime:
 
     def run(self) -> int:
         self.declare()
-        log.info("agent %d: declared on run %s; waiting for neighbours %s and the recorder",
-                 self.me, self.run_id, sorted(self.neighbours))
+        heavy = [m for m in HEAVY_MODULES if m in sys.modules]
+        log.info("agent %d: declared on run %s (setup %s, digest %s; heavy imports: %s); waiting for "
+                 "neighbours %s and the recorder", self.me, self.run_id, self.setup_info["setup"],
+                 self.setup_info["setup_digest"][:12], ", ".join(heavy) or "none", sorted(self.neighbours))
         if not self.start_barrier():
             return EXIT_FAILED
         self.started = True
         self.publish_event(Event("start", self.me, 0, {
             "neighbours": sorted(self.neighbours), "live": sorted(self.neighbours - self.dropped),
-            "pid": os.getpid(), "noise": self.sc.noise}))
+            "pid": os.getpid(), "noise": self.sc.noise, **self.setup_info, "heavy_imports": heavy}))
         self.begin_step()
         while True:
             if self.core.ready:

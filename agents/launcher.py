@@ -10,6 +10,11 @@ output (``agent-<i>.log``); ``runs/latest`` points at the newest run. ``--transp
 runs every agent's core in this process instead (``dpmtl_core.sim``) and writes the same
 directory. ``--spawn`` starts only some agents here and prints the commands for the others.
 
+The run's setup (the gossip design P, V, λ2 from the SDP and the error bound ρ) is computed once,
+here, before anything starts; the recorder serves it to every agent, on every host, on the
+queryable ``dpmtl/<run>/setup`` (:mod:`agents.recorder`, :mod:`agents.agent`), and the run log's
+header describes it.
+
 ``python launch.py report DIR`` prints the same table for an existing run directory and redraws
 its plots, from the run log alone. ``python launch.py bench [--quick] [--out FILE]`` measures
 the controller, the cvxpy baseline, the runtime and swarms up to 32 agents (``agents/bench.py``).
@@ -598,14 +603,30 @@ def _extras(summary: dict[str, Any], sc: Scenario, run_id: str, transport: str,
     return out
 
 
+def _run_setup(sc: Scenario) -> Any:
+    """The run's :class:`~dpmtl_core.agent_core.Setup` (gossip design and ρ), computed once here
+    for every agent; None (after saying why) if it cannot be computed."""
+    from dpmtl_core.agent_core import Setup
+
+    try:
+        return Setup.of(sc)
+    except (RuntimeError, ValueError) as e:
+        _err(f"cannot compute the run's gossip design and error bound: {e}")
+        return None
+
+
 def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
     from agents.protocol import ProtocolContext
-    from agents.runlog import RunLogWriter, write_summary
+    from agents.runlog import RunLogWriter, setup_header, write_summary
     from dpmtl_core import sim
     from dpmtl_core.metrics import summarize
 
+    setup = _run_setup(sc)
+    if setup is None:
+        return EXIT_FAILED
     writer = RunLogWriter(run_dir, ctx=ProtocolContext.for_scenario(sc), seed=sc.seed,
-                          scenario=sc.resolved(), noise=sc.noise, transport="inproc")
+                          scenario=sc.resolved(), noise=sc.noise, transport="inproc",
+                          setup=setup_header(setup, "computed in process"))
     _link_latest(run_dir)
     progress = Progress(sc.steps)
     records: list[Any] = []
@@ -624,7 +645,7 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
     try:
         try:
             with StdoutToStderr():
-                result = sim.simulate(sc, on_step=on_step)
+                result = sim.simulate(sc, on_step=on_step, setup=setup)
             for ev in result.events:
                 writer.append_event(ev)
         except Stopped as e:
@@ -724,6 +745,9 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
         _err(f"the Zenoh runtime is not available ({e}); use --transport inproc")
         return EXIT_FAILED
 
+    setup = _run_setup(sc)  # once, for every agent on every host: the recorder serves it
+    if setup is None:
+        return EXIT_FAILED
     ids = [a.id for a in sc.agents]
     spawn = ids if args.spawn == "all" else [] if args.spawn == "none" else sorted(args.spawn)
     remote = [i for i in ids if i not in spawn]
@@ -767,7 +791,7 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
         try:
             with signals.held():
                 rec = Recorder(sc, run_id, local, run_dir, on_step=lambda t, records: progress.update(t + 1),
-                               credentials=secure.recorder if secure else None).start()
+                               credentials=secure.recorder if secure else None, setup=setup).start()
         except (zenoh.ZError, ValueError) as e:
             _err(f"the recorder cannot connect to the router at {local}: {e}")
             shutil.rmtree(run_dir, ignore_errors=True)  # nothing was recorded

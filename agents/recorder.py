@@ -1,7 +1,10 @@
 """The recorder: a Zenoh client that writes a run's truth stream to its run directory (DESIGN §7, D10).
 
-It holds the ``recorder/alive`` liveliness token (agents start only when it is present),
-subscribes to ``truth/*`` of the run, checks every payload with the wire protocol (a bad one is
+It serves the run's setup (:class:`dpmtl_core.agent_core.Setup`: the gossip design P, V, λ2 and
+the error bound ρ, computed once in this process) on the queryable ``setup``: every agent asks
+for it once the recorder's token is there, so every host runs with the same numbers bit for bit
+and no agent solves the SDP. It holds the ``recorder/alive`` liveliness token (agents start
+only when it is present), subscribes to ``truth/*`` of the run, checks every payload with the wire protocol (a bad one is
 logged, counted and dropped), and appends each step record and event to the run log as it
 arrives (one flushed frame each, so a crash leaves a readable log). It watches the agents'
 liveliness tokens to know who is gone. At the end it writes ``summary.json`` from the records
@@ -10,7 +13,7 @@ with :func:`dpmtl_core.metrics.summarize`, with the message counts the agents re
 
 It is meant to live in the launcher's process (beside the embedded router) or in a test::
 
-    rec = Recorder(scenario, run_id, endpoint, out_dir, on_step=progress).start()
+    rec = Recorder(scenario, run_id, endpoint, out_dir, on_step=progress, setup=setup).start()
     ...spawn the agent processes...
     rec.wait(timeout)            # True once every agent finished or is gone
     summary = rec.close()        # summary.json written; the dict returned
@@ -45,7 +48,8 @@ from agents import protocol as P
 from agents import zenoh_io
 from agents.agent import client_session_config
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
-from agents.runlog import RunLogWriter, write_summary
+from agents.runlog import RunLogWriter, setup_header, write_summary
+from dpmtl_core.agent_core import Setup
 from dpmtl_core.messages import Event, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
@@ -64,7 +68,9 @@ class Recorder:
     must not hold a run log yet. ``on_step(t, records)``: called once per completed step;
     ``on_event(event)``: once per event received. ``config``: a Zenoh client config file instead
     of ``broker_config/agent.json5``. ``credentials``: the recorder's credential file in the secure
-    profile (:mod:`agents.security`). ``fsync``: force every frame to disk.
+    profile (:mod:`agents.security`). ``fsync``: force every frame to disk. ``setup``: the
+    run's setup to serve (and to describe in the run log's header); :meth:`Setup.of` the
+    scenario when not given.
     """
 
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
@@ -72,8 +78,9 @@ class Recorder:
                  on_event: Callable[[Event], None] | None = None,
                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, config: str | os.PathLike[str] | None = None,
                  credentials: str | os.PathLike[str] | None = None,
-                 grace_s: float = DEFAULT_GRACE_S, fsync: bool = False) -> None:
+                 grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None) -> None:
         self.scenario = scenario
+        self.setup = setup
         self.run_id = P.validate_run_id(run_id)
         self.out_dir = Path(out_dir)
         self.on_step, self.on_event = on_step, on_event
@@ -108,8 +115,12 @@ class Recorder:
         if self._started_at is not None:
             raise RuntimeError("the recorder was already started")
         sc = self.scenario
+        if self.setup is None:
+            self.setup = Setup.of(sc)
+        reply = P.encode_setup(self.setup)
         self._writer = RunLogWriter(self.out_dir, ctx=self.ctx, seed=sc.seed, scenario=sc.resolved(),
-                                    noise=sc.noise, transport="zenoh", fsync=self._fsync)
+                                    noise=sc.noise, transport="zenoh", fsync=self._fsync,
+                                    setup=setup_header(self.setup, "served by the recorder"))
         self._started_at = time.perf_counter()
         try:
             self._session = session = zenoh.open(self._zconfig)
@@ -121,6 +132,8 @@ class Recorder:
                                    lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes())))
         session.liveliness().declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.ALIVE),
                                                 lambda s: put(("alive", str(s.key_expr), s.kind)), history=True)
+        self._setup_reply = reply
+        session.declare_queryable(P.setup_key(self.run_id), lambda q: put(("setup", q)))
         # Last: agents start when they see it, and by then the subscriptions above are declared.
         self._token = session.liveliness().declare_token(P.recorder_alive_key(self.run_id))
         self._thread = threading.Thread(target=self._work, name=f"dpmtl-recorder-{self.run_id}", daemon=True)
@@ -244,10 +257,23 @@ class Recorder:
             self._on_truth(item[1], item[2])
         elif kind == "alive":
             self._on_alive(item[1], item[2])
+        elif kind == "setup":
+            self._serve_setup(item[1])
         elif kind == "exited":
             with self._lock:
                 if item[1] in self.agents and item[1] not in self._ends:
                     self._gone_due.setdefault(item[1], time.monotonic() + self._grace)
+
+    def _serve_setup(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(P.setup_key(self.run_id), self._setup_reply)
+        except zenoh.ZError as e:  # the asking agent is already gone
+            log.info("recorder of run %s: could not serve the setup: %s", self.run_id, e)
+        finally:
+            try:
+                query.drop()
+            except Exception:  # pragma: no cover - already finalized
+                pass
 
     def _on_truth(self, key: str, payload: bytes) -> None:
         try:

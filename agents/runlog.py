@@ -4,7 +4,10 @@
 ``summary.json``. The log is a sequence of msgpack maps, each ``{"v": 1, "kind": ..., ...}``:
 
 * one ``header`` frame first: seed, resolved scenario, package versions, noise source,
-  transport, start time, and ``wire`` (agent ids, d, max_t: the context its frames are checked in);
+  transport, start time, ``wire`` (agent ids, d, max_t: the context its frames are checked in)
+  and ``setup`` (:func:`setup_header`: where the run's gossip design and ρ came from, P, V, λ2
+  and the digest each agent's ``start`` event repeats for the setup it used). ``setup`` is
+  informative: logs without it are read, and ``report`` never uses it;
 * then one ``step`` frame per agent per step and one ``event`` frame per event, each exactly the
   truth-stream payload of ``agents.protocol`` (so the log is checked as strictly as the wire);
 * one ``end`` frame when the writer is closed, with the number of steps and events written.
@@ -49,6 +52,7 @@ _VERSIONED = {"numpy": "numpy", "scipy": "scipy", "highspy": "highspy",
               "zenoh": "eclipse-zenoh", "msgpack": "msgpack", "dpmtl": "dpmtl"}
 _HEADER_FIELDS = {"v", "kind", "seed", "scenario", "versions", "noise", "transport", "started",
                   "wire"}
+_OPTIONAL_HEADER_FIELDS = {"setup"}
 _END_FIELDS = {"v", "kind", "ended", "steps", "events"}
 # First bytes of a msgpack map (fixmap, map16, map32): every frame starts with one.
 _MAP_HEADS = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
@@ -69,6 +73,15 @@ def package_versions() -> dict[str, str | None]:
     return versions
 
 
+def setup_header(setup: Any, source: str) -> dict[str, Any]:
+    """The header's ``setup`` entry for a :class:`dpmtl_core.agent_core.Setup`: ``source`` (in
+    words), the design's ``method`` and ``solver``, ``lambda2``, ``P`` and ``V`` (exact floats)
+    and ``digest`` (:meth:`~dpmtl_core.agent_core.Setup.digest`, which also covers ρ)."""
+    d = setup.design
+    return {"source": source, "method": d.method, "solver": d.solver, "lambda2": float(d.lambda2),
+            "P": d.P.tolist(), "V": d.V.tolist(), "digest": setup.digest()}
+
+
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
@@ -82,7 +95,7 @@ class RunLogWriter:
 
     def __init__(self, directory: str | os.PathLike[str], *, ctx: ProtocolContext, seed: int,
                  scenario: dict[str, Any], noise: str, transport: str,
-                 fsync: bool = False) -> None:
+                 fsync: bool = False, setup: dict[str, Any] | None = None) -> None:
         if noise not in NOISE_SOURCES:
             raise ValueError(f"noise must be one of {', '.join(NOISE_SOURCES)}, got {noise!r}")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -95,6 +108,8 @@ class RunLogWriter:
             "started": _now(),
             "wire": {"agents": sorted(ctx.agents), "d": ctx.d, "max_t": ctx.max_t},
         }
+        if setup is not None:
+            header["setup"] = setup
         # Serialise first: a scenario that cannot be written leaves no half-made directory.
         header_frame = msgpack.packb(header, use_bin_type=True)
         scenario_json = json.dumps(scenario, sort_keys=True, indent=2) + "\n"
@@ -165,16 +180,18 @@ def _require(ok: bool, reason: str) -> None:
         raise ProtocolError(reason)
 
 
-def _fields(m: dict[str, Any], kind: str, expected: set[str]) -> None:
+def _fields(m: dict[str, Any], kind: str, expected: set[str], optional: set[str] = frozenset()) -> None:
     _require(m.get("kind") == kind, f"expected a {kind} frame, got kind {m.get('kind')!r}")
     _require(type(m.get("v")) is int and m["v"] == VERSION, f"unsupported version {m.get('v')!r}")
-    _require(set(m) == expected,
-             f"{kind} fields {sorted(map(str, m))}, expected {sorted(expected)}")
+    _require(expected <= set(m) <= expected | optional,
+             f"{kind} fields {sorted(map(str, m))}, expected {sorted(expected)}"
+             + (f" and optionally {sorted(optional)}" if optional else ""))
 
 
 def _header_context(m: dict[str, Any]) -> ProtocolContext:
     """Check a header frame; the context its records are checked in."""
-    _fields(m, "header", _HEADER_FIELDS)
+    _fields(m, "header", _HEADER_FIELDS, _OPTIONAL_HEADER_FIELDS)
+    _require(type(m.get("setup", {})) is dict, "header: setup is not a map")
     _require(type(m["seed"]) is int and m["seed"] >= 0, f"header: bad seed {m['seed']!r}")
     _require(type(m["scenario"]) is dict, "header: scenario is not a map")
     _require(type(m["versions"]) is dict, "header: versions is not a map")

@@ -13,8 +13,10 @@ at the router, the one place every message passes through:
   gossip queryable ``agent/<i>/gossip`` and reply only on it, hold only its own liveliness token
   ``agent/<i>/alive``, subscribe to and query the agents' keys of the run, and receive only the
   agents' keys. Only the recorder receives the truth keys, and it may hold only its own token
-  ``recorder/alive``. Every run member may watch and query liveliness. Nothing outside the
-  run's prefix ``dpmtl/<run>/`` is allowed to anyone.
+  ``recorder/alive``. Only the recorder may declare and answer the ``setup`` queryable (the
+  run's gossip design and error bound, :mod:`agents.recorder`); agents may query it and receive
+  its replies. Every run member may watch and query liveliness. Nothing outside the run's
+  prefix ``dpmtl/<run>/`` is allowed to anyone.
 
 Rules are written per flow, as seen from the router (``ingress``: what a client sends to it;
 ``egress``: what it forwards to a client), because a rule that allows ``put`` on both flows for
@@ -340,6 +342,7 @@ def access_control(run_id: str, n_agents: int, tls: bool = False) -> dict[str, A
     root = f"{P.ROOT}/{run}"
     agents_all = f"{root}/agent/**"
     gossip_all = P.agent_wildcard(run, P.KeyKind.GOSSIP)
+    setup = P.setup_key(run)
     truth_all = f"{root}/truth/**"
     common = [
         # Liveliness: every member may watch tokens (with history) and query them, and the router
@@ -354,14 +357,16 @@ def access_control(run_id: str, n_agents: int, tls: bool = False) -> dict[str, A
     agent_common = [
         _rule("agents_subscribe", "ingress", ["declare_subscriber"], [agents_all]),
         _rule("agents_receive", "egress", ["put", "delete"], [agents_all]),
-        _rule("agents_query", "ingress", ["query"], [gossip_all]),
-        _rule("agents_see_queryables", "egress", ["declare_queryable"], [gossip_all]),
-        _rule("agents_receive_replies", "egress", ["reply"], [gossip_all]),
+        _rule("agents_query", "ingress", ["query"], [gossip_all, setup]),
+        _rule("agents_see_queryables", "egress", ["declare_queryable"], [gossip_all, setup]),
+        _rule("agents_receive_replies", "egress", ["reply"], [gossip_all, setup]),
     ]
     recorder = [
         _rule("recorder_subscribe", "ingress", ["declare_subscriber"], [truth_all]),
         _rule("recorder_receive", "egress", ["put", "delete"], [truth_all]),
         _rule("recorder_token", "ingress", ["liveliness_token"], [P.recorder_alive_key(run)]),
+        _rule("recorder_setup", "ingress", ["declare_queryable", "reply"], [setup]),
+        _rule("recorder_setup_queries", "egress", ["query"], [setup]),
     ]
     rules = common + agent_common + recorder
     def subject(user: str) -> dict[str, Any]:

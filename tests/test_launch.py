@@ -220,6 +220,12 @@ def test_zenoh_run_gives_the_inproc_records(tmp_path):
     # both logs are checked against the same wire context: agents 1..4, d = 2, steps 0..3
     assert read_run(zen_dir).header["wire"] == read_run(inp_dir).header["wire"] == \
         {"agents": [1, 2, 3, 4], "d": 2, "max_t": 3}
+    # one setup, computed by the launcher: every agent process used it, and it is the in-process one
+    zen_setup, inp_setup = read_run(zen_dir).header["setup"], read_run(inp_dir).header["setup"]
+    assert zen_setup["source"] == "served by the recorder" and inp_setup["source"] == "computed in process"
+    assert zen_setup["digest"] == inp_setup["digest"] and zen_setup["V"] == inp_setup["V"]
+    starts = [e.detail for e in read_run(zen_dir).events if e.kind == "start"]
+    assert len(starts) == 4 and {(d["setup"], d["setup_digest"]) for d in starts} == {("served", zen_setup["digest"])}
     for name in (SUMMARY_FILE, SCENARIO_FILE) + PLOTS:
         assert (zen_dir / name).stat().st_size > 0, name
     assert sorted(table_rows(zen.stdout)) == [1, 2, 3, 4]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import signal
 import struct
 import subprocess
@@ -18,6 +19,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -27,9 +29,11 @@ from agents import zenoh_io
 from agents.protocol import KeyKind
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
+from agents.agent import HEAVY_MODULES
 from dpmtl_core import scenario, sim
+from dpmtl_core.agent_core import Setup
 from dpmtl_core.estimation import ConsensusInput, PublicModel, consensus_update
-from dpmtl_core.messages import Output, StepRecord
+from dpmtl_core.messages import Event, Output, StepRecord
 
 REPO = Path(__file__).resolve().parent.parent
 #: Upper bound on one whole run over Zenoh (start-up of four processes included).
@@ -188,8 +192,13 @@ def case_net(router, case_study, tmp_path_factory) -> ZenohRun:
 
 
 @pytest.fixture(scope="module")
-def case_sim(case_study) -> sim.RunResult:
-    return sim.simulate(case_study)
+def case_setup(case_study) -> Setup:
+    return Setup.of(case_study)
+
+
+@pytest.fixture(scope="module")
+def case_sim(case_study, case_setup) -> sim.RunResult:
+    return sim.simulate(case_study, setup=case_setup)
 
 
 @pytest.mark.slow
@@ -212,8 +221,43 @@ def test_case_study_over_zenoh_gives_the_simulators_records(case_net, case_sim):
 
 
 @pytest.mark.slow
+def test_every_agent_runs_with_the_launchers_setup_bit_for_bit(case_net, case_setup):
+    """The recorder (here: in the test's process, as in the launcher's) computed the setup once
+    and served it; the header holds its P and V exactly, and every agent says (in its start
+    event) that it used the served setup, whose digest over P, V, λ2 and ρ is the header's."""
+    header = read_run(case_net.run_dir).header["setup"]
+    assert header["source"] == "served by the recorder"
+    assert header["V"] == case_setup.design.V.tolist() and header["P"] == case_setup.design.P.tolist()
+    assert header["lambda2"] == case_setup.design.lambda2 and header["digest"] == case_setup.digest()
+    starts = {e.agent: e.detail for e in read_run(case_net.run_dir).events if e.kind == "start"}
+    assert sorted(starts) == [1, 2, 3, 4]
+    for agent, detail in starts.items():
+        assert detail["setup"] == "served" and detail["setup_digest"] == case_setup.digest(), (agent, detail)
+
+
+def _gossip_imports_cvxpy_at_import() -> bool:
+    code = "import sys, dpmtl_core.gossip; print('cvxpy' in sys.modules)"
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                          timeout=120).stdout.strip() == "True"
+
+
+@pytest.mark.slow
+def test_an_agent_process_imports_nothing_a_step_does_not_need(case_net):
+    """Handed its setup, an agent never imports cvxpy, scipy.signal, scipy.stats, scipy.optimize
+    or matplotlib: each start event lists those of HEAVY_MODULES the process had imported when
+    it was ready for step 0. (cvxpy is allowed only while dpmtl_core.gossip itself imports it
+    when imported: then the test is an expected failure.)"""
+    starts = [e.detail for e in read_run(case_net.run_dir).events if e.kind == "start"]
+    assert len(starts) == 4 and all(set(d["heavy_imports"]) <= set(HEAVY_MODULES) for d in starts)
+    loaded = set().union(*(d["heavy_imports"] for d in starts))
+    if loaded and _gossip_imports_cvxpy_at_import():
+        pytest.xfail(f"dpmtl_core.gossip imports cvxpy when imported (loaded: {sorted(loaded)})")
+    assert loaded == set(), starts
+
+
+@pytest.mark.slow
 def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messages(router, tmp_path):
-    """The cooperative scenario (optimal gossip from the SDP, computed in every process), while a
+    """The cooperative scenario (optimal gossip from the SDP, served by the recorder), while a
     rogue client sends agent 2 an output forged under agent 1's key and a garbage gossip request:
     agent 2 drops both with a logged reason and a count, and the records do not change."""
     sc = scenario.load("centroid_goal").with_run(steps=CENTROID_STEPS)
@@ -410,6 +454,121 @@ def test_a_killed_agent_is_dropped_and_the_others_finish(router, tmp_path, case_
     recorder = run.summary["recorder"]
     assert recorder["agents_gone"] == [2] and recorder["agents_finished"] == [1, 3, 4]
     assert run.summary["lost_agents"] and all(x["agent"] == 2 for x in run.summary["lost_agents"])
+
+
+# ---------------------------------------------------------------------- the setup handed out
+
+class PoseAsRecorder:
+    """A plain client posing as a run's recorder: it holds ``recorder/alive``, answers every query
+    on the ``setup`` key with ``payload`` (from its own thread, never a callback), and collects
+    the events of the truth stream in arrival order."""
+
+    def __init__(self, endpoint: str, run_id: str, sc: scenario.Scenario, payload: bytes) -> None:
+        self.endpoint, self.run_id, self.payload = endpoint, run_id, payload
+        self.ctx = P.ProtocolContext.for_scenario(sc)
+        self.truth: queue.Queue = queue.Queue()
+        self.seen: list[Event] = []
+
+    def __enter__(self) -> "PoseAsRecorder":
+        self._queries: queue.Queue = queue.Queue()
+        self._session = zenoh.open(zenoh_io.client_config(self.endpoint))
+        self._session.declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.TRUTH),
+                                         lambda s: self.truth.put((str(s.key_expr), s.payload.to_bytes())))
+        self._session.declare_queryable(P.setup_key(self.run_id), self._queries.put)
+        self._thread = threading.Thread(target=self._answer, daemon=True)
+        self._thread.start()
+        self._token = self._session.liveliness().declare_token(P.recorder_alive_key(self.run_id))
+        return self
+
+    def _answer(self) -> None:
+        while (query := self._queries.get()) is not None:
+            try:
+                query.reply(P.setup_key(self.run_id), self.payload)
+            finally:
+                query.drop()
+
+    def event(self, kind: str, timeout: float = RUN_TIMEOUT_S) -> Event:
+        """The first event of ``kind`` (waiting for it if it has not come yet)."""
+        while not any(e.kind == kind for e in self.seen):
+            key, payload = self.truth.get(timeout=timeout)
+            item = P.decode_truth(P.parse_key(self.run_id, key)[1], payload, self.ctx)
+            if isinstance(item, Event):
+                self.seen.append(item)
+        return next(e for e in self.seen if e.kind == kind)
+
+    def __exit__(self, *exc: object) -> None:
+        self._session.close()
+        self._queries.put(None)
+        self._thread.join(EXIT_TIMEOUT_S)
+
+
+def run_alone(endpoint: str, run_id: str, sc: scenario.Scenario, tmp: Path, *extra: str) -> subprocess.Popen:
+    """Agent 1 of ``sc`` by itself: its neighbours never come, so it starts after 2 s without them."""
+    out = open(tmp / f"{run_id}-agent1.log", "w")
+    return subprocess.Popen(agent_command(1, "case_study", run_id, endpoint, sc, "--barrier-timeout", "2", *extra),
+                            cwd=REPO, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+
+
+@pytest.fixture(scope="module")
+def short_case():
+    sc = scenario.load("case_study").with_run(steps=2)
+    return sc, Setup.of(sc)
+
+
+@pytest.mark.slow
+def test_a_malformed_served_setup_is_rejected_with_its_reason_and_the_agent_goes_on(router, tmp_path, short_case):
+    sc, setup = short_case
+    bad = {"kind": "setup", **setup.to_wire()}
+    bad["P"][0][1] += 0.25
+    with PoseAsRecorder(router, "bad-setup", sc, msgpack.packb(bad)) as rec:
+        proc = run_alone(router, "bad-setup", sc, tmp_path)
+        try:
+            rejected, start, end = rec.event("bad_message"), rec.event("start"), rec.event("end")
+            code = proc.wait(EXIT_TIMEOUT_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    log = (tmp_path / "bad-setup-agent1.log").read_text()
+    assert code == 0, log
+    assert rejected.detail["kind"] == "setup" and rejected.detail["key"] == P.setup_key("bad-setup")
+    assert rejected.detail["reason"] == "setup: P: row 0 (agent 1) sums to 1.25, not 1"
+    assert "rejected a served setup: setup: P: row 0 (agent 1) sums to 1.25" in log
+    assert start.detail["setup"] == "computed (the served setup was rejected)"
+    assert start.detail["setup_digest"] == setup.digest()  # computed here, on the same machine
+    assert end.detail["rejected"] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("served", ["the same", "off by 1e-9"])
+def test_an_agent_that_computes_its_setup_checks_it_against_the_served_one(router, tmp_path, short_case, served):
+    """``--setup compute``: the agent computes its own and compares it with the served one. Equal
+    (this machine's own setup): it runs, and says so; ρ off by a relative 1e-9: it stops at once
+    with status 1, naming the first entry that differs."""
+    import dataclasses
+
+    sc, setup = short_case
+    run_id = "compute-" + served.split()[0]
+    offer = setup if served == "the same" else dataclasses.replace(setup, rho=setup.rho * (1 + 1e-9))
+    with PoseAsRecorder(router, run_id, sc, P.encode_setup(offer)) as rec:
+        proc = run_alone(router, run_id, sc, tmp_path, "--setup", "compute")
+        try:
+            if served == "the same":
+                start = rec.event("start")
+            code = proc.wait(RUN_TIMEOUT_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    log = (tmp_path / f"{run_id}-agent1.log").read_text()
+    if served == "the same":
+        assert code == 0, log
+        assert start.detail["setup"] == "computed, agrees with the served one"
+        assert start.detail["setup_digest"] == setup.digest()
+    else:
+        assert code == 1, log
+        assert re.search(r"the setup computed here disagrees with the served one: rho\[\d+, \d\] = ", log), log
+        assert "> 1e-12" in log and rec.seen == []  # it never started
 
 
 # ------------------------------------------------------------------------------ the CLI

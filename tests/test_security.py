@@ -151,7 +151,7 @@ def test_rules_are_per_flow_and_writes_are_per_agent():
         for rid in ids:
             r = rules[rid]
             if "ingress" in r["flows"] and writes & set(r["messages"]):
-                own = ([P.recorder_alive_key(RUN)] if user == "recorder" else
+                own = ([P.recorder_alive_key(RUN), P.setup_key(RUN)] if user == "recorder" else
                        [f"dpmtl/{RUN}/agent/{user[5:]}/", P.truth_key(RUN, int(user[5:]))])
                 assert all(any(k.startswith(o) for o in own) for k in r["key_exprs"]), (user, r)
     # only the recorder receives the truth stream
@@ -343,6 +343,43 @@ def test_an_agent_cannot_answer_another_agents_gossip_queries(clients):
         stop.set()
         for th in threads:
             th.join(WAIT_S)
+
+
+def test_only_the_recorder_can_serve_the_setup(clients):
+    """The setup queryable (the run's gossip design and error bound): an agent's session may ask
+    it and gets the recorder's reply, but a queryable an agent declares on it is never routed a
+    query, so a forged setup cannot reach anyone."""
+    attacker, recorder, requester = clients.open(1), clients.open("recorder"), clients.open(3)
+    hijacked: queue.Queue = queue.Queue()
+    attacker.declare_queryable(P.setup_key(RUN), lambda q: hijacked.put(str(q.key_expr)))
+    real: queue.Queue = queue.Queue()
+    recorder.declare_queryable(P.setup_key(RUN), real.put)
+    stop = threading.Event()
+
+    def answer() -> None:  # replies from a thread, never a callback
+        while not stop.is_set():
+            try:
+                query = real.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                query.reply(P.setup_key(RUN), b"the recorder's setup")
+            finally:
+                query.drop()
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while not (answers := [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                               for r in requester.get(P.setup_key(RUN), target=zenoh.QueryTarget.ALL, timeout=WAIT_S)
+                               if r.ok is not None]):
+            assert time.monotonic() < deadline, "the recorder's setup queryable never answered"
+        assert answers == [(P.setup_key(RUN), b"the recorder's setup")]
+        assert drain(hijacked) == [], "a setup query reached an agent's session"
+    finally:
+        stop.set()
+        thread.join(WAIT_S)
 
 
 def test_an_agent_cannot_show_another_agent_alive(clients):
@@ -579,6 +616,10 @@ def test_a_secure_run_under_attack_gives_the_inproc_records(tmp_path, inproc_rec
     assert attacker.truth_seen == 0
     log = read_run(run_dir)
     assert "bad_message" not in {e.kind for e in log.events}  # nothing forged got through to be rejected
+    # every agent got the launcher's setup through the secure router's rules for it
+    starts = [e.detail for e in log.events if e.kind == "start"]
+    assert len(starts) == N and {(d["setup"], d["setup_digest"]) for d in starts} == {
+        ("served", log.header["setup"]["digest"])}
     summary = json.loads((run_dir / SUMMARY_FILE).read_text())
     assert summary["profile"] == "secure" and summary["complete"] and summary["lost_agents"] == []
     assert summary["recorder"]["bad_truth_messages"] == 0
