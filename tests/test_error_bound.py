@@ -484,7 +484,7 @@ def test_geometric_sum_gives_lfilters_bits() -> None:
 
     from dpmtl_core.error_bound import _geometric_sum
 
-    rng = generator(7, "test")
+    rng = generator(7, "monte_carlo")
     for lam in (0.0, 0.1, float(np.sqrt(0.75)), 0.75, 0.999261, 1.0, 1.3):
         for shape in ((1,), (531,), (531, 2), (40, 3)):
             e = rng.random(shape) * 10.0 ** rng.integers(-3, 4)
