@@ -45,17 +45,21 @@ def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
 def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
              on_step: Callable[[int, list[StepRecord]], None] | None = None,
              strategy: str = "lp-first",
-             on_core: Callable[[AgentCore], None] | None = None) -> RunResult:
+             on_core: Callable[[AgentCore], None] | None = None,
+             setup: Setup | None = None) -> RunResult:
     """Run ``scenario`` (optionally with another length or seed) in this process.
 
     ``on_step(t, records)`` is called after every step, and ``on_core(core)`` after each agent's
     step with its core, for tools that look inside (``core.plan`` is the plan, and
     ``core.plan.problem`` the controller's problem, of that step); ``strategy`` is the
-    controllers' solve strategy (:data:`dpmtl_core.controller.STRATEGIES`)."""
+    controllers' solve strategy (:data:`dpmtl_core.controller.STRATEGIES`); ``setup`` the run's
+    :class:`Setup` if already computed (for this scenario, length and seed), else
+    :meth:`Setup.of` the scenario.
+    """
     if steps is not None or seed is not None:
         scenario = scenario.with_run(steps=steps, seed=seed)
     start = time.perf_counter()
-    setup = Setup.of(scenario)
+    setup = Setup.of(scenario) if setup is None else setup
     cores = {a.id: AgentCore(scenario, a.id, setup, strategy=strategy) for a in scenario.agents}
     records: list[StepRecord] = []
     events: list[Event] = []
