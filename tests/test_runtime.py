@@ -228,23 +228,14 @@ def test_every_agent_runs_with_the_launchers_setup_bit_for_bit(case_net, case_se
         assert detail["setup"] == "served" and detail["setup_digest"] == case_setup.digest(), (agent, detail)
 
 
-def _gossip_imports_cvxpy_at_import() -> bool:
-    code = "import sys, dpmtl_core.gossip; print('cvxpy' in sys.modules)"
-    return subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                          timeout=120).stdout.strip() == "True"
-
-
 @pytest.mark.slow
 def test_an_agent_process_imports_nothing_a_step_does_not_need(case_net):
     """Handed its setup, an agent never imports cvxpy, scipy.signal, scipy.stats, scipy.optimize
     or matplotlib: each start event lists those of HEAVY_MODULES the process had imported when
-    it was ready for step 0. (cvxpy is allowed only while dpmtl_core.gossip itself imports it
-    when imported: then the test is an expected failure.)"""
+    it was ready for step 0."""
     starts = [e.detail for e in read_run(case_net.run_dir).events if e.kind == "start"]
     assert len(starts) == 4 and all(set(d["heavy_imports"]) <= set(HEAVY_MODULES) for d in starts)
     loaded = set().union(*(d["heavy_imports"] for d in starts))
-    if loaded and _gossip_imports_cvxpy_at_import():
-        pytest.xfail(f"dpmtl_core.gossip imports cvxpy when imported (loaded: {sorted(loaded)})")
     assert loaded == set(), starts
 
 
