@@ -59,6 +59,7 @@ chosen among ties also depends on the basis the previous step left.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -462,9 +463,10 @@ class Controller:
 
     def _solve_lp_first(self) -> tuple[encoding.SolveResult, int]:
         """The ``"lp-first"`` rounds (module docstring). After a MILP solve that needed new cuts,
-        the cuts are first converged with its binaries fixed, on the LP (hot-started pivots,
-        not MILP solves), and that point is the next MILP's start: usually one more MILP solve
-        closes the step, instead of one per round of cuts."""
+        the cuts are converged with its binaries fixed, on the LP (hot-started pivots, not MILP
+        solves). Cuts only raise the optimum, so the MILP's dual bound still bounds it: when the
+        converged point costs no more than that bound, within HiGHS' gap, it is optimal and the
+        step is closed; else it is the next MILP's start."""
         twin, solves = self.highs, 0
         start = None
         while True:
@@ -481,8 +483,37 @@ class Controller:
                 solves += 1
             if self._cuts is None or not result.has_solution or not self._cuts.separate(twin, result.x):
                 return result, solves
-            x = self._converge_cuts(result.x)
+            fixed = self._converge_cuts(result.x)
+            if fixed.has_solution and result.bound is not None and self._within_gap(fixed.objective, result.bound):
+                # new cuts only raise the optimum, so the last bound still holds
+                return dataclasses.replace(fixed, bound=result.bound), solves
+            x = fixed.x if fixed.has_solution else result.x
             start = (np.arange(x.size, dtype=np.int32), x)
+
+    def _within_gap(self, objective: float, bound: float) -> bool:
+        """Whether a feasible point of this cost is optimal given a lower bound on the optimum,
+        by HiGHS' own criterion (mip_abs_gap, or mip_rel_gap relative to the cost)."""
+        return objective - bound <= max(self._mip_abs_gap, self._mip_rel_gap * abs(objective))
+
+    def _converge_cuts(self, x: np.ndarray) -> encoding.SolveResult:
+        """Fix the binaries at their values in ``x`` and add cuts on the LP until none is
+        violated; return that LP's result (a feasible point of the MILP with every cut)."""
+        lp, b = self.highs.lp, self._binaries.astype(np.int32)
+        _, _, _, lower, upper, _ = lp.getCols(b.size, b)
+        fixed = np.clip(np.round(x[b]), lower, upper)
+        lp.changeColsBounds(b.size, b, fixed, fixed)
+        try:
+            while True:
+                result = encoding.solve(lp)
+                if not result.has_solution or not self._cuts.separate(self.highs, result.x):
+                    break
+        finally:
+            lp.changeColsBounds(b.size, b, lower, upper)
+        return result
+
+    def _integral(self, x: np.ndarray) -> bool:
+        z = x[self._binaries]
+        return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
 
     def _truth_fixed(self, relaxed: encoding.SolveResult) -> encoding.SolveResult:
         """The relaxation's optimum with its predicate indicators fixed to their truth values
@@ -506,30 +537,9 @@ class Controller:
             lp.changeColsBounds(cols.size, cols, lower, upper)
         if fixed.status != "optimal" or not self._integral(fixed.x):
             return relaxed
-        gap = max(self._mip_abs_gap, self._mip_rel_gap * abs(fixed.objective))
-        if fixed.objective - relaxed.objective > gap:
+        if not self._within_gap(fixed.objective, relaxed.objective):
             return relaxed
-        return fixed
-
-    def _converge_cuts(self, x: np.ndarray) -> np.ndarray:
-        """Fix the binaries at their values in ``x`` and add cuts on the LP until none is
-        violated; return that LP's solution (a feasible point of the MILP with every cut)."""
-        lp, b = self.highs.lp, self._binaries.astype(np.int32)
-        _, _, _, lower, upper, _ = lp.getCols(b.size, b)
-        fixed = np.clip(np.round(x[b]), lower, upper)
-        lp.changeColsBounds(b.size, b, fixed, fixed)
-        try:
-            while True:
-                result = encoding.solve(lp)
-                if not result.has_solution or not self._cuts.separate(self.highs, result.x):
-                    break
-        finally:
-            lp.changeColsBounds(b.size, b, lower, upper)
-        return result.x if result.has_solution else x
-
-    def _integral(self, x: np.ndarray) -> bool:
-        z = x[self._binaries]
-        return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
+        return dataclasses.replace(fixed, bound=relaxed.objective)
 
     def _shifted_start(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous solution's leaf binaries one step on (the value at signal index j + 1 as

@@ -300,7 +300,8 @@ class SolveResult:
 
     ``status`` is "optimal", "infeasible", "time_limit", "unbounded", "infeasible_or_unbounded",
     ... ; ``x`` and ``objective`` are set whenever HiGHS holds a feasible primal solution
-    (``primal_status == "feasible"``), which under a time limit is the incumbent.
+    (``primal_status == "feasible"``), which under a time limit is the incumbent. ``bound`` is
+    the proven lower bound on the optimum: a MILP's dual bound, an optimal LP's objective.
     """
 
     status: str
@@ -309,6 +310,7 @@ class SolveResult:
     x: np.ndarray | None
     solve_ms: float
     mip_gap: float | None
+    bound: float | None = None
 
     @property
     def has_solution(self) -> bool:
@@ -340,12 +342,15 @@ def solve(highs: highspy.Highs) -> SolveResult:
     primal = _PRIMAL.get(int(info.primal_solution_status), "none")
     if model_status == highspy.HighsModelStatus.kModelEmpty:
         primal = "feasible"
-    x = objective = gap = None
+    x = objective = gap = bound = None
     if primal == "feasible":
         x = np.array(highs.getSolution().col_value)
         objective = float(info.objective_function_value)
         gap = float(info.mip_gap) if math.isfinite(info.mip_gap) else None
-    return SolveResult(status, primal, objective, x, solve_ms, gap)
+        if status == "optimal":
+            dual = float(info.mip_dual_bound)
+            bound = dual if math.isfinite(dual) and info.mip_node_count >= 0 else objective
+    return SolveResult(status, primal, objective, x, solve_ms, gap, bound)
 
 
 # --------------------------------------------------------------------------------------------

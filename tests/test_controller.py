@@ -129,9 +129,11 @@ def test_certificate_is_recorded_only_once_reachable():
 
 
 def _run_problems(name: str, steps: int, agent: int):
-    """The plans (with their problems) of ``agent`` over ``steps`` steps of a shipped scenario."""
+    """The plans (with their problems) of ``agent`` over ``steps`` steps of a shipped scenario
+    (or ``swarm8``: the generated 8-ring, whose approach steps need MILP solves)."""
     plans = []
-    result = sim.simulate(scenario.load(name), steps=steps,
+    sc = scenario.swarm(8, "ring") if name == "swarm8" else scenario.load(name)
+    result = sim.simulate(sc, steps=steps,
                           on_core=lambda core: plans.append(core.plan) if core.id == agent else None)
     return result, plans
 
@@ -161,13 +163,14 @@ def _meets_constraints(sc, agent: int, plan) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2)])
+@pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2), ("swarm8", 3)])
 def test_plans_are_optimal_for_the_exact_milp(name, agent):
     """Replayed steps (the first 60: the approach, the certificate's onset, the steady state):
     the plan's cost equals the exact MILP's (every tangent cut of the grid, MIP gap 0) within the
     tangent-cut bound N h²/4 plus HiGHS' MIP gap, the same attempt stands, and every plan meets
     its constraints."""
-    result, plans = _run_problems(name, 60, agent)
+    steps = 30 if name == "swarm8" else 60
+    result, plans = _run_problems(name, steps, agent)
     sc = result.scenario
     setup = Setup.of(sc)
     exact = make_controller(sc, agent, setup.design.V, setup.rho, strategy="baseline", exact=True)
@@ -175,9 +178,11 @@ def test_plans_are_optimal_for_the_exact_milp(name, agent):
     h = 2 * me.u_max / (sc.cost_grid - 1)
     planned = sc.n if sc.others == "cooperative" else 1
     cut_bound = planned * 2 * sc.horizon * sc.dim * h * h / 4
-    assert len(plans) == 60 and not plans[0].certified
+    assert len(plans) == steps and not plans[0].certified
     if name == "case_study":   # the certificate's onset is among the replayed steps
         assert 0 < result.summary["certified_from_step"] < 60
+    if name == "swarm8":       # the approach needs the MILP, the rest is closed by LPs
+        assert any(pl.milp_solves for pl in plans) and not all(pl.milp_solves for pl in plans)
     for plan in plans:
         ref = exact.solve(plan.problem)
         t = plan.problem.t
