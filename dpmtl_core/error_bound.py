@@ -13,8 +13,9 @@ What is here, and why:
   worst-case bounds on E‖z_d[t] − s_d[t]‖² and on the increments of the agents' public
   own-state estimates.
 - :func:`scenario_rho` — ρ for a scenario, with the constants it implies.
-- Offsets, confidences and the allocation of a confidence over a formula (THEORY §4), and
-  :func:`first_certifiable_start` (THEORY §9 item 7).
+- Offsets and confidences of one predicate (THEORY §4), and :func:`first_certifiable_start`
+  (THEORY §9 item 7). The confidence calculus over a formula (``gamma_*``, ``p_*``) is in
+  ``certificate``.
 
 Deviations from the paper's printed text, with reasons (THEORY §3, §4):
 
@@ -36,7 +37,7 @@ Deviations from the paper's printed text, with reasons (THEORY §3, §4):
    the unknown inputs were zero-mean noise; a controlled input is a bias, so δ here is a
    worst-case bound instead (:func:`public_estimate_terms`).
 6. Seed Lemma MonRul: r_min must be > 0; G is the union bound 1 − Σ(1 − P) (printed: the F rule);
-   in U the bracket is misplaced (corrected in :func:`p_until`).
+   in U the bracket is misplaced (corrected in ``certificate.p_until``).
 7. Theorem "estimation error → 0" (Seed Thm 1) does not hold while agents move: ρ has the floor
    L1 sqrt(Σ_i D_i(∞)²)/(1 − λs) > 0.
 
@@ -79,18 +80,12 @@ def _check_rule(rule: str) -> None:
         raise ValueError(f"rule must be one of {', '.join(RULES)}, got {rule!r}")
 
 
-def _check_gamma(gamma: ArrayLike) -> FloatArray:
+def check_gamma(gamma: ArrayLike) -> FloatArray:
+    """``gamma`` as a float array, every entry a confidence in [0, 1) (1 cannot be certified)."""
     g = np.asarray(gamma, dtype=float)
     if not np.all((g >= 0.0) & (g < 1.0)):
         raise ValueError(f"gamma must be in [0, 1) (a confidence of 1 is not certifiable), got {gamma}")
     return g
-
-
-def _check_probabilities(name: str, p: ArrayLike) -> FloatArray:
-    arr = np.asarray(p, dtype=float)
-    if not np.all((arr >= 0.0) & (arr <= 1.0)):
-        raise ValueError(f"{name} must hold probabilities in [0, 1], got {p}")
-    return arr
 
 
 def _geometric_sum(lam: float, e: FloatArray) -> FloatArray:
@@ -426,7 +421,7 @@ def predicate_margin(rho_coords: ArrayLike, gamma: ArrayLike, rule: Rule) -> Flo
     m = sqrt(Σ_d ρ_d²)/sqrt(1 − γ). ``rho_coords``: ρ_d in the last axis (e.g. one row ρ[t] of
     :func:`rho`, or all of it for m[t] over t); ``gamma`` ∈ [0, 1) broadcasts against the rest.
     """
-    g = _check_gamma(gamma)
+    g = check_gamma(gamma)
     r = predicate_rho(rho_coords, rule)
     return r / (1.0 - g) if rule == "markov" else r / np.sqrt(1.0 - g)
 
@@ -442,92 +437,6 @@ def confidence_from_margin(depth: ArrayLike, rho_coords: ArrayLike, rule: Rule) 
     ratio = np.where(r > 0, p / np.where(r > 0, r, 1.0), np.inf)
     bound = 1.0 - ratio if rule == "markov" else 1.0 - ratio**2
     return np.clip(bound, 0.0, 1.0)
-
-
-# allocation of a required confidence γ over a formula, top-down (THEORY §4)
-
-
-def gamma_globally(gamma: float, n_samples: int) -> float:
-    """G over N samples: each sample needs 1 − (1 − γ)/N (union bound)."""
-    g = float(_check_gamma(gamma))
-    if n_samples < 1:
-        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-    return 1.0 - (1.0 - g) / n_samples
-
-
-def gamma_and(gamma: float, n_conjuncts: int) -> float:
-    """∧ of k conjuncts: 1 − γ split equally, each needs 1 − (1 − γ)/k."""
-    g = float(_check_gamma(gamma))
-    if n_conjuncts < 1:
-        raise ValueError(f"n_conjuncts must be >= 1, got {n_conjuncts}")
-    return 1.0 - (1.0 - g) / n_conjuncts
-
-
-def gamma_or(gamma: float) -> float:
-    """∨: each disjunct needs γ (the one that holds carries the certificate)."""
-    return float(_check_gamma(gamma))
-
-
-def gamma_eventually(gamma: float) -> float:
-    """F: the chosen sample needs γ."""
-    return float(_check_gamma(gamma))
-
-
-def gamma_until(gamma: float, n_phi1_samples: int) -> float:
-    """φ1 U φ2 with the chosen t': φ2 at t' and φ1 at its m samples before t' (THEORY §4).
-
-    The union bound 1 − (1 − P2(t')) − Σ(1 − P1(t'')) ≥ γ is met by splitting 1 − γ equally over
-    the m + 1 events: each (φ2 at t' and every φ1 sample) needs 1 − (1 − γ)/(m + 1), returned.
-    """
-    g = float(_check_gamma(gamma))
-    if n_phi1_samples < 0:
-        raise ValueError(f"n_phi1_samples must be >= 0, got {n_phi1_samples}")
-    return 1.0 - (1.0 - g) / (n_phi1_samples + 1)
-
-
-# composition of certified lower bounds, bottom-up (THEORY §4); every result clipped at 0
-
-
-def p_and(*probabilities: ArrayLike) -> FloatArray:
-    """∧: P ≥ Σ_j P_j − (k − 1) (Bonferroni; P1 + P2 − 1 for two), clipped at 0. Elementwise."""
-    if not probabilities:
-        raise ValueError("p_and needs at least one probability")
-    ps = [_check_probabilities("probabilities", p) for p in probabilities]
-    return np.maximum(sum(ps) - (len(ps) - 1), 0.0)
-
-
-def p_or(*probabilities: ArrayLike) -> FloatArray:
-    """∨: P ≥ max_j P_j. Elementwise."""
-    if not probabilities:
-        raise ValueError("p_or needs at least one probability")
-    ps = [_check_probabilities("probabilities", p) for p in probabilities]
-    return np.maximum.reduce(np.broadcast_arrays(*ps))
-
-
-def p_eventually(window: ArrayLike) -> FloatArray:
-    """F over the window's samples (last axis): P ≥ max_t' P(t')."""
-    return np.max(_check_probabilities("window", window), axis=-1)
-
-
-def p_globally(window: ArrayLike) -> FloatArray:
-    """G over the window's samples (last axis): P ≥ 1 − Σ_t' (1 − P(t')), clipped at 0."""
-    w = _check_probabilities("window", window)
-    return np.maximum(1.0 - np.sum(1.0 - w, axis=-1), 0.0)
-
-
-def p_until(p1: ArrayLike, p2: ArrayLike) -> float:
-    """φ1 U_[a,b) φ2 at t: P ≥ max_j [1 − (1 − P2(t_j)) − Σ_{m<j} (1 − P1(t_m))], clipped at 0.
-
-    ``p1``, ``p2``: 1-D, the bounds for φ1 and φ2 at the window's samples t_j = t + a + j,
-    j = 0 … b − a − 1; φ1 is required on [t + a, t_j) (the seed's semantics, THEORY §4 and §9).
-    The seed's printed sum runs to t_j inclusive, a valid but weaker bound.
-    """
-    a1 = _check_probabilities("p1", p1)
-    a2 = _check_probabilities("p2", p2)
-    if a1.ndim != 1 or a1.shape != a2.shape or a1.size == 0:
-        raise ValueError(f"p1 and p2 must be non-empty 1-D arrays of one length, got {a1.shape}, {a2.shape}")
-    failed_before = np.concatenate([[0.0], np.cumsum(1.0 - a1)[:-1]])
-    return float(max(np.max(a2 - failed_before), 0.0))
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from dpmtl_core import certificate, mtl
+from dpmtl_core.certificate import (
+    gamma_and,
+    gamma_eventually,
+    gamma_globally,
+    gamma_or,
+    gamma_until,
+    p_and,
+    p_eventually,
+    p_globally,
+    p_or,
+    p_until,
+)
 
 pytestmark = pytest.mark.core
 
@@ -57,3 +70,33 @@ def test_max_depth_of_regions():
     assert certificate.max_depth(REGIONS["R"]) == 1.0
     assert certificate.max_depth(REGIONS["Q"]) == float("inf")
     assert certificate.max_depth(REGIONS["R"], negated=True) == float("inf")
+
+
+# the rules of one operator at a time
+
+
+def test_allocation_rules() -> None:
+    assert gamma_globally(0.9, 15) == pytest.approx(0.993333, abs=5e-7)
+    assert gamma_and(0.9, 2) == pytest.approx(0.95)
+    assert gamma_or(0.9) == gamma_eventually(0.9) == 0.9
+    assert gamma_until(0.9, 4) == pytest.approx(0.98)
+    with pytest.raises(ValueError, match="gamma"):
+        gamma_globally(1.0, 3)
+    with pytest.raises(ValueError, match="n_samples"):
+        gamma_globally(0.9, 0)
+
+
+def test_composition_rules() -> None:
+    assert p_and(0.9, 0.8) == pytest.approx(0.7)
+    assert p_and(0.5, 0.4) == 0.0
+    assert p_and(0.9, 0.9, 0.9) == pytest.approx(0.7)
+    assert p_or(0.3, 0.8) == 0.8
+    assert p_eventually([0.2, 0.7, 0.5]) == 0.7
+    assert p_globally([0.99, 0.98, 0.97]) == pytest.approx(0.94)
+    assert p_globally([0.5, 0.4]) == 0.0
+    # U: j = 0: P2 = 0.5; j = 1: 0.9 − 0.05 = 0.85; j = 2: 0.95 − 0.05 − 0.1 = 0.8
+    assert p_until([0.95, 0.9, 0.9], [0.5, 0.9, 0.95]) == pytest.approx(0.85)
+    assert p_until([0.1, 0.1], [0.2, 0.99]) == pytest.approx(0.2)
+    np.testing.assert_allclose(p_globally(np.array([[0.99, 0.99], [0.5, 0.6]])), [0.98, 0.1])
+    with pytest.raises(ValueError, match="probabilities"):
+        p_and(1.2, 0.5)

@@ -1,4 +1,4 @@
-"""The error bound ρ, the confidence arithmetic and the certificate start (THEORY §3, §4, §9, §10).
+"""The error bound ρ, the margins and the certificate start (THEORY §3, §4, §9, §10).
 
 Known values are THEORY §10's, compared to the precision they are printed with (half a unit
 of the last printed digit) unless a closed form allows 1e-9.
@@ -13,21 +13,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dpmtl_core.certificate import gamma_eventually, gamma_globally, p_globally
 from dpmtl_core.error_bound import (
     BoundConstants,
     confidence_from_margin,
     displacement_bound,
     first_certifiable_start,
-    gamma_and,
-    gamma_eventually,
-    gamma_globally,
-    gamma_or,
-    gamma_until,
-    p_and,
-    p_eventually,
-    p_globally,
-    p_or,
-    p_until,
     predicate_margin,
     predicate_rho,
     public_estimate_terms,
@@ -127,7 +118,7 @@ def test_delta_enters_the_bound() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# margins, the certificate start and the confidence arithmetic
+# margins and the certificate start
 
 
 def test_chebyshev_margin_and_first_certifiable_start() -> None:
@@ -164,33 +155,6 @@ def test_first_certifiable_start_uses_the_best_sample_of_the_window() -> None:
     assert first_certifiable_start(m[2:], 3, 50.0) == 1
     assert first_certifiable_start(m[2:5], 3, 50.0) is None
     assert first_certifiable_start(m[:2], 3, 50.0) is None
-
-
-def test_allocation_rules() -> None:
-    assert gamma_globally(0.9, 15) == pytest.approx(0.993333, abs=5e-7)
-    assert gamma_and(0.9, 2) == pytest.approx(0.95)
-    assert gamma_or(0.9) == gamma_eventually(0.9) == 0.9
-    assert gamma_until(0.9, 4) == pytest.approx(0.98)
-    with pytest.raises(ValueError, match="gamma"):
-        gamma_globally(1.0, 3)
-    with pytest.raises(ValueError, match="n_samples"):
-        gamma_globally(0.9, 0)
-
-
-def test_composition_rules() -> None:
-    assert p_and(0.9, 0.8) == pytest.approx(0.7)
-    assert p_and(0.5, 0.4) == 0.0
-    assert p_and(0.9, 0.9, 0.9) == pytest.approx(0.7)
-    assert p_or(0.3, 0.8) == 0.8
-    assert p_eventually([0.2, 0.7, 0.5]) == 0.7
-    assert p_globally([0.99, 0.98, 0.97]) == pytest.approx(0.94)
-    assert p_globally([0.5, 0.4]) == 0.0
-    # U: j = 0: P2 = 0.5; j = 1: 0.9 − 0.05 = 0.85; j = 2: 0.95 − 0.05 − 0.1 = 0.8
-    assert p_until([0.95, 0.9, 0.9], [0.5, 0.9, 0.95]) == pytest.approx(0.85)
-    assert p_until([0.1, 0.1], [0.2, 0.99]) == pytest.approx(0.2)
-    np.testing.assert_allclose(p_globally(np.array([[0.99, 0.99], [0.5, 0.6]])), [0.98, 0.1])
-    with pytest.raises(ValueError, match="probabilities"):
-        p_and(1.2, 0.5)
 
 
 @settings(max_examples=200, deadline=None)
