@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -48,156 +48,9 @@ class ScenarioError(ValueError):
     """A scenario that cannot run; the message names the file, the key path and the reason."""
 
 
-@dataclass(frozen=True)
-class AgentSpec:
-    """One agent: scalar dynamics s[t+1] = a s[t] + b u[t], output y = c s, |u_d| ≤ u_max."""
-
-    id: int
-    initial: tuple[float, ...]
-    formula_text: str
-    formula: mtl.Formula = field(compare=False, repr=False)
-    a: float
-    b: float
-    c: float
-    u_max: float
-    nu: float
-    epsilon: float
-    delta: float
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A validated run description. Build with :func:`load`; change with :meth:`with_run`."""
-
-    name: str
-    description: str
-    source: str
-    steps: int
-    seed: int
-    dim: int
-    bound: float
-    regions: Mapping[str, mtl.Region] = field(repr=False)
-    edges: tuple[tuple[int, int], ...]
-    gossip: str
-    system_text: str
-    system: mtl.Formula = field(compare=False, repr=False)
-    gamma_min: float
-    system_r_min: float
-    agents: tuple[AgentSpec, ...]
-    mechanism: str
-    noise: str
-    consensus_input: str
-    bound_variant: str
-    prior_variance: float
-    lipschitz: tuple[float, float]
-    horizon: int
-    r_min: float
-    cost: str
-    cost_grid: int
-    time_limit_s: float
-    others: str
-    raw: Mapping[str, Any] = field(compare=False, repr=False)
-
-    @property
-    def n(self) -> int:
-        """Number of agents |Z|."""
-        return len(self.agents)
-
-    @property
-    def adjacency(self) -> np.ndarray:
-        """0/1 adjacency matrix, agent ids 1..n mapped to rows 0..n-1."""
-        adj = np.zeros((self.n, self.n), dtype=int)
-        for i, j in self.edges:
-            adj[i - 1, j - 1] = adj[j - 1, i - 1] = 1
-        return adj
-
-    def neighbours(self, agent: int) -> tuple[int, ...]:
-        """Ids of ``agent``'s graph neighbours, ascending."""
-        return tuple(sorted({j for i, j in self.edges if i == agent} | {i for i, j in self.edges if j == agent}))
-
-    def with_run(self, steps: int | None = None, seed: int | None = None) -> "Scenario":
-        """The same scenario with another run length or seed (validated like the file).
-
-        Unlike a file, an override may ask for fewer steps than the horizon H (a smoke run):
-        the plans still look 2H ahead, and the summary marks the specs as not evaluated."""
-        raw = {k: dict(v) if isinstance(v, dict) else v for k, v in self.raw.items()}
-        run = dict(raw.get("run", {}))
-        if steps is not None:
-            run["steps"] = steps
-        if seed is not None:
-            run["seed"] = seed
-        raw["run"] = run
-        return from_mapping(raw, self.source, short_run_ok=True)
-
-    def resolved(self) -> dict[str, Any]:
-        """The scenario as a plain mapping (the file's layout) with every default filled in."""
-        return {
-            "scenario": {"name": self.name, "description": self.description},
-            "run": {"steps": self.steps, "seed": self.seed},
-            "environment": {"dim": self.dim, "bound": self.bound},
-            "regions": {k: _region_dict(r) for k, r in self.regions.items()},
-            "graph": {"edges": [list(e) for e in self.edges], "gossip": self.gossip},
-            "system": {"formula": self.system_text, "gamma_min": self.gamma_min, "r_min": self.system_r_min},
-            "agents": [
-                {"id": a.id, "initial": list(a.initial), "formula": a.formula_text, "a": a.a, "b": a.b,
-                 "c": a.c, "u_max": a.u_max, "nu": a.nu, "epsilon": a.epsilon, "delta": a.delta}
-                for a in self.agents
-            ],
-            "privacy": {"mechanism": self.mechanism, "noise": self.noise},
-            "estimator": {"consensus_input": self.consensus_input, "bound": self.bound_variant,
-                          "prior_variance": self.prior_variance, "lipschitz": list(self.lipschitz)},
-            "controller": {"horizon": self.horizon, "r_min": self.r_min, "cost": self.cost,
-                           "cost_grid": self.cost_grid, "time_limit_s": self.time_limit_s,
-                           "others": self.others},
-        }
-
-
-def shipped() -> list[str]:
-    """Names of the scenarios shipped with the package."""
-    return sorted(p.name[:-5] for p in resources.files(SHIPPED).iterdir() if p.name.endswith(".toml"))
-
-
-def load(name_or_path: str | Path, *, steps: int | None = None, seed: int | None = None) -> Scenario:
-    """Load and validate a scenario file, or a shipped scenario by name (see :func:`shipped`);
-    ``steps`` and ``seed`` override the file's run (:meth:`Scenario.with_run`)."""
-    sc = _load(name_or_path)
-    return sc if steps is None and seed is None else sc.with_run(steps=steps, seed=seed)
-
-
-def _load(name_or_path: str | Path) -> Scenario:
-    path = Path(name_or_path)
-    if path.suffix not in (".toml", ".json") and str(name_or_path) in shipped():
-        res = resources.files(SHIPPED) / f"{name_or_path}.toml"
-        return from_mapping(_parse_toml(res.read_text(encoding="utf-8"), res.name), res.name)
-    if not path.is_file():
-        known = ", ".join(shipped())
-        raise ScenarioError(f"{name_or_path}: no such scenario file, and not a shipped scenario ({known})")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read the file: {exc}") from None
-    if path.suffix == ".json":
-        import json
-
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ScenarioError(f"{path}: line {exc.lineno}: {exc.msg}") from None
-    else:
-        data = _parse_toml(text, str(path))
-    return from_mapping(data, str(path))
-
-
-def _parse_toml(text: str, source: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-
-
 # ----------------------------------------------------------------------------------------------
-# Validation. Each section is a table of key -> (checker, default); a checker takes the value and
-# returns it converted or raises _Bad(reason). The key path is added where the error is caught.
+# Checkers: each takes a value from the file and returns it converted, or raises _Bad(reason).
+# The file and the key path are added where the error is caught.
 
 
 class _Bad(Exception):
@@ -264,51 +117,227 @@ def _vector(v: Any, *, allow_inf: bool = False) -> tuple[float, ...]:
     return tuple(out)
 
 
+def _same(v: Any) -> Any:
+    return v
+
+
+def _lipschitz(v: Any) -> tuple[float, float]:
+    lip = _vector(v)
+    if len(lip) != 2 or min(lip) <= 0:
+        raise _Bad(f"must be [L1, L2] with both > 0, got {list(lip)}")
+    return lip[0], lip[1]
+
+
+def _listed(v: Any) -> Any:
+    """A value as the file writes it: tuples become lists."""
+    return [_listed(x) for x in v] if isinstance(v, tuple) else v
+
+
 _REQUIRED = object()
 
-_SECTIONS: dict[str, dict[str, tuple[Callable[[Any], Any], Any]]] = {
-    "scenario": {"name": (_text, _REQUIRED), "description": (_text, "")},
-    "run": {"steps": (_integer(1), 500), "seed": (_integer(0), 0)},
-    "environment": {"dim": (_integer(1), 2), "bound": (_number(0, lo_open=True), 100.0)},
-    "graph": {"edges": (lambda v: v, _REQUIRED), "gossip": (_choice("optimal", "uniform"), "optimal")},
-    "system": {"formula": (_text, "true"), "gamma_min": (_number(0, 1, hi_open=True), 0.9),
-               "r_min": (_number(0, lo_open=True), None)},
-    "defaults": {
-        "a": (_number(), 1.0), "b": (_number(), 1.0), "c": (_number(), 1.0),
-        "u_max": (_number(0, lo_open=True), 1.0), "nu": (_number(0, lo_open=True), 1.0),
-        "epsilon": (_number(0, lo_open=True), 1.0), "delta": (_number(0, 1, lo_open=True, hi_open=True), 0.1),
-    },
-    "privacy": {"mechanism": (_choice("classic", "analytic"), "classic"),
-                "noise": (_choice("seeded", "os-entropy"), "seeded")},
-    "estimator": {"consensus_input": (_choice("public", "true-state"), "public"),
-                  "bound": (_choice("sound", "paper"), "sound"),
-                  "prior_variance": (_number(0, lo_open=True), 1e4),
-                  "lipschitz": (lambda v: v, [1.0, 1.0])},
-    "controller": {"horizon": (_integer(0), 0), "r_min": (_number(0, lo_open=True), 0.1),
-                   "cost": (_choice("quadratic", "l1"), "quadratic"), "cost_grid": (_integer(3), 33),
-                   "time_limit_s": (_number(0, lo_open=True), 5.0),
-                   "others": (_choice("cooperative", "zero"), "cooperative")},
-}
-_AGENT_KEYS = {"id", "initial", "formula"} | set(_SECTIONS["defaults"])
+
+def _key(path: str, check: Callable[[Any], Any] = _same, default: Any = _REQUIRED, *,
+         out: Callable[[Any], Any] = _listed, **kw: Any) -> Any:
+    """A field read from the file at ``path`` (``"section.key"``, or a whole section): its check,
+    its default (or required), and how :meth:`Scenario.resolved` writes it back."""
+    return field(metadata={"path": path, "check": check, "default": default, "out": out}, **kw)
+
+
+def _resolved(obj: Any, flat: bool = False) -> dict[str, Any]:
+    """The fields of ``obj`` that come from the file, in the file's layout: nested by section,
+    or ``flat`` (an agent's keys, whose defaults come from the ``[defaults]`` section)."""
+    out: dict[str, Any] = {}
+    for f in fields(obj):
+        if "path" not in f.metadata:
+            continue
+        section, _, key = f.metadata["path"].rpartition(".")
+        value = f.metadata["out"](getattr(obj, f.name))
+        if section and not flat:
+            out.setdefault(section, {})[key] = value
+        else:
+            out[key] = value
+    return out
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent: scalar dynamics s[t+1] = a s[t] + b u[t], output y = c s, |u_d| ≤ u_max.
+
+    The keys a … delta are those of the ``[defaults]`` section, which any agent may override."""
+
+    id: int = _key("id")
+    initial: tuple[float, ...] = _key("initial")
+    formula_text: str = _key("formula")
+    formula: mtl.Formula = field(compare=False, repr=False)
+    a: float = _key("defaults.a", _number(), 1.0)
+    b: float = _key("defaults.b", _number(), 1.0)
+    c: float = _key("defaults.c", _number(), 1.0)
+    u_max: float = _key("defaults.u_max", _number(0, lo_open=True), 1.0)
+    nu: float = _key("defaults.nu", _number(0, lo_open=True), 1.0)
+    epsilon: float = _key("defaults.epsilon", _number(0, lo_open=True), 1.0)
+    delta: float = _key("defaults.delta", _number(0, 1, lo_open=True, hi_open=True), 0.1)
+
+
+def _region_dict(region: mtl.Region) -> dict[str, Any]:
+    if isinstance(region, mtl.Box):
+        return {"lo": [float(x) for x in region.lo], "hi": [float(x) for x in region.hi]}
+    return {"a": [float(x) for x in region.a], "b": float(region.b)}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated run description. Build with :func:`load`; change with :meth:`with_run`.
+
+    Each field that comes from the file declares its key, check and default here, once; the
+    loader and :meth:`resolved` read those declarations."""
+
+    name: str = _key("scenario.name", _text)
+    description: str = _key("scenario.description", _text, "")
+    source: str
+    steps: int = _key("run.steps", _integer(1), 500)
+    seed: int = _key("run.seed", _integer(0), 0)
+    dim: int = _key("environment.dim", _integer(1), 2)
+    bound: float = _key("environment.bound", _number(0, lo_open=True), 100.0)
+    regions: Mapping[str, mtl.Region] = _key(
+        "regions", out=lambda rs: {k: _region_dict(r) for k, r in rs.items()}, repr=False)
+    edges: tuple[tuple[int, int], ...] = _key("graph.edges")
+    gossip: str = _key("graph.gossip", _choice("optimal", "uniform"), "optimal")
+    system_text: str = _key("system.formula", _text, "true")
+    system: mtl.Formula = field(compare=False, repr=False)
+    gamma_min: float = _key("system.gamma_min", _number(0, 1, hi_open=True), 0.9)
+    system_r_min: float = _key("system.r_min", _number(0, lo_open=True), None)  # None: controller.r_min
+    agents: tuple[AgentSpec, ...] = _key("agents", out=lambda agents: [_resolved(a, flat=True) for a in agents])
+    mechanism: str = _key("privacy.mechanism", _choice("classic", "analytic"), "classic")
+    noise: str = _key("privacy.noise", _choice("seeded", "os-entropy"), "seeded")
+    consensus_input: str = _key("estimator.consensus_input", _choice("public", "true-state"), "public")
+    bound_variant: str = _key("estimator.bound", _choice("sound", "paper"), "sound")
+    prior_variance: float = _key("estimator.prior_variance", _number(0, lo_open=True), 1e4)
+    lipschitz: tuple[float, float] = _key("estimator.lipschitz", _lipschitz, (1.0, 1.0))
+    horizon: int = _key("controller.horizon", _integer(0), 0)  # 0: the longest formula's
+    r_min: float = _key("controller.r_min", _number(0, lo_open=True), 0.1)
+    cost: str = _key("controller.cost", _choice("quadratic", "l1"), "quadratic")
+    cost_grid: int = _key("controller.cost_grid", _integer(3), 33)
+    time_limit_s: float = _key("controller.time_limit_s", _number(0, lo_open=True), 5.0)
+    others: str = _key("controller.others", _choice("cooperative", "zero"), "cooperative")
+    raw: Mapping[str, Any] = field(compare=False, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Number of agents |Z|."""
+        return len(self.agents)
+
+    @property
+    def adjacency(self) -> np.ndarray:
+        """0/1 adjacency matrix, agent ids 1..n mapped to rows 0..n-1."""
+        adj = np.zeros((self.n, self.n), dtype=int)
+        for i, j in self.edges:
+            adj[i - 1, j - 1] = adj[j - 1, i - 1] = 1
+        return adj
+
+    def neighbours(self, agent: int) -> tuple[int, ...]:
+        """Ids of ``agent``'s graph neighbours, ascending."""
+        return tuple(sorted({j for i, j in self.edges if i == agent} | {i for i, j in self.edges if j == agent}))
+
+    def with_run(self, steps: int | None = None, seed: int | None = None) -> "Scenario":
+        """The same scenario with another run length or seed (validated like the file).
+
+        Unlike a file, an override may ask for fewer steps than the horizon H (a smoke run):
+        the plans still look 2H ahead, and the summary marks the specs as not evaluated."""
+        raw = {k: dict(v) if isinstance(v, dict) else v for k, v in self.raw.items()}
+        run = dict(raw.get("run", {}))
+        if steps is not None:
+            run["steps"] = steps
+        if seed is not None:
+            run["seed"] = seed
+        raw["run"] = run
+        return from_mapping(raw, self.source, short_run_ok=True)
+
+    def resolved(self) -> dict[str, Any]:
+        """The scenario as a plain mapping (the file's layout) with every default filled in."""
+        return _resolved(self)
+
+
+def _sections(*classes: type) -> dict[str, dict[str, Any]]:
+    """section -> key -> field, for every ``"section.key"`` field of ``classes``, in order."""
+    out: dict[str, dict[str, Any]] = {}
+    for cls in classes:
+        for f in fields(cls):
+            section, _, key = f.metadata.get("path", "").rpartition(".")
+            if section:
+                out.setdefault(section, {})[key] = f
+    return out
+
+
+_SECTIONS = _sections(Scenario, AgentSpec)
+_AGENT_KEYS = {f.metadata["path"].rpartition(".")[2] for f in fields(AgentSpec) if "path" in f.metadata}
 _TOP = set(_SECTIONS) | {"regions", "agents"}
 
 
+def shipped() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    return sorted(p.name[:-5] for p in resources.files(SHIPPED).iterdir() if p.name.endswith(".toml"))
+
+
+def load(name_or_path: str | Path, *, steps: int | None = None, seed: int | None = None) -> Scenario:
+    """Load and validate a scenario file, or a shipped scenario by name (see :func:`shipped`);
+    ``steps`` and ``seed`` override the file's run (:meth:`Scenario.with_run`)."""
+    sc = _load(name_or_path)
+    return sc if steps is None and seed is None else sc.with_run(steps=steps, seed=seed)
+
+
+def _load(name_or_path: str | Path) -> Scenario:
+    path = Path(name_or_path)
+    if path.suffix not in (".toml", ".json") and str(name_or_path) in shipped():
+        res = resources.files(SHIPPED) / f"{name_or_path}.toml"
+        return from_mapping(_parse_toml(res.read_text(encoding="utf-8"), res.name), res.name)
+    if not path.is_file():
+        known = ", ".join(shipped())
+        raise ScenarioError(f"{name_or_path}: no such scenario file, and not a shipped scenario ({known})")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read the file: {exc}") from None
+    if path.suffix == ".json":
+        import json
+
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(f"{path}: line {exc.lineno}: {exc.msg}") from None
+    else:
+        data = _parse_toml(text, str(path))
+    return from_mapping(data, str(path))
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation: one generic pass over each section's declared keys, then what needs several keys.
+
+
 def _section(data: Mapping[str, Any], name: str, err: Callable[[str, str], ScenarioError]) -> dict[str, Any]:
+    """The keys of section ``name``, checked, defaults filled in, by field name."""
     table = data.get(name, {})
     if not isinstance(table, dict):
         raise err(name, f"must be a table, got {type(table).__name__}")
-    out = {}
+    keys = _SECTIONS[name]
     for key in table:
-        if key not in _SECTIONS[name]:
-            raise err(f"{name}.{key}", f"unknown key; known: {', '.join(_SECTIONS[name])}")
-    for key, (check, default) in _SECTIONS[name].items():
+        if key not in keys:
+            raise err(f"{name}.{key}", f"unknown key; known: {', '.join(keys)}")
+    out = {}
+    for key, f in keys.items():
         if key not in table:
-            if default is _REQUIRED:
+            if f.metadata["default"] is _REQUIRED:
                 raise err(f"{name}.{key}", "is required")
-            out[key] = default
+            out[f.name] = f.metadata["default"]
             continue
         try:
-            out[key] = check(table[key])
+            out[f.name] = f.metadata["check"](table[key])
         except _Bad as bad:
             raise err(f"{name}.{key}", str(bad)) from None
     return out
@@ -327,44 +356,26 @@ def from_mapping(data: Mapping[str, Any], source: str = "<scenario>", *, short_r
     for key in data:
         if key not in _TOP:
             raise err(key, f"unknown section; known: {', '.join(sorted(_TOP))}")
-    s = {name: _section(data, name, err) for name in _SECTIONS}
-    dim, bound = s["environment"]["dim"], s["environment"]["bound"]
+    v = {name: _section(data, name, err) for name in _SECTIONS}
+    defaults = v.pop("defaults")
+    v = {k: x for section in v.values() for k, x in section.items()}
+    dim, bound = v["dim"], v["bound"]
 
     regions = _regions(data.get("regions", {}), dim, err)
-    agents = _agents(data.get("agents"), s["defaults"], regions, dim, bound, s["privacy"]["mechanism"], err)
-    n = len(agents)
-    edges = _edges(s["graph"]["edges"], n, err)
-    system = _formula(s["system"]["formula"], regions, dim, "system.formula", err)
-
-    lip = s["estimator"]["lipschitz"]
-    try:
-        lip = _vector(lip)
-        if len(lip) != 2 or min(lip) <= 0:
-            raise _Bad(f"must be [L1, L2] with both > 0, got {list(lip)}")
-    except _Bad as bad:
-        raise err("estimator.lipschitz", str(bad)) from None
+    agents = _agents(data.get("agents"), defaults, regions, dim, bound, v["mechanism"], err)
+    edges = _edges(v["edges"], len(agents), err)
+    system = _formula(v["system_text"], regions, dim, "system.formula", err)
 
     longest = max([a.formula.horizon for a in agents] + [system.horizon])
-    horizon = s["controller"]["horizon"] or longest
+    horizon = v["horizon"] or longest
     if horizon < longest:
         raise err("controller.horizon", f"must be at least the longest formula horizon H(φ) = {longest}, got {horizon}")
-    steps = s["run"]["steps"]
-    if horizon > steps and not short_run_ok:
-        raise err("run.steps", f"the run ({steps} steps) is shorter than the horizon H = {horizon}")
-
-    return Scenario(
-        name=s["scenario"]["name"], description=s["scenario"]["description"], source=source,
-        steps=steps, seed=s["run"]["seed"], dim=dim, bound=bound, regions=regions, edges=edges,
-        gossip=s["graph"]["gossip"], system_text=s["system"]["formula"], system=system,
-        gamma_min=s["system"]["gamma_min"], agents=agents,
-        system_r_min=s["system"]["r_min"] if s["system"]["r_min"] is not None else s["controller"]["r_min"], mechanism=s["privacy"]["mechanism"],
-        noise=s["privacy"]["noise"], consensus_input=s["estimator"]["consensus_input"],
-        bound_variant=s["estimator"]["bound"], prior_variance=s["estimator"]["prior_variance"],
-        lipschitz=(lip[0], lip[1]), horizon=horizon, r_min=s["controller"]["r_min"],
-        cost=s["controller"]["cost"], cost_grid=s["controller"]["cost_grid"],
-        time_limit_s=s["controller"]["time_limit_s"], others=s["controller"]["others"],
-        raw=_plain(data),
-    )
+    if horizon > v["steps"] and not short_run_ok:
+        raise err("run.steps", f"the run ({v['steps']} steps) is shorter than the horizon H = {horizon}")
+    if v["system_r_min"] is None:
+        v["system_r_min"] = v["r_min"]
+    v.update(regions=regions, agents=agents, edges=edges, system=system, horizon=horizon)
+    return Scenario(source=source, raw=_plain(data), **v)
 
 
 def _plain(data: Any) -> Any:
@@ -428,10 +439,10 @@ def _agents(table: Any, defaults: dict[str, Any], regions: Mapping[str, mtl.Regi
         if isinstance(entry["id"], bool) or not isinstance(entry["id"], int) or entry["id"] != k + 1:
             raise err(f"{path}.id", f"agent ids must be 1..n in order; expected {k + 1}, got {entry['id']!r}")
         values = dict(defaults)
-        for key, (check, _) in _SECTIONS["defaults"].items():
+        for key, f in _SECTIONS["defaults"].items():
             if key in entry:
                 try:
-                    values[key] = check(entry[key])
+                    values[f.name] = f.metadata["check"](entry[key])
                 except _Bad as bad:
                     raise err(f"{path}.{key}", str(bad)) from None
         if mechanism == "classic" and not values["delta"] < 0.5:
@@ -489,15 +500,6 @@ def _check_connected(edges: set[tuple[int, int]], n: int, err: Callable[[str, st
     if len(groups) > 1:
         parts = "; ".join("{" + ", ".join(map(str, g)) + "}" for g in groups.values())
         raise err("graph.edges", f"the graph is not connected: components {parts}")
-
-
-def _region_dict(region: mtl.Region) -> dict[str, Any]:
-    if isinstance(region, mtl.Box):
-        return {"lo": [float(x) for x in region.lo], "hi": [float(x) for x in region.hi]}
-    return {"a": [float(x) for x in region.a], "b": float(region.b)}
-
-
-# ----------------------------------------------------------------------------------------------
 
 
 #: Above this many agents :func:`swarm` plans only each agent's own inputs (``others = "zero"``):
