@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 from dpmtl_core import mtl
-from dpmtl_core.scenario import Scenario, ScenarioError, from_mapping, load, shipped, swarm
+from dpmtl_core.scenario import Scenario, ScenarioError, from_mapping, load, shipped
+from dpmtl_core.swarm import swarm
 
 pytestmark = pytest.mark.core
 
