@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
+from dpmtl_core.gossip import NO_AGENT
 from dpmtl_core.messages import EVENT_KINDS, Event, GossipReply, GossipRequest, Output, StepRecord
 
 if TYPE_CHECKING:  # the agent core is imported only where a setup is decoded
@@ -58,8 +59,6 @@ MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_DIM = 64
 #: Largest agent id and step number: they are printed into keys and ACL rules; 31 bits is plenty.
 MAX_INT = 2**31 - 1
-#: ``StepRecord.active`` of a step where nobody gossips (step 0): the core's ``NO_AGENT``.
-NO_AGENT = 0
 #: Largest |x| of any number on the wire. Positions, outputs, ζ and ρ live in a workspace of size
 #: 10–100; a value beyond 1e9 can only be a bug or an attack, and accepting it would wreck the
 #: conditioning of the Kalman filter and the big-M MILP (HiGHS treats 1e20 as infinite) and, once

@@ -448,6 +448,11 @@ def _check_int(name: str, value: object, minimum: int) -> int:
     return int(value)
 
 
+#: The active agent recorded for a step where nobody gossips (step 0, which only publishes the
+#: initial outputs); agent ids are 1 … n, so it is no agent's id.
+NO_AGENT = 0
+
+
 @dataclass(frozen=True, eq=False)
 class GossipSchedule:
     """The asynchronous schedule of a run, steps t = 0 … n_steps − 1 (DESIGN §3 step 3).
