@@ -46,6 +46,21 @@ def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]
             "certified": certified}
 
 
+def percentile(values: Iterable[float], q: float) -> float | None:
+    """The ``q``-th percentile (0 … 100) of ``values``; None when there are none."""
+    a = np.asarray(list(values), dtype=float)
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def spread(values: Iterable[float]) -> dict[str, float | None]:
+    """Median, 95th percentile and maximum of ``values`` (e.g. solve times); None each when there
+    are none."""
+    a = np.asarray(list(values), dtype=float)
+    if not a.size:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(a)), "p95": percentile(a, 95), "max": float(a.max())}
+
+
 def _spec(formula, signal: np.ndarray) -> dict[str, Any]:
     if len(signal) < formula.horizon:
         return {"satisfied": None, "min_robustness": None, "starts": 0}
@@ -73,7 +88,6 @@ def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event]
         if not all_cert[t]:
             break
         certified_from = int(tr["t"][t])
-    solve = np.array([r.solve_ms for r in records], dtype=float)
     lost = [{"agent": e.detail.get("neighbour"), "seen_by": e.agent, "t": e.t}
             for e in events if e.kind == "neighbour_lost"]
     return {
@@ -87,9 +101,7 @@ def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event]
         "certified_from_step": certified_from,
         "certified_steps": int(all_cert.sum()),
         "fallbacks": int(sum(r.fallback is not None for r in records)),
-        "solve_ms": {"median": float(np.median(solve)) if solve.size else None,
-                     "p95": float(np.percentile(solve, 95)) if solve.size else None,
-                     "max": float(solve.max()) if solve.size else None},
+        "solve_ms": spread(r.solve_ms for r in records),
         "messages": dict(messages or {"published": 0, "gossip": 0, "rejected": 0}),
         "lost_agents": lost,
         "wall_s": wall_s,
