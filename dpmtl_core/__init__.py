@@ -3,7 +3,7 @@
 One module per concept: ``mtl`` (language and robustness), ``encoding`` (MTL to MILP on HiGHS),
 ``privacy``, ``gossip``, ``estimation``, ``error_bound``, ``certificate``, ``scenario``, ``swarm``
 (generated scenarios), ``controller``, ``agent_core`` (the sans-IO agent), ``sim`` (the in-process
-simulator), ``metrics``.
+simulator), ``metrics``; ``checks`` holds the argument checks they share.
 """
 
 __version__ = "0.1.0"

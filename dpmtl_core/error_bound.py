@@ -53,6 +53,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dpmtl_core.checks import finite_vector
 from dpmtl_core.estimation import PublicModel, kalman_gain
 
 FloatArray = NDArray[np.float64]
@@ -142,15 +143,6 @@ def displacement_bound(
 # constants and ρ (THEORY §3)
 
 
-def _per_agent(name: str, value: float | tuple[float, ...], n: int) -> tuple[float, ...]:
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be a finite number or {n} per-agent numbers, got {value!r}")
-    return tuple(float(x) for x in arr)
-
-
 @dataclass(frozen=True)
 class BoundConstants:
     """The public constants of ρ (THEORY §3, §9 item 6).
@@ -176,7 +168,8 @@ class BoundConstants:
         if not 0.0 <= self.lambda2 <= 1.0:
             raise ValueError(f"lambda2 must be in [0, 1] (second eigenvalue of V), got {self.lambda2}")
         for name in ("a", "b", "u_max", "s0_bound"):
-            object.__setattr__(self, name, _per_agent(name, getattr(self, name), self.n))
+            per_agent = finite_vector(name, getattr(self, name), self.n, broadcast=True)
+            object.__setattr__(self, name, tuple(float(x) for x in per_agent))
         if min(self.u_max) < 0 or min(self.s0_bound) < 0:
             raise ValueError(f"u_max and s0_bound must be >= 0, got {self.u_max}, {self.s0_bound}")
         if not (np.isfinite(self.L1) and np.isfinite(self.L2) and self.L1 >= 0 and self.L2 >= 0):

@@ -55,6 +55,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dpmtl_core import privacy
+from dpmtl_core.checks import finite_vector
 
 FloatArray = NDArray[np.float64]
 
@@ -67,19 +68,6 @@ CONSENSUS_MODES: tuple[str, ...] = ("public", "true-state")
 # validation helpers
 
 
-def _vector(name: str, value: ArrayLike, n: int | None = None) -> FloatArray:
-    """``value`` as a finite float vector of shape (n,) (scalars broadcast when n is given)."""
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0 and n is not None:
-        arr = np.full(n, float(arr))
-    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        want = f"({n},)" if n is not None else "(n,)"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr}")
-    return arr.copy()
-
-
 def _rows(name: str, value: ArrayLike, n: int, d: int | None = None, finite: bool = True) -> FloatArray:
     """``value`` as a float array of shape (n, d)."""
     arr = np.asarray(value, dtype=float)
@@ -88,16 +76,6 @@ def _rows(name: str, value: ArrayLike, n: int, d: int | None = None, finite: boo
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     if finite and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite")
-    return arr.copy()
-
-
-def _point(name: str, value: ArrayLike, d: int) -> FloatArray:
-    """``value`` as a finite float vector of shape (d,): one agent's state, output or ζ."""
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (d,):
-        raise ValueError(f"{name} must have shape ({d},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr}")
     return arr.copy()
 
 
@@ -154,17 +132,17 @@ class KalmanFilter:
         if mean.ndim != 2:
             raise ValueError(f"prior_mean must have shape (n, d), got {mean.shape}")
         n, d = mean.shape
-        self._a = _vector("a", a, n)
-        self._b = _vector("b", b, n)
-        self._c = _vector("c", c, n)
-        self._sigma2 = _vector("sigma2", sigma2, n)
+        self._a = finite_vector("a", a, n, broadcast=True)
+        self._b = finite_vector("b", b, n, broadcast=True)
+        self._c = finite_vector("c", c, n, broadcast=True)
+        self._sigma2 = finite_vector("sigma2", sigma2, n, broadcast=True)
         if np.any(self._sigma2 <= 0):
             raise ValueError(f"sigma2 must be > 0 (DP output noise), got {self._sigma2}")
-        self._q = _vector("q", q, n)
+        self._q = finite_vector("q", q, n, broadcast=True)
         if np.any(self._q < 0):
             raise ValueError(f"q must be >= 0, got {self._q}")
         self._mean = _rows("prior_mean", mean, n, d)
-        self._var = _vector("prior_var", prior_var, n)
+        self._var = finite_vector("prior_var", prior_var, n, broadcast=True)
         if np.any(self._var < 0):
             raise ValueError(f"prior_var must be >= 0, got {self._var}")
 
@@ -228,7 +206,7 @@ class KalmanFilter:
         """Row ``row`` is known exactly (the agent's own state): ŝ_row = s, Σ_row = 0."""
         if not 0 <= row < self.n:
             raise ValueError(f"row must be in 0..{self.n - 1}, got {row}")
-        self._mean[row] = _point("state", state, self.d)
+        self._mean[row] = finite_vector("state", state, self.d)
         self._var[row] = 0.0
 
     def predicted_output(self, u: ArrayLike | None = None) -> FloatArray:
@@ -308,7 +286,7 @@ class ConsensusInput:
         ``"public"`` mode.
         """
         d = self._filter.d
-        y_row = _point("y", y, d)[None, :]
+        y_row = finite_vector("y", y, d)[None, :]
         if self._steps > 0:
             self._filter.predict(None)
         self._filter.update(y_row, np.ones(1, dtype=bool))
@@ -317,7 +295,7 @@ class ConsensusInput:
             return self.public_estimate
         if true_state is None:
             raise ValueError("true_state is required in consensus mode 'true-state'")
-        return _point("true_state", true_state, d)
+        return finite_vector("true_state", true_state, d)
 
 
 # --------------------------------------------------------------------------------------------
@@ -341,10 +319,10 @@ def consensus_update(
     if prev.ndim != 1:
         raise ValueError(f"zeta_prev must have shape (d,), got {prev.shape}")
     d = prev.shape[0]
-    base = _point("zeta_prev", prev, d)
+    base = finite_vector("zeta_prev", prev, d)
     if partner_zeta_prev is not None:
-        base = 0.5 * (base + _point("partner_zeta_prev", partner_zeta_prev, d))
-    return base + (_point("z_now", z_now, d) - _point("z_prev", z_prev, d))
+        base = 0.5 * (base + finite_vector("partner_zeta_prev", partner_zeta_prev, d))
+    return base + (finite_vector("z_now", z_now, d) - finite_vector("z_prev", z_prev, d))
 
 
 def gossip_round(
@@ -407,7 +385,7 @@ class ConsensusCopy:
         self._V = v.copy()
         self._s_hat = _rows("s_hat0", s0, n, d)
         self._zeta = np.broadcast_to(self._s_hat.mean(axis=0), (n, d)).copy()
-        self._zeta[agent] = _point("own_z0", own_z0, d)
+        self._zeta[agent] = finite_vector("own_z0", own_z0, d)
 
     @property
     def agent(self) -> int:
@@ -446,9 +424,9 @@ class ConsensusCopy:
         if partner is not None:
             if not 0 <= partner < n or partner == self._agent:
                 raise ValueError(f"partner must be an agent in 0..{n - 1} other than {self._agent}, got {partner}")
-            avg = 0.5 * (self._zeta[self._agent] + _point("partner_zeta_prev", partner_zeta_prev, d))
+            avg = 0.5 * (self._zeta[self._agent] + finite_vector("partner_zeta_prev", partner_zeta_prev, d))
             new[partner] = avg + increment[partner]
-        new[self._agent] = _point("own_zeta", own_zeta, d)
+        new[self._agent] = finite_vector("own_zeta", own_zeta, d)
         self._zeta = new
         self._s_hat = s_now
 
@@ -544,7 +522,7 @@ class AgentEstimator:
 
     def applied(self, u: ArrayLike) -> None:
         """The input u_i[t] agent i applied at the step just estimated (drives its own prediction)."""
-        self._u = _point("u", u, self._d)
+        self._u = finite_vector("u", u, self._d)
 
     def make_step(
         self,
@@ -573,7 +551,7 @@ class AgentEstimator:
         for j, y_j in heard.items():
             if not 1 <= j <= self._n or j - 1 == self._row:
                 raise ValueError(f"heard must map other agents' ids in 1..{self._n} to outputs, got id {j}")
-            y_rows[j - 1] = _point(f"heard[{j}]", y_j, self._d)
+            y_rows[j - 1] = finite_vector(f"heard[{j}]", y_j, self._d)
             mask[j - 1] = True
         if t > 0:
             u_known = np.zeros((self._n, self._d))
