@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
         lease_ms = args.lease_ms or zenoh_io.DEFAULT_LEASE_MS
         try:  # checks the endpoint and the config file; nothing is opened yet
-            agent.client_session_config(args.connect, lease_ms, args.config, args.credentials)
+            zenoh_io.client_config(args.connect, lease_ms, config=args.config, credentials=args.credentials)
         except (ValueError, OSError) as e:
             raise _Usage(str(e).split(" at /")[0]) from None
     except _Usage as e:

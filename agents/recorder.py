@@ -46,7 +46,6 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.agent import client_session_config
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
 from agents.runlog import RunLogWriter, setup_header, write_summary
 from dpmtl_core.agent_core import Setup
@@ -86,7 +85,7 @@ class Recorder:
         self.on_step, self.on_event = on_step, on_event
         self.ctx = ProtocolContext.for_scenario(scenario)
         self.agents = tuple(range(1, scenario.n + 1))
-        self._zconfig = client_session_config(connect, lease_ms, config, credentials)
+        self._zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
         self._grace = float(grace_s)
         self._fsync = fsync
         self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()

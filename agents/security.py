@@ -247,9 +247,10 @@ def tls_hosts(listen: str, reachable: str | None = None) -> list[str]:
     hosts use), this host's name, and loopback (agents on the router's own host)."""
     hosts = []
     for endpoint in (listen, reachable):
-        m = re.fullmatch(r"[a-z0-9]+/(\[[^\]]*\]|[^:/]*):\d+.*", endpoint or "")
-        if m and m[1].strip("[]") not in ("0.0.0.0", "::", "") and not m[1].startswith("<"):
-            hosts.append(m[1].strip("[]"))
+        parts = zenoh_io.parse_endpoint(endpoint or "")
+        host = parts[1].strip("[]") if parts else ""
+        if host not in ("0.0.0.0", "::", "") and not host.startswith("<"):
+            hosts.append(host)
     hosts += [socket.gethostname(), "localhost", "127.0.0.1", "::1"]
     return list(dict.fromkeys(hosts))
 
@@ -311,17 +312,6 @@ def client_overrides(credentials: str | os.PathLike[str], connect: str) -> dict[
             "enable_mtls": True,
         }
     return out
-
-
-def client_config(connect: str, credentials: str | os.PathLike[str],
-                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS) -> zenoh.Config:
-    """The client config of ``broker_config/agent.json5`` logging in with the ``credentials`` file
-    (over TLS with the run's certificates if ``connect`` is a ``tls/...`` endpoint)."""
-    return zenoh_io.load_config(zenoh_io.AGENT_CONFIG, {
-        "connect/endpoints": [connect],
-        "transport/link/tx/lease": zenoh_io._lease(lease_ms),
-        **client_overrides(credentials, connect),
-    })
 
 
 # ------------------------------------------------------------------------------ access control
@@ -420,16 +410,8 @@ def open_secure_router(secure_run: SecureRun, endpoint: str | None = None,
 
     Without ``endpoint`` it listens on a free loopback port (retrying if it was taken meanwhile).
     """
-    if endpoint is not None:
-        return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
-    for attempt in range(3):
-        endpoint = f"{'tls' if secure_run.tls else 'tcp'}/127.0.0.1:{zenoh_io.free_port()}"
-        try:
-            return zenoh.open(router_config_secure(endpoint, secure_run, lease_ms)), endpoint
-        except zenoh.ZError:
-            if attempt == 2:
-                raise
-    raise AssertionError("unreachable")  # pragma: no cover
+    return zenoh_io.open_router(endpoint, config=lambda listen: router_config_secure(listen, secure_run, lease_ms),
+                                proto="tls" if secure_run.tls else "tcp")
 
 
 def describe(secure_run: SecureRun) -> str:

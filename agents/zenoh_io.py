@@ -1,10 +1,13 @@
-"""Small helpers at the Zenoh edge: session configs from ``broker_config/`` and an embedded router.
+"""The Zenoh edge in one place: endpoints, session configs from ``broker_config/``, an embedded router.
 
 The JSON5 files in ``broker_config/`` (package data, installed as ``agents.broker_config`` and
 found with ``importlib.resources``, so a wheel and a checkout read the same files) hold every setting of the router and of the agent clients,
 each explained there (client mode, no scouting, a 2 s lease: DESIGN D8); this module only loads
 them and applies the per-run overrides (endpoints, lease, credentials) through
-``zenoh.Config.insert_json5``, so no JSON5 parser is needed. Nothing else lives here: sessions,
+``zenoh.Config.insert_json5``, so no JSON5 parser is needed. :func:`client_config` is the one
+builder of every client's config (agents, the recorder; with a secure run's credentials), and
+:func:`open_router` the one way to open a router, default or secure. Endpoints
+(``proto/host:port...``) are read by :func:`parse_endpoint`. Nothing else lives here: sessions,
 subscribers and queryables belong to the agent and recorder processes.
 """
 
@@ -12,8 +15,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -41,6 +45,49 @@ AGENT_CONFIG = CONFIG_DIR / "agent.json5"
 DEFAULT_LEASE_MS = 2000
 # How often open_router tries another free port when the one it picked was taken meanwhile.
 _PORT_ATTEMPTS = 3
+#: A Zenoh locator: ``proto/host:port`` and anything after the port (``#...``, ``?...``).
+_ENDPOINT = re.compile(r"(?P<proto>[a-z0-9]+)/(?P<host>\[[^\]]*\]|[^:/]*):(?P<port>\d+)(?P<rest>.*)")
+# Hosts that mean "every interface" in a listening endpoint.
+_WILDCARDS = ("0.0.0.0", "[::]", "")
+
+
+def parse_endpoint(endpoint: str) -> tuple[str, str, str, str] | None:
+    """``(proto, host, port, rest)`` of ``proto/host:port...`` (an IPv6 host keeps its brackets),
+    or None if ``endpoint`` is not of that form."""
+    m = _ENDPOINT.fullmatch(endpoint or "")
+    return (m["proto"], m["host"], m["port"], m["rest"]) if m else None
+
+
+def local_endpoint(endpoint: str) -> str:
+    """The endpoint clients on this host use for a router listening on ``endpoint``: a wildcard
+    address is replaced by loopback."""
+    parts = parse_endpoint(endpoint)
+    if parts is None or parts[1] not in _WILDCARDS:
+        return endpoint
+    proto, host, port, rest = parts
+    return f"{proto}/{'[::1]' if host == '[::]' else '127.0.0.1'}:{port}{rest}"
+
+
+def reachable_endpoint(endpoint: str) -> str:
+    """The endpoint a client on another host uses to reach a router listening on ``endpoint``:
+    a wildcard address (0.0.0.0, [::]) is replaced by this host's address."""
+    parts = parse_endpoint(endpoint)
+    if parts is None or parts[1] not in _WILDCARDS:
+        return endpoint
+    proto, _, port, rest = parts
+    host = None
+    try:  # the address of the interface of the default route (no packet is sent)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))
+            host = s.getsockname()[0]
+    except OSError:
+        pass
+    if not host or host.startswith("127."):
+        try:
+            host = socket.gethostbyname(socket.gethostname())
+        except OSError:
+            host = None
+    return f"{proto}/{host or '<this-host-address>'}:{port}{rest}"
 
 
 def load_config(path: str | os.PathLike[str], overrides: Mapping[str, Any] | None = None
@@ -72,17 +119,29 @@ def router_config(listen: str, lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config
 
 
 def client_config(connect: str, lease_ms: int = DEFAULT_LEASE_MS, user: str | None = None,
-                  password: str | None = None) -> zenoh.Config:
-    """Config of an agent client of the router at ``connect``, with optional user/password."""
+                  password: str | None = None, *, config: str | os.PathLike[str] | None = None,
+                  credentials: str | os.PathLike[str] | None = None) -> zenoh.Config:
+    """Config of a client (an agent, the recorder) of the router at ``connect``.
+
+    ``config``: a JSON5 client config to use instead of ``broker_config/agent.json5``.
+    ``user``/``password``: a login. ``credentials``: a secure run's credential file (one
+    ``user:password`` line, :mod:`agents.security`) to log in with, and for a ``tls/...``
+    endpoint the run's certificates beside it; ValueError if they are unusable."""
     overrides: dict[str, Any] = {
         "connect/endpoints": [connect],
         "transport/link/tx/lease": _lease(lease_ms),
     }
     if (user is None) != (password is None):
         raise ValueError("give both user and password, or neither")
+    if user is not None and credentials is not None:
+        raise ValueError("give a login (user, password) or a credential file, not both")
     if user is not None:
         overrides["transport/auth/usrpwd"] = {"user": user, "password": password}
-    return load_config(AGENT_CONFIG, overrides)
+    if credentials is not None:
+        from agents.security import client_overrides  # security builds on this module
+
+        overrides.update(client_overrides(credentials, connect))
+    return load_config(AGENT_CONFIG if config is None else config, overrides)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -92,18 +151,24 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def open_router(endpoint: str | None = None, lease_ms: int = DEFAULT_LEASE_MS
+def open_router(endpoint: str | None = None, lease_ms: int = DEFAULT_LEASE_MS, *,
+                config: Callable[[str], zenoh.Config] | None = None, proto: str = "tcp"
                 ) -> tuple[zenoh.Session, str]:
     """Open an embedded router (a session in router mode) and return it with its endpoint.
 
-    Without ``endpoint`` it listens on a free loopback port, retrying with another port if the
-    one picked was taken in between. The caller closes the session.
+    ``config`` makes the router's config for a listening endpoint (default: :func:`router_config`
+    with ``lease_ms``; the secure profile passes its own). Without ``endpoint`` it listens on a
+    free loopback port (``proto/127.0.0.1:PORT``), retrying with another port if the one picked
+    was taken in between. The caller closes the session.
     """
+    make = config or (lambda listen: router_config(listen, lease_ms))
     if endpoint is not None:
-        return zenoh.open(router_config(endpoint, lease_ms)), endpoint
-    for _ in range(_PORT_ATTEMPTS - 1):
+        return zenoh.open(make(endpoint)), endpoint
+    for attempt in range(_PORT_ATTEMPTS):
+        endpoint = f"{proto}/127.0.0.1:{free_port()}"
         try:
-            return open_router(f"tcp/127.0.0.1:{free_port()}", lease_ms)
+            return zenoh.open(make(endpoint)), endpoint
         except zenoh.ZError:
-            pass  # the port was taken in between: pick another
-    return open_router(f"tcp/127.0.0.1:{free_port()}", lease_ms)
+            if attempt == _PORT_ATTEMPTS - 1:
+                raise  # taken every time: not a race
+    raise AssertionError("unreachable")  # pragma: no cover

@@ -182,7 +182,7 @@ class Clients:
 
     def open(self, who: int | str) -> zenoh.Session:
         path = self.sr.recorder if who == "recorder" else self.sr.agent_credentials(who)
-        session = zenoh.open(S.client_config(self.endpoint, path))
+        session = zenoh.open(zenoh_io.client_config(self.endpoint, credentials=path))
         self.opened.append(session)
         return session
 
@@ -261,7 +261,7 @@ def test_a_client_without_valid_credentials_cannot_connect(secure, login):
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_io.client_config(endpoint, user=user, password=password)).close()
     # positive control: the right login on the same router opens
-    zenoh.open(S.client_config(endpoint, sr.agent_credentials(1))).close()
+    zenoh.open(zenoh_io.client_config(endpoint, credentials=sr.agent_credentials(1))).close()
 
 
 @pytest.mark.zenoh
@@ -446,8 +446,7 @@ class Attacker:
 
     def __init__(self, endpoint: str, run_id: str, steps: int, credentials: Path | None) -> None:
         self.run_id, self.steps = run_id, steps
-        config = (S.client_config(endpoint, credentials) if credentials is not None
-                  else zenoh_io.client_config(endpoint))
+        config = zenoh_io.client_config(endpoint, credentials=credentials)
         self.session = zenoh.open(config)
         self.truth_seen = 0
         self.queries: queue.Queue = queue.Queue()
@@ -704,7 +703,7 @@ def test_over_tls_the_rules_hold_and_certificates_are_checked(tls_secure, tmp_pa
         # opens but is allowed nothing
         mixed_cred = _credential_dir(tmp_path / "mixed", sr.agent_credentials(1), sr.ca_certificate,
                                      *sr.certificate("agent2"))
-        mixed = zenoh.open(S.client_config(endpoint, mixed_cred))
+        mixed = zenoh.open(zenoh_io.client_config(endpoint, credentials=mixed_cred))
         clients.opened.append(mixed)
         mixed.put(own, b"from the mixed login", congestion_control=block)
         mixed.put(P.output_key(RUN, 2), b"from the mixed login", congestion_control=block)
@@ -719,7 +718,7 @@ def test_over_tls_the_rules_hold_and_certificates_are_checked(tls_secure, tmp_pa
     foreign = _credential_dir(tmp_path / "foreign", sr.agent_credentials(1), sr.ca_certificate,
                               *other.certificate("agent1"))
     with pytest.raises(zenoh.ZError):
-        zenoh.open(S.client_config(endpoint, foreign)).close()
+        zenoh.open(zenoh_io.client_config(endpoint, credentials=foreign)).close()
     user, password = S.client_credentials(sr.agent_credentials(1))
     no_cert = zenoh_io.client_config(endpoint, user=user, password=password)
     no_cert.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": str(sr.ca_certificate),
@@ -729,7 +728,7 @@ def test_over_tls_the_rules_hold_and_certificates_are_checked(tls_secure, tmp_pa
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_io.client_config("tcp/" + endpoint.split("/", 1)[1], user=user, password=password)).close()
     # positive control: the member's own files open a session
-    zenoh.open(S.client_config(endpoint, sr.agent_credentials(1))).close()
+    zenoh.open(zenoh_io.client_config(endpoint, credentials=sr.agent_credentials(1))).close()
 
 
 @pytest.mark.core

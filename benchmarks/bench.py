@@ -1,0 +1,707 @@
+"""``python -m benchmarks [--quick] [--out FILE]`` (``python launch.py bench``): how fast the controller and the runtime are.
+
+Prints a table on stdout (progress on stderr) and writes the figures as JSON to ``FILE``
+(default ``runs/bench-<UTC time>.json``). ``--quick`` is a smoke run of every section with tiny
+sizes (under two minutes on two cores); the full run takes much longer (the case study runs 500
+steps twice, and the scale section runs up to 32 agent processes). Timings are wall clock on
+whatever else the machine is doing: ``machine.load_avg`` records the load before and after.
+
+Sections (the JSON keys):
+
+``controller``
+    The case study (``case_study``) in process: agent 1's per-step Diff-MILP solve time (median,
+    p95, max; ``make_step``, lazy tangent cuts included) and every agent's, the MILP size
+    (``rows`` before lazy cuts, ``rows_after_cuts`` at the end of the replay), and build once and
+    update in place against rebuilding every step: agent 1's recorded inputs of the first
+    ``replay_steps`` steps replayed both ways (``update_ms``, ``rebuild_ms`` = build + solve,
+    their median ratio). ``replay_matches_run`` checks that the in-place replay applied the
+    recorded inputs.
+``baseline``
+    Side by side with ``benchmarks.baseline_cvxpy`` (the textbook encoding built with cvxpy and
+    solved by HiGHS through cvxpy) on the same per-step problem, at the steps in ``rows[*].t``
+    (the problem of the controller's first attempt at that step, realised past included). Per
+    row: our build (a fresh ``Controller``) and solve (``make_step`` in place) against cvxpy's
+    build (expressions + compilation) and solve (HiGHS), sizes, the two objectives, the
+    tangent-cut tolerance N h²/4 and ``same_optimum``; ``solve_ratio`` and ``build_ratio`` are
+    cvxpy / ours. Where cvxpy finds no solution within ``time_limit_s`` (``cvxpy_has_solution``
+    false: no ``cvxpy_objective``, and ``solve_ratio`` is a lower bound), our plan is pinned into
+    the cvxpy model to check that both formulations accept it at the same cost
+    (``ours_feasible_in_cvxpy``, ``ours_objective_in_cvxpy``).
+``end_to_end``
+    The case study, ``steps`` steps, in process and over Zenoh (embedded router, recorder in this
+    process, one OS process per agent): total wall time (process start-up included), time to the
+    first completed step and per step after it, their ratios, and whether both transports gave
+    the same records (DESIGN D1).
+``controller_vs_n``
+    The controller alone against n (generated ``swarm`` on a ring, agent 1 at t = 0) with
+    ``others = "cooperative"`` and ``"zero"``: rows, columns, binaries, build ms, first solve
+    (cold: lazy cuts from scratch) and a re-solve with the cuts in place. Each point runs in a
+    child process with a time limit; ``complete`` is false when it was cut off (the solve figure
+    is then a lower bound).
+``scale``
+    ``swarm`` scenarios over Zenoh, one process per agent: per row n, graph and grid shape, the
+    controller mode, wall per step (after the first step) and start-up, per-agent solve ms,
+    MILP size per agent, resident memory per agent process (peak VmHWM and last VmRSS from
+    ``/proc/<pid>/status``, in MiB), messages per step, the gossip SDP time, and how many agent
+    specs and whether the system spec were met (evaluated only when the run has ≥ H steps).
+
+Messages per step: ``outputs`` published (one per agent), ``deliveries`` of outputs to
+subscribed neighbours (2|E|), ``gossip`` exchanges (a query and its reply), ``truth`` records
+to the recorder (one per agent), and ``total`` = outputs + deliveries + 2·gossip + truth.
+
+Every figure in the JSON is a finite number, a bool or a string.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import secrets
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from agents.launcher import agent_command
+from agents.supervise import Children, Signals, StdoutToStderr
+from benchmarks import baseline_cvxpy
+
+SCHEMA = "dpmtl-bench/1"
+#: The directory that holds this package (the working directory of the bench's child processes).
+SOURCE_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """What a bench run measures, by mode."""
+
+    case_steps: int                       # case study in process and over Zenoh
+    replay_steps: int                     # update in place against rebuild
+    baseline_t: tuple[int, ...]           # steps compared with the cvxpy baseline
+    sweep_n: tuple[int, ...]              # controller against n
+    sweep_timeout_s: float
+    scale: tuple[tuple[str, int, int | None], ...]   # (graph, n, grid rows)
+    scale_steps: int
+    run_timeout_s: float                  # one run over Zenoh
+
+
+#: Quick: the 2 × 2 grid is left out (it is the 4-ring).
+QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), sweep_timeout_s=90.0,
+              scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
+              scale_steps=3, run_timeout_s=180.0)
+FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
+             sweep_timeout_s=600.0,
+             scale=(("ring", 4, None), ("ring", 8, None), ("ring", 16, None), ("ring", 32, None),
+                    ("grid", 4, None), ("grid", 8, 2), ("grid", 16, None), ("grid", 32, 4)),
+             scale_steps=50, run_timeout_s=3600.0)
+
+#: The agents' barrier time-out in the bench runs: 32 processes starting on two cores take longer
+#: than the default 30 s to all be up.
+BARRIER_TIMEOUT_S = 300.0
+
+
+_T0 = time.perf_counter()
+
+
+def _log(msg: str) -> None:
+    print(f"bench [{time.perf_counter() - _T0:6.1f} s]: {msg}", file=sys.stderr, flush=True)
+
+
+def stats(values: Sequence[float]) -> dict[str, float]:
+    """Median, 95th percentile and maximum (ms or s, as given)."""
+    a = np.asarray(list(values), dtype=float)
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {"median": 0.0, "p95": 0.0, "max": 0.0, "count": 0}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
+            "count": int(a.size)}
+
+
+# -------------------------------------------------------------------------- in process
+
+def case_study_inproc(steps: int, strategy: str = "lp-first") -> dict[str, Any]:
+    """The case study in process, with agent 1's plans (and their problems) and each step's end time."""
+    from dpmtl_core import scenario, sim
+
+    sc = scenario.load("case_study").with_run(steps=steps)
+    ends: list[float] = []
+    plans: list[Any] = []
+    start = time.perf_counter()
+    result = sim.simulate(sc, strategy=strategy, on_step=lambda t, recs: ends.append(time.perf_counter()),
+                          on_core=lambda core: plans.append(core.plan) if core.id == 1 else None)
+    wall = time.perf_counter() - start
+    return {"scenario": sc, "result": result, "plans": plans, "wall_s": wall, "strategy": strategy,
+            "first_step_s": ends[0] - start, "step_ends": ends}
+
+
+def strategies_side_by_side(sc, plans: list[Any], steps: int) -> dict[str, Any]:
+    """Agent 1's recorded step problems solved by a fresh controller of each strategy, one
+    after the other on every step (same steps, same load): solve and step times, MILP solves,
+    and whether both reached the same optimum (the same attempt, costs within N h²/4 plus both
+    MIP gaps: both cut sets are lazy)."""
+    from dpmtl_core.agent_core import Setup
+    from dpmtl_core.controller import make_controller
+
+    base = baseline_cvxpy
+    setup = Setup.of(sc)
+    tol = base.tolerance(sc, 1)
+    ctrls = {name: make_controller(sc, 1, setup.design.V, setup.rho, name) for name in ("lp-first", "baseline")}
+    times: dict[str, dict[str, list[float]]] = {name: {"solve": [], "step": [], "milp": []} for name in ctrls}
+    same, worst, matches = 0, 0.0, True
+    for run_plan in plans[:steps]:
+        got = {}
+        for name, c in ctrls.items():
+            t0 = time.perf_counter()
+            got[name] = c.solve(run_plan.problem)
+            times[name]["step"].append((time.perf_counter() - t0) * 1e3)
+            times[name]["solve"].append(got[name].solve_ms)
+            times[name]["milp"].append(got[name].milp_solves)
+        new, old = got["lp-first"], got["baseline"]
+        matches = matches and np.array_equal(new.u, run_plan.u)
+        gap = max(1e-6, 1e-4 * abs(old.objective)) + max(1e-6, 1e-4 * abs(new.objective))
+        diff = abs(new.objective - old.objective) if math.isfinite(old.objective) else 0.0
+        worst = max(worst, diff)
+        same += int(new.attempt == old.attempt and new.certified == old.certified and diff <= tol + gap)
+    out: dict[str, Any] = {"steps": len(times["lp-first"]["solve"]), "tolerance": tol,
+                           "same_optimum_steps": same, "max_objective_diff": worst,
+                           "lp_first_replay_matches_run": bool(matches)}
+    for name, t in times.items():
+        out[name] = {"solve_ms": stats(t["solve"]), "step_ms": stats(t["step"]),
+                     "milp_solves": int(sum(t["milp"])), "total_s": float(sum(t["step"]) / 1e3)}
+    out["ratio_median"] = out["baseline"]["solve_ms"]["median"] / out["lp-first"]["solve_ms"]["median"]
+    out["ratio_total"] = out["baseline"]["total_s"] / out["lp-first"]["total_s"]
+    return out
+
+
+def controller_section(run: dict[str, Any], sizes: Sizes) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Sections ``controller`` and ``baseline`` from the in-process case-study run."""
+    from dpmtl_core.agent_core import Setup
+    from dpmtl_core.controller import make_controller
+
+    base = baseline_cvxpy
+    sc, result, plans = run["scenario"], run["result"], run["plans"]
+    setup = Setup.of(sc)
+    V, rho = setup.design.V, setup.rho
+    builds = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        fresh = make_controller(sc, 1, V, rho)
+        builds.append((time.perf_counter() - t0) * 1e3)
+    own = [r.solve_ms for r in result.records if r.agent == 1]
+
+    _log(f"controller: both strategies on agent 1's {min(len(plans), sizes.case_steps)} steps")
+    strategies = strategies_side_by_side(sc, plans, sizes.case_steps)
+    _log("controller: update in place against rebuild, and the cvxpy baseline")
+    kept = make_controller(sc, 1, V, rho)
+    update, rebuild, diffs, compared = [], [], [], []
+    for run_plan in plans[: max(sizes.replay_steps, max(sizes.baseline_t, default=-1) + 1)]:
+        problem = run_plan.problem
+        t0 = time.perf_counter()
+        plan = kept.solve(problem)
+        if problem.t < sizes.replay_steps:
+            update.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        other = make_controller(sc, 1, V, rho)
+        built = time.perf_counter()
+        again = other.solve(problem)
+        if problem.t < sizes.replay_steps:
+            rebuild.append((time.perf_counter() - t0) * 1e3)
+            diffs.append(abs(plan.objective - again.objective))
+        if problem.t in sizes.baseline_t:
+            compared.append(_compare(base, sc, problem, plan, fresh, (built - t0) * 1e3))
+    controller = {
+        "scenario": sc.name, "agent": 1, "steps": sc.steps, "strategy": run["strategy"],
+        "rows": fresh.num_rows, "cols": fresh.num_cols, "binaries": fresh.num_binaries,
+        "rows_after_cuts": int(kept.highs.milp.getNumRow() if hasattr(kept.highs, "milp") else kept.highs.getNumRow()),
+        "build_ms": float(np.median(builds)),
+        "solve_ms": stats(own),
+        "solve_ms_all_agents": stats([r.solve_ms for r in result.records]),
+        "strategies": strategies,
+        "replay_steps": len(update),
+        "update_ms": stats(update), "rebuild_ms": stats(rebuild),
+        "rebuild_over_update": float(np.median(rebuild) / np.median(update)),
+        "replay_max_objective_diff": float(max((d for d in diffs if math.isfinite(d)), default=0.0)),
+    }
+    rows = [c for c in compared if c is not None]
+    baseline = {
+        "formulation": "cvxpy: Boolean encoding, a binary per predicate per time, tree per start, "
+                       f"constant big-M {base.BIG_M:g}, all {sc.cost_grid} tangent cuts; solver=cp.HIGHS",
+        "rows": rows,
+        "solve_ratio": float(np.median([r["solve_ratio"] for r in rows])) if rows else 0.0,
+        "build_ratio": float(np.median([r["build_ratio"] for r in rows])) if rows else 0.0,
+        "all_same_optimum": bool(rows) and all(r["same_optimum"] for r in rows),
+        "time_limit_s": base.TIME_LIMIT_S,
+    }
+    return controller, baseline
+
+
+def _compare(base, sc, step, plan, controller, ours_build_ms: float) -> dict[str, Any] | None:
+    """One baseline row; None when our first attempt did not stand (then the problems differ).
+
+    When cvxpy ends without a solution (its time limit), our plan is put into the cvxpy model
+    (``fix_inputs``): ``ours_feasible_in_cvxpy`` and ``ours_objective_in_cvxpy`` say whether the two
+    formulations agree on it."""
+    problem = base.problem_of(sc, 1, controller.V, step)
+    if plan.status != "optimal":
+        _log(f"baseline: t = {problem.t} skipped (controller status {plan.status!r})")
+        return None
+    _log(f"baseline: solving t = {problem.t} with cvxpy")
+    ours_inputs = plan.all_inputs
+    res = base.solve(problem)
+    tol = base.tolerance(sc, problem.agent)
+    have = math.isfinite(res.objective)
+    row: dict[str, Any] = {
+        "t": problem.t,
+        "ours_build_ms": ours_build_ms, "ours_solve_ms": plan.solve_ms, "ours_objective": plan.objective,
+        "ours_rows": controller.num_rows, "ours_cols": controller.num_cols, "ours_binaries": controller.num_binaries,
+        "cvxpy_construct_ms": res.construct_ms, "cvxpy_compile_ms": res.compile_ms,
+        "cvxpy_build_ms": res.construct_ms + res.compile_ms, "cvxpy_solve_ms": res.solve_ms,
+        "cvxpy_total_ms": res.total_ms, "cvxpy_status": res.status, "cvxpy_has_solution": have,
+        "cvxpy_variables": res.variables, "cvxpy_constraints": res.constraints, "cvxpy_binaries": res.binaries,
+        "tolerance": tol,
+        "solve_ratio": res.solve_ms / plan.solve_ms,
+        "build_ratio": (res.construct_ms + res.compile_ms) / ours_build_ms,
+    }
+    if have:
+        diff = abs(res.objective - plan.objective)
+        row.update(cvxpy_objective=res.objective, objective_diff=diff,
+                   same_optimum=bool(res.status == "optimal" and diff <= tol),
+                   cvxpy_plan_meets_specs=bool(base.satisfied(problem, res)))
+    else:
+        _log(f"baseline: t = {problem.t}: no cvxpy solution ({res.status}); checking our plan in the cvxpy model")
+        check = base.solve(problem, fix_inputs=ours_inputs)
+        ok = check.status == "optimal" and math.isfinite(check.objective)
+        row.update(same_optimum=False, cvxpy_plan_meets_specs=False, ours_feasible_in_cvxpy=bool(ok))
+        if ok:
+            row["ours_objective_in_cvxpy"] = check.objective
+    return row
+
+
+def t0_inputs(sc, agent: int = 1) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """(t, s, s_hat, zeta_hat) that agent ``agent``'s controller gets at step 0. The estimates
+    before the first plan do not depend on the controller, so step 0 runs with the others
+    unforced (``others = "zero"``: cheap at any n)."""
+    from dpmtl_core import scenario, sim
+
+    raw = sc.resolved()
+    raw["controller"]["others"] = "zero"
+    plans: list[Any] = []
+    sim.simulate(scenario.from_mapping(raw, sc.source, short_run_ok=True), steps=1,
+                 on_core=lambda core: plans.append(core.plan.problem) if core.id == agent else None)
+    p = plans[0]
+    return p.t, p.s, p.s_hat, p.zeta_hat
+
+
+def sweep_point(n: int, others: str) -> None:
+    """One point of ``controller_vs_n`` (run in a child process): JSON lines on stdout."""
+    from dpmtl_core import scenario
+    from dpmtl_core.agent_core import Setup
+    from dpmtl_core.controller import make_controller
+
+    with StdoutToStderr():
+        sc = scenario.swarm(n, "ring", others=others).with_run(steps=2)
+        setup = Setup.of(sc)
+        t0 = time.perf_counter()
+        c = make_controller(sc, 1, setup.design.V, setup.rho)
+        build_ms = (time.perf_counter() - t0) * 1e3
+    print(json.dumps({"n": n, "others": others, "rows": c.num_rows, "cols": c.num_cols,
+                      "binaries": c.num_binaries, "build_ms": build_ms}), flush=True)
+    with StdoutToStderr():
+        problem = c.problem(*t0_inputs(sc))
+        t0 = time.perf_counter()
+        plan = c.solve(problem)
+        cold_ms = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        warm = c.solve(problem)
+        warm_ms = (time.perf_counter() - t0) * 1e3
+    print(json.dumps({"solve_ms": cold_ms, "warm_solve_ms": warm_ms, "status": plan.status,
+                      "warm_status": warm.status, "rows_after_cuts": int(c.highs.milp.getNumRow()),
+                      "objective": plan.objective}), flush=True)
+
+
+def controller_vs_n(sizes: Sizes) -> list[dict[str, Any]]:
+    rows = []
+    for n in sizes.sweep_n:
+        for others in ("cooperative", "zero"):
+            _log(f"controller vs n: n = {n}, others = {others}")
+            cmd = [sys.executable, "-c", f"from benchmarks.bench import sweep_point; sweep_point({n}, {others!r})"]
+            proc = subprocess.Popen(cmd, cwd=SOURCE_ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                    stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+            start = time.perf_counter()
+            complete = True
+            try:
+                out, _ = proc.communicate(timeout=sizes.sweep_timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+                complete = False
+            elapsed_ms = (time.perf_counter() - start) * 1e3
+            parts: dict[str, Any] = {}
+            for line in out.splitlines():
+                with contextlib.suppress(json.JSONDecodeError):
+                    parts.update(json.loads(line))
+            if "rows" not in parts:
+                raise RuntimeError(f"controller vs n: n = {n}, {others}: the child process failed (status {proc.returncode})")
+            complete = complete and "solve_ms" in parts
+            row = {"n": n, "graph": "ring", "others": others, "rows": parts["rows"], "cols": parts["cols"],
+                   "binaries": parts["binaries"], "build_ms": parts["build_ms"],
+                   "solve_ms": parts.get("solve_ms", elapsed_ms), "warm_solve_ms": parts.get("warm_solve_ms", elapsed_ms),
+                   "rows_after_cuts": parts.get("rows_after_cuts", parts["rows"]),
+                   "status": parts.get("status", "cut off"), "complete": complete}
+            rows.append(row)
+    return rows
+
+
+# ------------------------------------------------------------------------------- over Zenoh
+
+def _proc_status(pid: int) -> dict[str, float]:
+    """VmHWM and VmRSS of a process in MiB (empty once it is gone)."""
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmHWM", "VmRSS"):
+                    out[key] = float(value.split()[0]) / 1024.0   # kB -> MiB
+    except OSError:
+        pass
+    return out
+
+
+class _MemorySampler(threading.Thread):
+    """Samples VmHWM/VmRSS of the agent processes until stopped (the peak survives only while the
+    process lives, so it is read often)."""
+
+    def __init__(self, pids: dict[int, int], period_s: float = 0.25) -> None:
+        super().__init__(daemon=True, name="dpmtl-bench-memory")
+        self.pids, self.period = pids, period_s
+        self.peak: dict[int, float] = {}
+        self.rss: dict[int, float] = {}
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            self.sample()
+            self._halt.wait(self.period)
+
+    def sample(self) -> None:
+        for agent, pid in list(self.pids.items()):
+            st = _proc_status(pid)
+            if "VmHWM" in st:
+                self.peak[agent] = max(self.peak.get(agent, 0.0), st["VmHWM"])
+            if "VmRSS" in st:
+                self.rss[agent] = st["VmRSS"]
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join()
+
+
+def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> dict[str, Any]:
+    """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
+    (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
+    memory and exit statuses."""
+    from agents import zenoh_io
+    from agents.recorder import Recorder
+
+    run_id = f"bench-{secrets.token_hex(4)}"
+    ends: dict[int, float] = {}
+    router, endpoint = zenoh_io.open_router()
+    children = Children(Signals())
+    rec = sampler = None
+    finished = False
+    try:
+        rec = Recorder(sc, run_id, endpoint, workdir / run_id,
+                       on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
+        start = time.perf_counter()
+        for a in sc.agents:
+            cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed)
+            cmd += ["--barrier-timeout", str(BARRIER_TIMEOUT_S), "--log-level", "WARNING"]
+            children.start(a.id, cmd, workdir / f"{run_id}-agent{a.id}.log")
+        sampler = _MemorySampler({i: p.pid for i, p in children.procs.items()})
+        sampler.start()
+        deadline = start + timeout_s
+        while not finished and time.perf_counter() < deadline:
+            finished = rec.wait(0.2)
+            for i in children.exited():
+                rec.agent_exited(i)
+        done = time.perf_counter()
+        children.wait(30.0)
+    finally:
+        try:
+            children.stop()
+            if sampler is not None:
+                sampler.stop()
+        finally:
+            try:
+                summary = rec.close() if rec is not None else None
+            finally:
+                router.close()
+    steps = sorted(ends)
+    return {"finished": finished and len(steps) == sc.steps, "wall_s": done - start,
+            "first_step_s": (ends[steps[0]] - start) if steps else done - start,
+            "step_ends": [ends[t] for t in steps], "records": rec.records, "summary": summary,
+            "codes": {i: p.returncode for i, p in children.procs.items()},
+            "peak_mib": sampler.peak, "rss_mib": sampler.rss}
+
+
+def _per_step_s(step_ends: list[float]) -> float:
+    """Mean wall time per step after the first completed step."""
+    if len(step_ends) < 2:
+        return 0.0
+    return (step_ends[-1] - step_ends[0]) / (len(step_ends) - 1)
+
+
+def end_to_end_section(inproc: dict[str, Any], sizes: Sizes, workdir: Path) -> dict[str, Any]:
+    sc = inproc["scenario"]
+    _log(f"end to end: the case study over Zenoh, {sc.steps} steps")
+    net = run_over_zenoh(sc, "case_study", workdir, max(sizes.run_timeout_s, 120.0 + 5.0 * sc.steps))
+    if not net["finished"]:
+        raise RuntimeError(f"the case study over Zenoh did not finish: exit statuses {net['codes']}; "
+                           f"logs in {workdir}")
+    same = [json.dumps(r.comparable(), sort_keys=True) for r in net["records"]] == \
+           [json.dumps(r.comparable(), sort_keys=True) for r in inproc["result"].records]
+    in_step, net_step = _per_step_s(inproc["step_ends"]), _per_step_s(net["step_ends"])
+    return {
+        "scenario": sc.name, "steps": sc.steps, "agents": sc.n,
+        "inproc_wall_s": inproc["wall_s"], "zenoh_wall_s": net["wall_s"],
+        "wall_ratio": net["wall_s"] / inproc["wall_s"],
+        "inproc_first_step_s": inproc["first_step_s"], "zenoh_first_step_s": net["first_step_s"],
+        "inproc_ms_per_step": in_step * 1e3, "zenoh_ms_per_step": net_step * 1e3,
+        "per_step_ratio": net_step / in_step if in_step > 0 else 0.0,
+        "records_identical": bool(same),
+        "zenoh_peak_rss_mib": stats(list(net["peak_mib"].values())),
+    }
+
+
+def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path) -> dict[str, Any]:
+    """One ``swarm`` run over Zenoh (see the module docstring)."""
+    from dpmtl_core import gossip, scenario
+    from dpmtl_core.agent_core import Setup
+    from dpmtl_core.controller import make_controller
+
+    full = scenario.swarm(n, graph, rows=rows)
+    sc = full.with_run(steps=sizes.scale_steps)
+    path = workdir / f"{full.name}.json"
+    path.write_text(json.dumps(full.resolved()), encoding="utf-8")
+    sdp = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        gossip.optimal_gossip(sc.adjacency)
+        sdp.append((time.perf_counter() - t0) * 1e3)
+    with StdoutToStderr():
+        setup = Setup.of(sc)
+        ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
+    _log(f"scale: {sc.name} ({sc.n} processes, {sc.steps} steps, others = {sc.others})")
+    net = run_over_zenoh(sc, str(path), workdir, sizes.run_timeout_s)
+    recs = net["records"]
+    steps_done = len(net["step_ends"])
+    per_agent = {}
+    for r in recs:
+        per_agent.setdefault(r.agent, []).append(r.solve_ms)
+    counts = (net["summary"] or {}).get("messages", {})
+    done_steps = max(steps_done, 1)
+    outputs = counts.get("published", 0) / done_steps
+    gossip_n = counts.get("gossip", 0) / done_steps
+    deliveries = 2 * len(sc.edges) * (outputs / sc.n)
+    truth = len(recs) / done_steps
+    peak = list(net["peak_mib"].values())
+    shape = f"{rows or math.isqrt(n)}x{n // (rows or math.isqrt(n))}" if graph == "grid" else "ring"
+    return {
+        "n": n, "graph": graph, "shape": shape, "others": sc.others, "steps": sc.steps, "horizon": sc.horizon,
+        "steps_done": steps_done, "complete": bool(net["finished"]),
+        "exit_ok": all(c == 0 for c in net["codes"].values()),
+        "wall_s": net["wall_s"], "startup_s": net["first_step_s"],
+        "wall_per_step_ms": _per_step_s(net["step_ends"]) * 1e3,
+        "solve_ms": stats([r.solve_ms for r in recs]),
+        "agent_median_solve_ms_max": float(max(np.median(v) for v in per_agent.values())) if per_agent else 0.0,
+        "fallbacks": int(sum(r.fallback is not None for r in recs)),
+        "milp": {"rows": ctrl.num_rows, "cols": ctrl.num_cols, "binaries": ctrl.num_binaries},
+        "rss_mib": {"peak_median": float(np.median(peak)) if peak else 0.0, "peak_max": float(max(peak)) if peak else 0.0,
+                    "peak_total": float(sum(peak)),
+                    "last_median": float(np.median(list(net["rss_mib"].values()))) if net["rss_mib"] else 0.0},
+        "messages_per_step": {"outputs": outputs, "deliveries": deliveries, "gossip": gossip_n, "truth": truth,
+                              "total": outputs + deliveries + 2 * gossip_n + truth},
+        "gossip_sdp_ms": float(np.median(sdp)), "lambda2": float(setup.design.lambda2),
+        "agent_specs_met": int(sum(bool(v.get("satisfied")) for v in (net["summary"] or {}).get("agent_spec", {}).values())),
+        "system_spec_met": bool(((net["summary"] or {}).get("system_spec") or {}).get("satisfied")),
+    }
+
+
+# ------------------------------------------------------------------------------------ table
+
+def _fmt(x: Any) -> str:
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float):
+        return f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}"
+    return str(x)
+
+
+def _grid(header: list[str], rows: list[list[Any]]) -> list[str]:
+    cells = [header] + [[_fmt(c) for c in r] for r in rows]
+    widths = [max(len(r[k]) for r in cells) for k in range(len(header))]
+    out = ["  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    out.insert(1, "  ".join("-" * w for w in widths))
+    return out
+
+
+def table(res: dict[str, Any]) -> list[str]:
+    """The printed table of a bench result."""
+    c, b, e = res["controller"], res["baseline"], res["end_to_end"]
+    lines = [f"dpmtl bench ({res['mode']}), {res['machine']['cpus']} CPUs, load {res['machine']['load_avg_start'][0]:.1f}"
+             f" → {res['machine']['load_avg_end'][0]:.1f}; {res['wall_s']:.0f} s", ""]
+    lines.append(f"1. Diff-MILP, {c['scenario']} agent {c['agent']}, {c['steps']} steps in process "
+                 f"({c['rows']} rows → {c['rows_after_cuts']} with lazy cuts, {c['cols']} columns, {c['binaries']} binaries)")
+    lines += _grid(["ms", "median", "p95", "max"], [
+        ["solve, agent 1", c["solve_ms"]["median"], c["solve_ms"]["p95"], c["solve_ms"]["max"]],
+        ["solve, all agents", c["solve_ms_all_agents"]["median"], c["solve_ms_all_agents"]["p95"], c["solve_ms_all_agents"]["max"]],
+        [f"update in place ({c['replay_steps']} steps)", c["update_ms"]["median"], c["update_ms"]["p95"], c["update_ms"]["max"]],
+        [f"rebuild every step ({c['replay_steps']} steps)", c["rebuild_ms"]["median"], c["rebuild_ms"]["p95"], c["rebuild_ms"]["max"]],
+    ])
+    lines.append(f"rebuild / update (median) {c['rebuild_over_update']:.2f}; build once {c['build_ms']:.1f} ms")
+    st = c["strategies"]
+    lines += ["", f"1b. The solve strategies side by side: agent 1's {st['steps']} recorded steps, each solved by both, "
+                  "one after the other"]
+    lines += _grid(["ms", "solve median", "p95", "max", "step median", "p95", "max", "MILP solves", "total s"], [
+        [name, st[name]["solve_ms"]["median"], st[name]["solve_ms"]["p95"], st[name]["solve_ms"]["max"],
+         st[name]["step_ms"]["median"], st[name]["step_ms"]["p95"], st[name]["step_ms"]["max"],
+         st[name]["milp_solves"], st[name]["total_s"]] for name in ("baseline", "lp-first")])
+    lines.append(f"baseline / lp-first: median solve {st['ratio_median']:.1f}, total {st['ratio_total']:.1f}; "
+                 f"same optimum on {st['same_optimum_steps']} of {st['steps']} steps (max |diff| "
+                 f"{st['max_objective_diff']:.2g}, tolerance N h²/4 = {st['tolerance']:.3g}); "
+                 f"the lp-first replay repeats the run: {_fmt(st['lp_first_replay_matches_run'])}")
+    lines += ["", "2. Against the cvxpy baseline (same per-step problem)"]
+    lines += _grid(["t", "ours build", "ours solve", "cvxpy build", "cvxpy solve", "ours bin", "cvxpy bin",
+                    "ours obj", "cvxpy obj", "|diff|", "tol", "same"],
+                   [[r["t"], r["ours_build_ms"], r["ours_solve_ms"], r["cvxpy_build_ms"], r["cvxpy_solve_ms"],
+                     r["ours_binaries"], r["cvxpy_binaries"], round(r["ours_objective"], 6),
+                     round(r["cvxpy_objective"], 6) if r["cvxpy_has_solution"] else r["cvxpy_status"],
+                     r["objective_diff"] if r["cvxpy_has_solution"] else "-", r["tolerance"], r["same_optimum"]]
+                    for r in b["rows"]])
+    unsolved = [r for r in b["rows"] if not r["cvxpy_has_solution"]]
+    if unsolved:
+        lines.append("no cvxpy solution within its time limit at t = " + ", ".join(str(r["t"]) for r in unsolved)
+                     + "; our plan put into the cvxpy model: "
+                     + ", ".join(f"t = {r['t']} " + (f"feasible, objective {r['ours_objective_in_cvxpy']:.6f}"
+                                                     if r.get("ours_feasible_in_cvxpy") else "INFEASIBLE")
+                                 for r in unsolved))
+    lines.append(f"cvxpy / ours (median): solve {b['solve_ratio']:.2f}, build {b['build_ratio']:.1f}")
+    lines += ["", f"3. {e['scenario']} end to end, {e['steps']} steps"]
+    lines += _grid(["", "wall s", "first step s", "ms per step"], [
+        ["in process", e["inproc_wall_s"], e["inproc_first_step_s"], e["inproc_ms_per_step"]],
+        ["over Zenoh", e["zenoh_wall_s"], e["zenoh_first_step_s"], e["zenoh_ms_per_step"]],
+    ])
+    lines.append(f"Zenoh / in process: wall {e['wall_ratio']:.2f}, per step {e['per_step_ratio']:.2f}; "
+                 f"same records: {_fmt(e['records_identical'])}")
+    lines += ["", "4a. The controller against n (swarm ring, agent 1, t = 0)"]
+    lines += _grid(["n", "others", "rows", "cols", "binaries", "build ms", "first solve ms", "re-solve ms", "complete"],
+                   [[r["n"], r["others"], r["rows"], r["cols"], r["binaries"], r["build_ms"], r["solve_ms"],
+                     r["warm_solve_ms"], r["complete"]] for r in res["controller_vs_n"]])
+    lines += ["", "4b. Scale over Zenoh, one process per agent"]
+    lines += _grid(["n", "graph", "others", "steps", "ms/step", "start s", "solve med", "solve p95", "rows", "cols",
+                    "bin", "MiB/agent", "msg/step", "SDP ms", "fallbacks", "specs", "done"],
+                   [[r["n"], r["shape"], r["others"], r["steps_done"], r["wall_per_step_ms"], r["startup_s"],
+                     r["solve_ms"]["median"], r["solve_ms"]["p95"], r["milp"]["rows"], r["milp"]["cols"],
+                     r["milp"]["binaries"], r["rss_mib"]["peak_median"], r["messages_per_step"]["total"],
+                     r["gossip_sdp_ms"], r["fallbacks"],
+                     (f"{r['agent_specs_met']}/{r['n']}" + ("+sys" if r["system_spec_met"] else ""))
+                     if r["steps_done"] >= r["horizon"] else "-",
+                     r["complete"]] for r in res["scale"]])
+    return lines
+
+
+# ------------------------------------------------------------------------------------- main
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for pkg in ("highspy", "cvxpy", "eclipse-zenoh", "numpy", "scipy"):
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            out[pkg] = metadata.version(pkg)
+    return out
+
+
+def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
+    """Every section; returns the JSON-able result."""
+    start = time.perf_counter()
+    load0 = list(os.getloadavg())
+    _log(f"case study in process, {sizes.case_steps} steps")
+    with StdoutToStderr():
+        inproc = case_study_inproc(sizes.case_steps)
+        _log("controller: update in place against rebuild, and the cvxpy baseline")
+        controller, baseline = controller_section(inproc, sizes)
+    e2e = end_to_end_section(inproc, sizes, workdir)
+    sweep = controller_vs_n(sizes)
+    scale = [scale_row(g, n, r, sizes, workdir) for g, n, r in sizes.scale]
+    return {
+        "schema": SCHEMA, "mode": mode,
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"cpus": os.cpu_count() or 0, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
+                    "platform": platform.platform(), "versions": _versions()},
+        "controller": controller, "baseline": baseline, "end_to_end": e2e,
+        "controller_vs_n": sweep, "scale": scale,
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def check_finite(obj: Any, where: str = "") -> list[str]:
+    """Paths of figures that are not finite numbers (NaN, inf, None)."""
+    bad = []
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            bad += check_finite(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(obj, list):
+        for k, v in enumerate(obj):
+            bad += check_finite(v, f"{where}[{k}]")
+    elif obj is None or (isinstance(obj, float) and not math.isfinite(obj)):
+        bad.append(where)
+    return bad
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="dpmtl bench",
+        description="Measure the controller, the cvxpy baseline, the runtime over Zenoh and swarms of up to "
+                    "32 agents: a table on stdout, every figure as JSON. The full run takes about 25 minutes "
+                    "on 2 cores; --quick under 2.")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every section")
+    parser.add_argument("--out", type=Path, metavar="FILE",
+                        help="where to write the JSON (default: runs/bench-<UTC time>.json)")
+    args = parser.parse_args(argv)
+    out = args.out or Path("runs") / f"bench-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}.json"
+    mode = "quick" if args.quick else "full"
+    workdir = Path(tempfile.mkdtemp(prefix="dpmtl-bench-"))
+    try:
+        res = run(QUICK if args.quick else FULL, mode, workdir)
+    except Exception as e:
+        print(f"dpmtl bench: failed: {type(e).__name__}: {e} (working files kept in {workdir})", file=sys.stderr)
+        return 1
+    res["command"] = "python launch.py bench" + (" --quick" if args.quick else "") + f" --out {out}"
+    bad = check_finite(res)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1, sort_keys=False) + "\n", encoding="utf-8")
+    print("\n".join(table(res)))
+    print(f"\nwritten: {out}")
+    shutil.rmtree(workdir, ignore_errors=True)
+    if bad:
+        print(f"dpmtl bench: figures that are not finite: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
