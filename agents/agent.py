@@ -137,26 +137,6 @@ class SetupConflict(Exception):
     """The served setup and this agent's own (or two served ones) differ: the run cannot go on."""
 
 
-def client_session_config(connect: str, lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
-                          config: str | os.PathLike[str] | None = None,
-                          credentials: str | os.PathLike[str] | None = None) -> zenoh.Config:
-    """The client config of an agent or the recorder: ``broker_config/agent.json5``, or the JSON5
-    file ``config`` (e.g. one with credentials), with the router endpoint and lease set.
-
-    ``credentials``: a credential file (one ``user:password`` line, made per run by the secure
-    profile, :mod:`agents.security`) to log in with, and for a ``tls/...`` endpoint the run's
-    certificates beside it; ValueError if they are unusable."""
-    if credentials is None and config is None:
-        return zenoh_io.client_config(connect, lease_ms)
-    overrides: dict[str, Any] = {"connect/endpoints": [connect],
-                                 "transport/link/tx/lease": zenoh_io._lease(lease_ms)}
-    if credentials is not None:
-        from agents.security import client_overrides
-
-        overrides.update(client_overrides(credentials, connect))
-    return zenoh_io.load_config(zenoh_io.AGENT_CONFIG if config is None else config, overrides)
-
-
 def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
               config: str | os.PathLike[str] | None = None,
               credentials: str | os.PathLike[str] | None = None,
@@ -183,7 +163,7 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         raise ValueError(f"gossip_timeout must be > 0, got {gossip_timeout!r}")
     if setup_mode not in SETUP_MODES:
         raise ValueError(f"setup_mode must be one of {', '.join(SETUP_MODES)}, got {setup_mode!r}")
-    zconfig = client_session_config(connect, lease_ms, config, credentials)
+    zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
     own = Setup.of(scenario) if setup_mode == "compute" else None
     try:
         session = zenoh.open(zconfig)
