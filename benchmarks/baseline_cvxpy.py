@@ -25,7 +25,7 @@ starts — at step t the starts whose absolute time is ≥ 0, over the signal [r
 (the controller's "memory of the past"). :func:`problem_of` reads them from the controller's step problem, so a
 comparison at any t solves the controller's own first attempt.
 
-Run alone: ``python benchmarks/baseline_cvxpy.py`` solves the case study's agent 1 at t = 0
+Run alone: ``python -m benchmarks.baseline_cvxpy`` solves the case study's agent 1 at t = 0
 both ways and prints them side by side.
 """
 

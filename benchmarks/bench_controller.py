@@ -1,6 +1,6 @@
 """Benchmark of the Diff-MILP controller on the case study (prints figures; asserts nothing).
 
-    python benchmarks/bench_controller.py [--steps 500] [--rebuild-steps 30]
+    python -m benchmarks.bench_controller [--steps 500] [--rebuild-steps 30]
 
 1. The whole in-process run of ``--steps`` steps: wall time, and per agent the per-step solve
    time (median, p95, max) and the MILP size (rows, columns, binaries).
@@ -10,7 +10,7 @@
 3. The solve strategies side by side (``lp-first`` against the MILP-every-round ``baseline``) on
    every recorded step.
 
-This is section 1 of ``python launch.py bench`` (``agents/bench.py``), which also compares with
+This is section 1 of ``python launch.py bench`` (:mod:`benchmarks.bench`), which also compares with
 the cvxpy baseline, runs over Zenoh and measures scale.
 """
 
@@ -18,15 +18,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from agents import bench  # noqa: E402
+from benchmarks import bench
 
 
 def main() -> None:
+    """Run the benchmark and print its figures."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--rebuild-steps", type=int, default=30)

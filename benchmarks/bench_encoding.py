@@ -7,7 +7,7 @@ s[k+1] = 0.1 s[k] + 0.1 u[k] from s[0] = (−100, −100), state bounds |s| <= 1
 tangent-cut cost (m = 33) for Σ‖u‖².
 
 Prints the model size, the time to encode and to pass the model, the time to update all margins
-in place, and the median solve time over 20 solves. Run: ``python benchmarks/bench_encoding.py``.
+in place, and the median solve time over 20 solves. Run: ``python -m benchmarks.bench_encoding``.
 """
 
 from __future__ import annotations

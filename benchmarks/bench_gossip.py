@@ -5,7 +5,7 @@ and CPU time of :func:`dpmtl_core.gossip.optimal_gossip` (model build, solve and
 the new default solver and with an old, cvxpy-based one, their ratios (old/new), the λ2 each
 reaches (checked equal to 1e-7) and the λ2 of the uniform design.
 
-    python benchmarks/bench_gossip.py [--repeat N] [--old SCS|CLARABEL]
+    python -m benchmarks.bench_gossip [--repeat N] [--old SCS|CLARABEL]
 """
 
 from __future__ import annotations

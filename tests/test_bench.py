@@ -13,17 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import bench
+from benchmarks import baseline_cvxpy, bench
 from dpmtl_core import scenario, sim
 from dpmtl_core.agent_core import Setup
 from dpmtl_core.controller import make_controller
 
 REPO = Path(__file__).resolve().parent.parent
 QUICK_TIMEOUT_S = 900.0   # the quick bench takes under two minutes on two idle cores
-
-
-def _baseline():
-    return bench._baseline_module()
 
 
 # ---------------------------------------------------------------------------- the quick bench
@@ -103,7 +99,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
 def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
     """Case study, agent 1, t = 0, on the inputs the simulator gives its controller: the textbook
     formulation and ours reach the same optimum within the tangent-cut tolerance N h²/4."""
-    base = _baseline()
+    base = baseline_cvxpy
     run = bench.case_study_inproc(1)
     sc = run["scenario"]
     step = run["plans"][0].problem
@@ -123,7 +119,7 @@ def test_cvxpy_baseline_reaches_the_controllers_optimum_at_t0():
 
 @pytest.mark.core
 def test_baseline_tolerance_and_planned_agents():
-    base = _baseline()
+    base = baseline_cvxpy
     sc = scenario.load("case_study")
     assert base.planned_mask(sc, 2).all()
     zero = scenario.swarm(8, "ring")
@@ -155,7 +151,7 @@ def test_zero_model_size_does_not_grow_with_n():
 def test_zero_model_has_the_full_models_optimum():
     """The eliminated model against the full one written out with cvxpy (every ŝ_l and ζ̂_l, the
     others' inputs fixed at 0): the same optimum, on a grid where agent 2 has three neighbours."""
-    base = _baseline()
+    base = baseline_cvxpy
     sc = scenario.swarm(6, "grid", rows=2)
     setup = Setup.of(sc)
     step_inputs = bench.t0_inputs(sc, agent=2)

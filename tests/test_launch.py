@@ -190,6 +190,21 @@ def test_bad_options_are_usage_errors(tmp_path):
     assert missing.returncode == 2 and "not a run directory" in missing.stderr
 
 
+def test_bench_is_forwarded_to_the_benchmarks_package(tmp_path):
+    direct = subprocess.run([sys.executable, "-m", "benchmarks", "--help"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert direct.returncode == 0 and "usage: dpmtl bench" in direct.stdout, direct.stderr
+    forwarded = launch("bench", "--help", timeout=120)
+    assert forwarded.returncode == 0 and forwarded.stdout == direct.stdout, forwarded.stderr
+    bad = launch("bench", "--no-such-option", timeout=120)
+    assert bad.returncode == 2 and "--no-such-option" in bad.stderr
+    # The runtime does not import the bench, even when it forwards to it.
+    loaded = subprocess.run([sys.executable, "-c", "import sys, agents.launcher; "
+                             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'benchmarks'))"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert loaded.returncode == 0 and loaded.stdout.strip() == "[]", loaded.stderr
+
+
 # ------------------------------------------------------------------------------------- Zenoh
 
 def _zenoh_runtime() -> None:

@@ -80,6 +80,21 @@ def test_overrides():
 
 
 @pytest.mark.core
+def test_endpoints_are_read_in_one_place():
+    assert zenoh_io.parse_endpoint("tcp/[::1]:7447#iface=lo") == ("tcp", "[::1]", "7447", "#iface=lo")
+    assert zenoh_io.parse_endpoint("tcp/127.0.0.1") is None and zenoh_io.parse_endpoint("") is None
+    assert zenoh_io.local_endpoint("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
+    assert zenoh_io.local_endpoint("tls/[::]:7447") == "tls/[::1]:7447"
+    assert zenoh_io.local_endpoint("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:7447"
+
+
+def test_a_wildcard_endpoint_is_reached_at_this_hosts_address():  # looks up the address: a socket
+    reach = zenoh_io.parse_endpoint(zenoh_io.reachable_endpoint("tcp/0.0.0.0:7447"))
+    assert reach is not None and reach[1] not in ("0.0.0.0", "") and reach[2] == "7447"
+    assert zenoh_io.reachable_endpoint("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:7447"
+
+
+@pytest.mark.core
 def test_bad_overrides_are_refused():
     with pytest.raises(ValueError, match="both user and password"):
         zenoh_io.client_config("tcp/127.0.0.1:7000", user="agent1")

@@ -1,0 +1,276 @@
+"""The report of a run: the results table and plots of a run directory (``dpmtl report DIR``),
+and the progress bar of a live run.
+
+Everything here reads the run directory (its log and ``summary.json``) or counts steps; nothing
+touches a live session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, Stopped, err
+from dpmtl_core.scenario import ScenarioError
+
+
+class Progress:
+    """A progress bar of completed steps on ``stream``.
+
+    On a terminal the line is redrawn in place (``\\r``); otherwise a line is printed each time
+    another tenth of the run is done, so logs of batch jobs stay short. Thread-safe (the Zenoh
+    recorder reports steps from its own thread).
+    """
+
+    WIDTH = 30
+
+    def __init__(self, total: int, stream: Any = None, label: str = "step") -> None:
+        self.total = max(int(total), 1)
+        self.stream = stream if stream is not None else sys.stderr
+        self.label = label
+        try:
+            self.tty = bool(self.stream.isatty())
+        except (AttributeError, ValueError):
+            self.tty = False
+        self.start = time.monotonic()
+        self.done = 0
+        self._next_tenth = 1
+        self._drawn = False
+        self._last_draw = 0.0
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _clock(seconds: float) -> str:
+        seconds = int(round(seconds))
+        return f"{seconds // 60}:{seconds % 60:02d}"
+
+    def begin(self) -> None:
+        """Show the empty bar (on a terminal) before the first step is done."""
+        with self._lock:
+            self.start = time.monotonic()
+            if self.tty and not self._drawn:
+                self.stream.write(f"\r[{'-' * self.WIDTH}] 0/{self.total} {self.label}s   0%  starting ")
+                self.stream.flush()
+                self._drawn = True
+
+    def update(self, done: int) -> None:
+        """``done`` steps are complete (smaller or equal counts are ignored)."""
+        with self._lock:
+            if done <= self.done:
+                return
+            self.done = min(done, self.total)
+            now = time.monotonic()
+            elapsed = now - self.start
+            pct = 100 * self.done // self.total
+            if self.tty:
+                if now - self._last_draw < 0.1 and self.done < self.total:
+                    return
+                self._last_draw = now
+                fill = self.WIDTH * self.done // self.total
+                eta = elapsed / self.done * (self.total - self.done)
+                line = (f"\r[{'#' * fill}{'-' * (self.WIDTH - fill)}] {self.done}/{self.total} "
+                        f"{self.label}s {pct:3d}%  {self._clock(elapsed)} elapsed, {self._clock(eta)} left ")
+                self.stream.write(line)
+                self._drawn = True
+            else:
+                if pct < 10 * self._next_tenth and self.done < self.total:
+                    return
+                self._next_tenth = pct // 10 + 1
+                self.stream.write(f"{PROG}: {self.done}/{self.total} {self.label}s ({pct}%), "
+                                  f"{elapsed:.1f} s\n")
+            self.stream.flush()
+
+    def close(self) -> None:
+        """End the bar's line on a terminal."""
+        with self._lock:
+            if self.tty and self._drawn:
+                self.stream.write("\n")
+                self.stream.flush()
+                self._drawn = False
+
+# ---------------------------------------------------------------------------------- the table
+
+def _fmt(x: Any, digits: int = 2) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}f}"
+
+
+def _yes(x: Any) -> str:
+    return "n/a" if x is None else ("yes" if x else "NO")
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    import numpy as np
+
+    return float(np.percentile(np.array(values, dtype=float), q))
+
+
+def _columns(rows: list[list[str]], right: Sequence[bool]) -> list[str]:
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    out = []
+    for r in rows:
+        cells = [c.rjust(w) if right[k] else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths))]
+        out.append("  ".join(cells).rstrip())
+    return out
+
+
+def report_text(run_dir: Path) -> tuple[str, list[str]]:
+    """The results table of a run directory, from its log (and ``summary.json`` for what the log
+    does not hold: message counts and wall time), and notes for stderr (a cut log, ...)."""
+    from agents.runlog import SUMMARY_FILE, read_run
+    from dpmtl_core import scenario as scenario_mod
+    from dpmtl_core.metrics import PAPER_ESTIMATION_ERROR, summarize
+
+    log = read_run(run_dir)
+    header = log.header
+    try:
+        # The run was validated when it started; a smoke run may be shorter than the horizon.
+        sc = scenario_mod.from_mapping(header["scenario"], str(run_dir / "scenario.json"), short_run_ok=True)
+    except ScenarioError as e:
+        raise ValueError(f"the run's scenario cannot be read back: {e}") from None
+    stored: dict[str, Any] = {}
+    summary_path = run_dir / SUMMARY_FILE
+    if summary_path.is_file():
+        try:
+            stored = json.loads(summary_path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            stored = {}
+    s = summarize(sc, log.records, log.events, None, seed=header["seed"])
+    steps = s["steps"]
+    notes: list[str] = []
+    if log.truncated:
+        notes.append(f"the run log was cut (no end frame: the run crashed or is still running); "
+                     f"the table covers its {steps} whole steps")
+    if steps < sc.steps:
+        notes.append(f"the run stopped after {steps} of {sc.steps} steps"
+                     + (f" ({stored['stopped']})" if stored.get("stopped") else ""))
+    last = steps - 1
+    is_case_study = sc.name == "case_study"
+
+    lines = [f"run {run_dir.name}",
+             f"scenario {sc.name}: {sc.n} agents, {steps} of {sc.steps} steps, seed {header['seed']}, "
+             f"{header['noise']} noise, transport {header['transport']}", ""]
+
+    head = ["agent", "spec phi_i", "min robustness"]
+    head += [f"est. error {f'd{d + 1}'}" for d in range(sc.dim)]
+    if is_case_study:
+        head.append("paper")
+    head += ["solve ms median", "p95"]
+    rows = [head]
+    for a in sc.agents:
+        spec = s["agent_spec"].get(str(a.id), {})
+        err = s["estimation_error"].get(str(a.id), [None] * sc.dim)
+        solve = [r.solve_ms for r in log.records if r.agent == a.id and r.t <= last]
+        row = [str(a.id), _yes(spec.get("satisfied")), _fmt(spec.get("min_robustness"), 3)]
+        row += [_fmt(e) for e in err]
+        if is_case_study:
+            row.append(_fmt(PAPER_ESTIMATION_ERROR.get(a.id), 1))
+        row += [_fmt(_percentile(solve, 50), 1), _fmt(_percentile(solve, 95), 1)]
+        rows.append(row)
+    right = [True, False, True] + [True] * sc.dim + ([True] if is_case_study else []) + [True, True]
+    lines += _columns(rows, right)
+    lines.append("")
+    lines.append("est. error: mean over t = 1..T-1 of |zeta_i,d[t] - eta_d[t]| (state units)")
+    if is_case_study:
+        lines.append("paper: the estimation error the paper reports for the agent (Sec. VI)")
+    if any(s["agent_spec"].get(str(a.id), {}).get("satisfied") is None for a in sc.agents):
+        lines.append(f"n/a: a spec is judged on whole windows; {steps} steps are fewer than its horizon")
+    lines.append("")
+
+    sys_spec = s["system_spec"]
+    if sys_spec.get("satisfied") is None:
+        system = f"n/a (needs {sc.system.horizon} steps, the run has {steps})"
+    else:
+        system = (f"{_yes(sys_spec['satisfied'])}, min robustness {_fmt(sys_spec['min_robustness'], 3)} "
+                  f"over {sys_spec['starts']} start times")
+    cert_from = s["certified_from_step"]
+    certificate = (f"from step {cert_from}" if cert_from is not None else "not certified at the end")
+    certificate += f" ({s['certified_steps']} of {steps} steps certified for every agent)"
+    messages = stored.get("messages")
+    # Over Zenoh the agents report their counts when they finish: a stopped run has some or none.
+    finished = (stored.get("recorder") or {}).get("agents_finished")
+    if not stored:
+        msg = "n/a (no summary.json)"
+    elif not isinstance(messages, dict) or not messages or finished == []:
+        msg = "n/a (not counted: the run was stopped)"
+    else:
+        msg = (f"{messages.get('published', 0)} outputs published, {messages.get('gossip', 0)} gossip "
+               f"requests, {messages.get('rejected', 0)} rejected")
+        if isinstance(finished, list) and len(finished) < sc.n:
+            msg += f" (counted by agents {', '.join(map(str, finished))} only: the others did not finish)"
+    wall = stored.get("wall_s")
+    lost = s["lost_agents"]
+    facts = [
+        ("system spec phi_s (centroid eta)", system),
+        (f"certificate (gamma_min = {sc.gamma_min:g})", certificate),
+        ("fallbacks", str(s["fallbacks"])),
+        ("messages", msg),
+        ("lost agents", ", ".join(f"{x['agent']} (seen by {x['seen_by']} at t = {x['t']})" for x in lost) or "none"),
+        ("wall time", f"{wall:.1f} s" if isinstance(wall, (int, float)) else "n/a"),
+        ("run directory", f"{run_dir}{os.sep}"),
+    ]
+    width = max(len(k) for k, _ in facts)
+    lines += [f"{k.ljust(width)}  {v}" for k, v in facts]
+    return "\n".join(lines), notes
+
+
+def _draw(run_dir: Path) -> list[Path]:
+    try:
+        from agents import plots
+
+        return plots.draw_all(run_dir)
+    except Stopped:
+        raise
+    except Exception as e:  # a plot must never lose a run: say so and go on
+        err(f"could not draw the plots: {type(e).__name__}: {e}")
+        return []
+
+
+def finish(run_dir: Path) -> int:
+    """Draw the plots and print the table of a finished (or stopped) run."""
+    paths = _draw(run_dir)
+    try:
+        table, notes = report_text(run_dir)
+    except Exception as e:
+        err(f"cannot read the run back: {e}")
+        return EXIT_FAILED
+    for note in notes:
+        err(note)
+    print(table)
+    if paths:
+        print("plots: " + ", ".join(p.name for p in paths))
+    sys.stdout.flush()
+    return EXIT_OK
+
+def report(argv: Sequence[str]) -> int:
+    """``dpmtl report DIR``: the table and plots of a recorded run; the exit status."""
+    parser = argparse.ArgumentParser(
+        prog=f"{PROG} report",
+        description="Print the results table of a recorded run and redraw its plots, from its run "
+                    "log only (a log cut by a crash is read up to its last whole record).")
+    parser.add_argument("run_dir", metavar="DIR", type=Path, help="a run directory (runs/<run-id>/)")
+    args = parser.parse_args(argv)
+    from agents.runlog import LOG_FILE, RunLogError, read_run
+
+    run_dir: Path = args.run_dir
+    if run_dir.is_symlink():  # runs/latest: report the run directory it points to
+        run_dir = run_dir.parent / os.readlink(run_dir)
+    if not (run_dir / LOG_FILE).is_file():
+        err(f"{run_dir}: not a run directory (no {LOG_FILE})")
+        return EXIT_USAGE
+    try:
+        read_run(run_dir)
+    except (RunLogError, OSError) as e:
+        err(f"cannot read the run log: {e}")
+        return EXIT_FAILED
+    return finish(run_dir)

@@ -1,0 +1,183 @@
+"""Supervision of the launcher's process: signals, the agent processes it starts, and stdout.
+
+:class:`Signals` turns SIGINT and SIGTERM into :class:`Stopped` in the main thread at safe
+points; :class:`Children` starts agent processes and always stops them (SIGTERM, then SIGKILL
+after :data:`GRACE_S`); :class:`StdoutToStderr` keeps C libraries' banners off stdout, which
+holds only the results table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+#: Seconds a child gets to exit after SIGTERM before it is killed.
+GRACE_S = 5.0
+PROG = "dpmtl"
+
+
+class Stopped(BaseException):
+    """Raised in the main thread by the SIGINT/SIGTERM handler (a BaseException, like Ctrl-C)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def status(self) -> int:
+        """The exit status: 128 + the signal's number."""
+        return 128 + self.signum
+
+
+
+def err(message: str) -> None:
+    """One line on stderr, prefixed with the program's name."""
+    print(f"{PROG}: {message}", file=sys.stderr, flush=True)
+
+
+class Signals:
+    """SIGINT and SIGTERM raise :class:`Stopped` in the main thread, once.
+
+    Inside :meth:`held` (starting a process, opening a session: steps that must not be cut in
+    half) the signal is raised when the block ends. After :meth:`shield` (the clean-up) a signal
+    never raises; it only asks to hurry (children are killed without the grace period), as does
+    any signal after the first.
+    """
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self.hurry = threading.Event()
+        self._old: dict[int, Any] = {}
+        self._held = 0
+        self._pending: int | None = None
+        self._shielded = False
+
+    def install(self) -> None:
+        """Handle SIGINT and SIGTERM (in the main thread only; elsewhere nothing changes)."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.received is not None or self._shielded:
+            self.received = self.received or signum
+            self.hurry.set()
+            return
+        self.received = signum
+        if self._held:
+            self._pending = signum
+            return
+        raise Stopped(signum)
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        """A block a signal does not cut: :class:`Stopped` is raised when it ends."""
+        self._held += 1
+        try:
+            yield
+        finally:
+            self._held -= 1
+        if not self._held and self._pending is not None and not self._shielded:
+            signum, self._pending = self._pending, None
+            raise Stopped(signum)
+
+    def shield(self) -> None:
+        """From now on a signal only sets :attr:`hurry` (the clean-up runs to its end)."""
+        self._shielded = True
+
+    def restore(self) -> None:
+        """Put back the handlers that were there before :meth:`install`."""
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+
+class Children:
+    """The agent processes this launcher started; stops them all, always."""
+
+    def __init__(self, signals: Signals) -> None:
+        self.procs: dict[int, subprocess.Popen[bytes]] = {}
+        self.logs: dict[int, Path] = {}
+        self.signals = signals
+        self._reported: set[int] = set()
+
+    def start(self, agent: int, cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+        """Start one agent process, its stdout and stderr going to ``log_path``.
+
+        subprocess (fork + exec at once) is safe after Zenoh sessions are open in this process;
+        a bare fork is not. A new session: Ctrl-C in the terminal reaches the launcher only, which
+        then stops the agents in order (SIGTERM, then SIGKILL after the grace period)."""
+        with open(log_path, "wb") as out:
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+        self.procs[agent] = proc
+        self.logs[agent] = log_path
+        err(f"agent {agent}: pid {proc.pid}, log {log_path}")
+        return proc
+
+    def exited(self) -> dict[int, int]:
+        """Agents whose process has ended since the last call: id -> exit status."""
+        out = {}
+        for a, p in self.procs.items():
+            if a not in self._reported and p.poll() is not None:
+                self._reported.add(a)
+                out[a] = p.returncode
+        return out
+
+    def wait(self, timeout: float) -> bool:
+        """Wait until every child exited; False on time-out."""
+        deadline = time.monotonic() + timeout
+        for p in self.procs.values():
+            left = deadline - time.monotonic()
+            try:
+                p.wait(timeout=max(left, 0.0))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def stop(self, grace: float = GRACE_S) -> None:
+        """SIGTERM every running child, SIGKILL those still running after ``grace`` seconds."""
+        live = [p for p in self.procs.values() if p.poll() is None]
+        for p in live:
+            try:
+                p.terminate()
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + grace
+        for p in live:
+            while p.poll() is None and time.monotonic() < deadline and not self.signals.hurry.is_set():
+                try:
+                    p.wait(timeout=0.05)
+                except subprocess.TimeoutExpired:
+                    pass
+            if p.poll() is None:
+                p.kill()
+        for p in live:
+            p.wait()
+
+
+class StdoutToStderr:
+    """Send what is written to file descriptor 1 (C libraries' banners, e.g. HiGHS's) to stderr
+    while it is active: stdout is kept for the results table."""
+
+    def __enter__(self) -> "StdoutToStderr":
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        sys.stdout.flush()
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
