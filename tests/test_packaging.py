@@ -83,3 +83,11 @@ def test_an_installed_wheel_runs_over_zenoh_and_reports_from_anywhere(installed,
 
     assert table(report.stdout) == table(done.stdout)  # the same table, from the run log alone
     assert (run_dir / "consensus.png").is_file() and list(elsewhere.iterdir()) == []
+
+    # The bench is part of the source checkout, not of the wheel: it says so at once.
+    bench = subprocess.run([dpmtl, "bench", "--quick"], cwd=elsewhere, env=env, capture_output=True, text=True,
+                           timeout=120, stdin=subprocess.DEVNULL)
+    assert bench.returncode == 1 and "source checkout" in bench.stderr and bench.stdout == "", bench.stderr
+    installed_names = _run([python, "-c", "import importlib.util as u; print(u.find_spec('benchmarks') is None)"],
+                           elsewhere, env, 120).stdout.strip()
+    assert installed_names == "True"  # no top-level `benchmarks` in site-packages
