@@ -1,4 +1,4 @@
-"""``python launch.py bench [--quick] [--out FILE]``: how fast the controller and the runtime are.
+"""``python -m benchmarks [--quick] [--out FILE]`` (``python launch.py bench``): how fast the controller and the runtime are.
 
 Prints a table on stdout (progress on stderr) and writes the figures as JSON to ``FILE``
 (default ``runs/bench-<UTC time>.json``). ``--quick`` is a smoke run of every section with tiny
@@ -17,7 +17,7 @@ Sections (the JSON keys):
     their median ratio). ``replay_matches_run`` checks that the in-place replay applied the
     recorded inputs.
 ``baseline``
-    Side by side with ``benchmarks/baseline_cvxpy.py`` (the textbook encoding built with cvxpy and
+    Side by side with ``benchmarks.baseline_cvxpy`` (the textbook encoding built with cvxpy and
     solved by HiGHS through cvxpy) on the same per-step problem, at the steps in ``rows[*].t``
     (the problem of the controller's first attempt at that step, realised past included). Per
     row: our build (a fresh ``Controller``) and solve (``make_step`` in place) against cvxpy's
@@ -56,8 +56,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
-import importlib.util
 import json
 import math
 import os
@@ -72,14 +70,17 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from agents.launcher import StdoutToStderr
+from agents.launcher import agent_command
+from agents.supervise import Children, Signals, StdoutToStderr
+from benchmarks import baseline_cvxpy
 
 SCHEMA = "dpmtl-bench/1"
-REPO = Path(__file__).resolve().parent.parent
+#: The directory that holds this package (the working directory of the bench's child processes).
+SOURCE_ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass(frozen=True)
@@ -128,23 +129,6 @@ def stats(values: Sequence[float]) -> dict[str, float]:
             "count": int(a.size)}
 
 
-def _baseline_module():
-    """``benchmarks/baseline_cvxpy.py``: imported as ``benchmarks.baseline_cvxpy`` from a checkout,
-    else loaded from the source tree beside this package."""
-    try:
-        return importlib.import_module("benchmarks.baseline_cvxpy")
-    except ImportError:
-        path = REPO / "benchmarks" / "baseline_cvxpy.py"
-        if not path.is_file():
-            raise RuntimeError(f"the cvxpy baseline is not available ({path} not found: the bench needs "
-                               "the source tree)") from None
-        spec = importlib.util.spec_from_file_location("dpmtl_baseline_cvxpy", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-        return module
-
-
 # -------------------------------------------------------------------------- in process
 
 def case_study_inproc(steps: int, strategy: str = "lp-first") -> dict[str, Any]:
@@ -170,7 +154,7 @@ def strategies_side_by_side(sc, plans: list[Any], steps: int) -> dict[str, Any]:
     from dpmtl_core.agent_core import Setup
     from dpmtl_core.controller import make_controller
 
-    base = _baseline_module()
+    base = baseline_cvxpy
     setup = Setup.of(sc)
     tol = base.tolerance(sc, 1)
     ctrls = {name: make_controller(sc, 1, setup.design.V, setup.rho, name) for name in ("lp-first", "baseline")}
@@ -206,7 +190,7 @@ def controller_section(run: dict[str, Any], sizes: Sizes) -> tuple[dict[str, Any
     from dpmtl_core.agent_core import Setup
     from dpmtl_core.controller import make_controller
 
-    base = _baseline_module()
+    base = baseline_cvxpy
     sc, result, plans = run["scenario"], run["result"], run["plans"]
     setup = Setup.of(sc)
     V, rho = setup.design.V, setup.rho
@@ -352,8 +336,8 @@ def controller_vs_n(sizes: Sizes) -> list[dict[str, Any]]:
     for n in sizes.sweep_n:
         for others in ("cooperative", "zero"):
             _log(f"controller vs n: n = {n}, others = {others}")
-            cmd = [sys.executable, "-c", f"from agents.bench import sweep_point; sweep_point({n}, {others!r})"]
-            proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            cmd = [sys.executable, "-c", f"from benchmarks.bench import sweep_point; sweep_point({n}, {others!r})"]
+            proc = subprocess.Popen(cmd, cwd=SOURCE_ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                     stderr=subprocess.DEVNULL, text=True, start_new_session=True)
             start = time.perf_counter()
             complete = True
@@ -427,11 +411,10 @@ class _MemorySampler(threading.Thread):
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> dict[str, Any]:
     """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
-    (the launcher's command line and :class:`agents.launcher.Children`). Returns timings, records, summary,
+    (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
     memory and exit statuses."""
     from agents import zenoh_io
     from agents.recorder import Recorder
-    from agents.launcher import Children, Signals, agent_command
 
     run_id = f"bench-{secrets.token_hex(4)}"
     ends: dict[int, float] = {}
