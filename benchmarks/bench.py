@@ -95,17 +95,23 @@ class Sizes:
     scale: tuple[tuple[str, int, int | None], ...]   # (graph, n, grid rows)
     scale_steps: int
     run_timeout_s: float                  # one run over Zenoh
+    launch_steps: int                     # ``python launch.py --steps N`` as a user runs it
+    startup_repeats: int                  # agent start-ups timed (median)
+    gossip_grid: tuple[int, int]          # the SDP's graph (rows, cols)
+    gossip_repeats: int
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).
 QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), sweep_timeout_s=90.0,
               scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
-              scale_steps=3, run_timeout_s=180.0)
+              scale_steps=3, run_timeout_s=180.0, launch_steps=3, startup_repeats=1, gossip_grid=(3, 3),
+              gossip_repeats=1)
 FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
              sweep_timeout_s=600.0,
              scale=(("ring", 4, None), ("ring", 8, None), ("ring", 16, None), ("ring", 32, None),
                     ("grid", 4, None), ("grid", 8, 2), ("grid", 16, None), ("grid", 32, 4)),
-             scale_steps=50, run_timeout_s=3600.0)
+             scale_steps=50, run_timeout_s=3600.0, launch_steps=500, startup_repeats=5, gossip_grid=(8, 8),
+             gossip_repeats=3)
 
 #: The agents' barrier time-out in the bench runs: 32 processes starting on two cores take longer
 #: than the default 30 s to all be up.
@@ -635,6 +641,47 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def startup_section(sizes: Sizes) -> dict[str, Any]:
+    """Section ``startup``: how long an agent process takes from start to ready for step 0,
+    handed the launcher's setup (the default) against computing its own (``--setup compute``,
+    as every agent did before the launcher served it)."""
+    from benchmarks.startup import agent_startup_s
+
+    served = agent_startup_s("case_study", 1, repeats=sizes.startup_repeats)
+    computed = agent_startup_s("case_study", 1, repeats=sizes.startup_repeats, extra=("--setup", "compute"))
+    return {"repeats": sizes.startup_repeats, "served_s": served, "compute_s": computed,
+            "ratio": computed / served}
+
+
+def gossip_section(sizes: Sizes) -> dict[str, Any]:
+    """Section ``gossip``: Boyd's SDP for the 8×8 grid (64 agents), the structured interior-point
+    method (the default) against the cvxpy path (SCS) it replaces, λ2 of both."""
+    from benchmarks.bench_gossip import AGREE, grid, timed
+    from dpmtl_core.gossip import DEFAULT_SOLVER
+
+    rows, cols = sizes.gossip_grid
+    adj = grid(rows, cols)
+    new_s, new_cpu, new_l2 = timed(adj, DEFAULT_SOLVER, sizes.gossip_repeats)
+    old_s, old_cpu, old_l2 = timed(adj, "SCS", sizes.gossip_repeats)
+    return {"graph": f"{rows}x{cols} grid", "n": rows * cols, "repeats": sizes.gossip_repeats,
+            "new_solver": DEFAULT_SOLVER, "old_solver": "SCS",
+            "new_s": new_s, "old_s": old_s, "ratio": old_s / new_s,
+            "new_cpu_s": new_cpu, "old_cpu_s": old_cpu, "cpu_ratio": old_cpu / new_cpu,
+            "lambda2_new": new_l2, "lambda2_old": old_l2, "same_lambda2": bool(abs(new_l2 - old_l2) <= AGREE)}
+
+
+def launch_py_s(steps: int, workdir: Path) -> float:
+    """Wall seconds of ``python launch.py`` (the case study over Zenoh, start-up and plots
+    included) as a user runs it, for ``steps`` steps."""
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "launch.py", "--steps", str(steps), "--out", str(workdir / "launch")],
+                          cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"python launch.py failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return wall
+
+
 def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
     """Every section; returns the JSON-able result."""
     start = time.perf_counter()
@@ -645,6 +692,13 @@ def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
         _log("controller: update in place against rebuild, and the cvxpy baseline")
         controller, baseline = controller_section(inproc, sizes)
     e2e = end_to_end_section(inproc, sizes, workdir)
+    _log(f"end to end: python launch.py --steps {sizes.launch_steps}")
+    e2e["launch_py_steps"] = sizes.launch_steps
+    e2e["launch_py_wall_s"] = launch_py_s(sizes.launch_steps, workdir)
+    _log("agent start-up")
+    startup = startup_section(sizes)
+    _log("gossip SDP")
+    gossip = gossip_section(sizes)
     sweep = controller_vs_n(sizes)
     scale = [scale_row(g, n, r, sizes, workdir) for g, n, r in sizes.scale]
     return {
@@ -653,6 +707,7 @@ def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
         "machine": {"cpus": os.cpu_count() or 0, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
                     "platform": platform.platform(), "versions": _versions()},
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
+        "startup": startup, "gossip": gossip,
         "controller_vs_n": sweep, "scale": scale,
         "wall_s": time.perf_counter() - start,
     }

@@ -605,9 +605,9 @@ def test_bad_arguments_exit_with_status_2_and_one_line():
 
 @pytest.mark.slow
 def test_the_start_up_figure_is_measured_on_a_real_agent_process():
-    """agents.startup.agent_startup_s (the bench's figure): seconds from process start to the
+    """benchmarks.startup.agent_startup_s (the bench's figure): seconds from process start to the
     agent's token, a real process against a real recorder; a figure, not a speed test."""
-    from agents.startup import agent_startup_s
+    from benchmarks.startup import agent_startup_s
 
     seconds = agent_startup_s("centroid_goal", 2)
     assert isinstance(seconds, float) and 0.0 < seconds < RUN_TIMEOUT_S
