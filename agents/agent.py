@@ -24,7 +24,8 @@ core returns        transport does
 ``GossipRequest``   ``session.get`` on the target's gossip key with the request as payload and a
                     timeout; each reply and the end of the get come back through the queue; a
                     get that ends without an accepted reply (no queryable, time-out, error
-                    reply) is ``core.gossip_failed()`` (the exchange is applied by neither side)
+                    reply) is ``core.gossip_failed(now)`` (the exchange is applied by neither
+                    side; the core records a ``gossip_failed`` event)
 ``GossipReply``     ``query.reply`` on the held query of that (t, requester), then ``drop``
 =================  ===========================================================================
 
@@ -78,17 +79,22 @@ their step.
   through the graph. The agent then publishes a ``barrier_timeout`` event naming the timed-out
   neighbours (``detail = {"missing": [...], "waited_s": ..., "phase": "step"}``) and treats them
   as lost for the rest of the run, exactly as if their tokens had gone: the run goes on without
-  them, even if they come back later. At the start the rule is simpler: neighbours that are not
+  them, even if they come back later. This deadline is the core's (``core.next_deadline()``,
+  ``core.on_deadline(now)``, DESIGN D11): the loop only waits on its queue until then and hands
+  the core the monotonic clock's ``now`` with every event. At the start the rule is simpler: neighbours that are not
   alive ``barrier_timeout`` seconds after this agent declared its token are lost from step 0 on
   (a ``barrier_timeout`` event with ``"phase": "start"``).
 * A gossip exchange that gets no accepted reply within ``gossip_timeout`` (default: half the
-  barrier time-out) is abandoned: the agent publishes its output without a partner.
+  barrier time-out) is abandoned: the agent publishes its output without a partner and records a
+  ``gossip_failed`` event (also when the partner is lost, or the get never ends: the core's
+  guard, ``gossip_timeout + barrier_timeout`` after the request).
 * The recorder must be alive to start (otherwise the agent gives up after ``barrier_timeout``
   with exit status 1). If the recorder's token goes away during the run and does not come back
   within ``barrier_timeout``, nobody records the run any more and the agent stops (exit 1).
 
 **Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
-counts (``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming messages) and
+counts (``core.counts``: ``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming
+messages) and
 returns 0. The session is closed in ``finally`` on every path; held queries are dropped first.
 
 **Determinism.** The core's result for a step does not depend on the order of that step's
@@ -113,7 +119,7 @@ import zenoh
 from agents import protocol as P
 from agents import zenoh_io
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
-from dpmtl_core.agent_core import AgentCore, Setup
+from dpmtl_core.agent_core import AgentCore, Setup, Timeouts
 from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 
@@ -204,7 +210,7 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         setup, source, rejected = got
         # The core before the token (the controller takes a moment): the agent shows up alive
         # only when it can compute.
-        core = AgentCore(scenario, agent_id, setup)
+        core = AgentCore(scenario, agent_id, setup, timeouts=runtime_timeouts(scenario, barrier_timeout, gossip_timeout))
         for reason in rejected:
             core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
         info = {"setup": source, "setup_digest": setup.digest()}
@@ -215,6 +221,15 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
             runtime.shutdown()
         else:
             session.close()
+
+
+def runtime_timeouts(scenario: Scenario, barrier_timeout: float, gossip_timeout: float) -> Timeouts:
+    """The core's time-outs in an agent process. The gossip get ends by itself after
+    ``gossip_timeout`` (its end is forwarded as ``core.gossip_failed``), so the core's reply
+    deadline only guards against a get whose end never comes back: ``gossip_timeout +
+    barrier_timeout``. The barrier's slack counts the real gossip time-out."""
+    return Timeouts(barrier_s=float(barrier_timeout), gossip_s=float(gossip_timeout + barrier_timeout),
+                    slack_s=float(scenario.time_limit_s) + float(gossip_timeout))
 
 
 def obtain_setup(session: zenoh.Session, scenario: Scenario, agent_id: int, run_id: str, timeout: float,
@@ -299,23 +314,18 @@ class _Runtime:
         self.sc = core.sc
         self.ctx = ProtocolContext.for_scenario(self.sc)
         self.neighbours = set(core.neighbours)
+        # The barrier and gossip deadlines are the core's (runtime_timeouts); these are for the
+        # start barrier, the recorder's absence and the gossip get.
         self.barrier_timeout, self.gossip_timeout = barrier_timeout, gossip_timeout
         self.inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
-        self.counts = {"published": 0, "gossip": 0, "rejected": 0}
         self.alive: set[int] = set()           # neighbours whose token is present
         self.recorder_alive = False
         self.recorder_gone_at: float | None = None
         self.started = False
-        self.dropped: set[int] = set()          # neighbours handed to core.neighbour_lost
         self.loss_due: dict[int, float] = {}    # neighbour -> when its token's deletion takes effect
         self.loss_after_step: set[int] = set()  # lost, but heard this step: apply after finish_step
         self.held: dict[tuple[int, int], zenoh.Query] = {}   # (t, requester) -> query to answer
         self.gets: dict[tuple[int, int], bool] = {}          # (t, target) -> reply accepted
-        self.published_at: float | None = None  # when this step's own output went out
-        self.last_heard: dict[int, float] = {}  # neighbour -> its last valid message or token
-        # A neighbour may be one solve and one exchange behind (see the barrier rule above).
-        self.slack = float(self.sc.time_limit_s) + gossip_timeout
-        self.requested_at: float | None = None  # when this step's gossip request went out
         self.entities: list[Any] = []
         self.token: Any = None
 
@@ -363,7 +373,7 @@ class _Runtime:
             return EXIT_FAILED
         self.started = True
         self.publish_event(Event("start", self.me, 0, {
-            "neighbours": sorted(self.neighbours), "live": sorted(self.neighbours - self.dropped),
+            "neighbours": sorted(self.neighbours), "live": sorted(self.core.live),
             "pid": os.getpid(), "noise": self.sc.noise, **self.setup_info, "heavy_imports": heavy}))
         self.begin_step()
         while True:
@@ -389,9 +399,10 @@ class _Runtime:
                 continue
             self.handle(item)
             self.flush_events()
-        self.publish_event(Event("end", self.me, self.core.t, dict(self.counts)))
+        counts = self.core.counts
+        self.publish_event(Event("end", self.me, self.core.t, counts))
         log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
-                 ", ".join(f"{k} {v}" for k, v in self.counts.items()))
+                 ", ".join(f"{k} {v}" for k, v in counts.items()))
         return EXIT_OK
 
     def start_barrier(self) -> bool:
@@ -426,8 +437,7 @@ class _Runtime:
         for j in sorted(self.loss_after_step):
             self.lose(j)
         self.loss_after_step.clear()
-        self.published_at = self.requested_at = None
-        self.send(self.core.start_step())
+        self.send(self.core.start_step(time.monotonic()))
         t = self.core.t
         for key in [k for k in self.held if k[0] <= t]:  # over, or rejected: the core will not answer
             self.refuse(self.held.pop(key), "no answer for this step")
@@ -443,23 +453,15 @@ class _Runtime:
     # -- deadlines ----------------------------------------------------------------------------
 
     def next_deadline(self) -> float:
-        now = time.monotonic()
-        due = [now + 3600.0]
-        if self.published_at is not None:
-            due.extend(self.barrier_due(j) for j in self.core.waiting_for)
-        elif self.requested_at is not None:
-            # The get ends by itself after gossip_timeout; this only guards against a get whose
-            # end never comes back.
-            due.append(self.requested_at + self.gossip_timeout + self.barrier_timeout)
-        due.extend(self.loss_due.values())
+        """The earliest deadline: the core's (barrier, gossip reply), a token's loss grace, the
+        recorder's absence; an hour from now if none."""
+        due = [time.monotonic() + 3600.0, *self.loss_due.values()]
+        core_due = self.core.next_deadline()
+        if core_due is not None:
+            due.append(core_due)
         if self.recorder_gone_at is not None:
             due.append(self.recorder_gone_at + self.barrier_timeout)
         return min(due)
-
-    def barrier_due(self, j: int) -> float:
-        """When neighbour ``j``'s missing output of this step times out (see the module docstring)."""
-        assert self.published_at is not None
-        return max(self.published_at, self.last_heard.get(j, 0.0)) + self.barrier_timeout + self.slack
 
     def on_deadline(self) -> bool:
         """Act on whatever deadline passed; False: give up the run."""
@@ -472,22 +474,7 @@ class _Runtime:
             if now >= due:
                 del self.loss_due[j]
                 self.token_lost(j)
-        if self.published_at is None and self.requested_at is not None \
-                and now >= self.requested_at + self.gossip_timeout + self.barrier_timeout:
-            log.warning("agent %d: step %d: the gossip request to %s never ended; giving up on it",
-                        self.me, self.core.t, self.core.partner)
-            self.requested_at = None
-            self.send(self.core.gossip_failed())
-        if self.published_at is not None:
-            missing = sorted(j for j in self.core.waiting_for if now >= self.barrier_due(j))
-            if missing:
-                waited = round(now - self.published_at, 3)
-                log.warning("agent %d: step %d: no output from %s after %.1f s: treating them as lost",
-                            self.me, self.core.t, missing, waited)
-                self.publish_event(Event("barrier_timeout", self.me, self.core.t,
-                                         {"missing": missing, "waited_s": waited, "phase": "step"}))
-                for j in missing:
-                    self.lose(j)
+        self.send(self.core.on_deadline(now))
         self.flush_events()
         return True
 
@@ -517,8 +504,7 @@ class _Runtime:
         except ProtocolError as e:
             self.reject(e.reason, "output", key)
             return
-        self.last_heard[sender] = time.monotonic()
-        self.send(self.core.receive(msg))
+        self.send(self.core.receive(msg, time.monotonic()).messages)
 
     def on_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -532,22 +518,18 @@ class _Runtime:
             self.reject(e.reason, "gossip_request", key)
             self.refuse(query, e.reason)
             return
-        if msg.sender in self.neighbours:
-            self.last_heard[msg.sender] = time.monotonic()
         slot = (msg.t, msg.sender)
         if slot in self.held:
             log.info("agent %d: a second gossip request of agent %d for step %d: ignored", self.me, msg.sender, msg.t)
+            self.core.heard(msg.sender, time.monotonic())
             self.refuse(query, "duplicate request")
             return
         self.held[slot] = query
-        self.send(self.core.receive(msg))
-        events = self.core.take_events()
-        refused = any(e.kind == "bad_message" and e.detail.get("kind") == "GossipRequest"
-                      and e.detail.get("sender") == msg.sender and e.detail.get("t") == msg.t for e in events)
-        for event in events:
-            self.publish_event(event)
-        if slot in self.held and (refused or msg.t <= self.core.t):  # not answered now, and never will be
-            self.refuse(self.held.pop(slot), "request not accepted")
+        got = self.core.receive(msg, time.monotonic())
+        self.send(got.messages)
+        self.flush_events()
+        if slot in self.held and (got.refusal is not None or msg.t <= self.core.t):  # not answered now, and never will be
+            self.refuse(self.held.pop(slot), got.refusal or "request not accepted")
 
     def on_reply(self, t: int, target: int, reply: zenoh.Reply) -> None:
         if reply.ok is None:
@@ -567,17 +549,15 @@ class _Runtime:
         except ProtocolError as e:
             self.reject(e.reason, "gossip_reply", key)
             return
-        self.last_heard[target] = time.monotonic()
-        out = self.core.receive(msg)
-        if out and (t, target) in self.gets:
+        got = self.core.receive(msg, time.monotonic())
+        if got.refusal is None and got.messages and (t, target) in self.gets:
             self.gets[(t, target)] = True
-        self.send(out)
+        self.send(got.messages)
 
     def on_get_done(self, t: int, target: int) -> None:
         accepted = self.gets.pop((t, target), False)
-        if not accepted and t == self.core.t and self.core.partner == target and self.published_at is None:
-            log.info("agent %d: step %d: no reply from %d: publishing without an exchange", self.me, t, target)
-            self.send(self.core.gossip_failed())
+        if not accepted and t == self.core.t and self.core.partner == target:
+            self.send(self.core.gossip_failed(time.monotonic(), "no reply"))
 
     def on_alive(self, key: str, kind: zenoh.SampleKind) -> None:
         try:
@@ -600,38 +580,35 @@ class _Runtime:
             return
         if put:
             self.alive.add(agent)
-            self.last_heard[agent] = time.monotonic()
+            self.core.heard(agent, time.monotonic())
             self.loss_due.pop(agent, None)
-            if agent in self.dropped:
+            if agent not in self.core.live:
                 log.info("agent %d: neighbour %d is back, but stays out of this run", self.me, agent)
         else:
             self.alive.discard(agent)
-            if self.started and agent not in self.dropped:
+            if self.started and agent in self.core.live:
                 self.loss_due.setdefault(agent, time.monotonic() + LOSS_GRACE_S)
 
     # -- faults ---------------------------------------------------------------------------------
 
     def token_lost(self, j: int) -> None:
         """Neighbour ``j``'s token has been gone for the grace period."""
-        if j in self.dropped or j in self.alive:
+        if j not in self.core.live or j in self.alive:
             return
         if j not in self.core.waiting_for and j in self.core.live and self.core.t >= 0 and not self.core.done:
             log.info("agent %d: neighbour %d is gone after its output of step %d: dropped from the next step",
                      self.me, j, self.core.t)
             self.loss_after_step.add(j)
-            if self.core.partner == j and self.published_at is None:  # its reply will not come
-                self.send(self.core.gossip_failed())
+            if self.core.partner == j:  # its reply will not come
+                self.send(self.core.gossip_failed(time.monotonic(), "partner lost"))
             return
         log.warning("agent %d: neighbour %d is gone (liveliness lost) at step %d", self.me, j, self.core.t)
         self.lose(j)
 
     def lose(self, j: int) -> None:
-        if j in self.dropped:
-            return
-        self.dropped.add(j)
         self.loss_due.pop(j, None)
         self.loss_after_step.discard(j)
-        self.send(self.core.neighbour_lost(j))
+        self.send(self.core.neighbour_lost(j, time.monotonic()))
 
     def reject(self, reason: str, kind: str, key: str) -> None:
         """A malformed message was dropped: a ``bad_message`` event (logged when published)."""
@@ -651,9 +628,6 @@ class _Runtime:
         for m in msgs:
             if isinstance(m, Output):
                 self.y_pub.put(P.encode(m, self.ctx))
-                self.counts["published"] += 1
-                if m.t == self.core.t:
-                    self.published_at = time.monotonic()
             elif isinstance(m, GossipRequest):
                 self.request(m)
             elif isinstance(m, GossipReply):
@@ -671,8 +645,6 @@ class _Runtime:
     def request(self, m: GossipRequest) -> None:
         slot, put = (m.t, m.target), self.inbox.put
         self.gets[slot] = False
-        self.requested_at = time.monotonic()
-        self.counts["gossip"] += 1
         handler = zenoh.handlers.Callback(lambda reply: put(("reply", m.t, m.target, reply)),
                                           lambda: put(("get_done", m.t, m.target)))
         # No consolidation: the partner's reply is handled as soon as it arrives, not when every
@@ -692,9 +664,14 @@ class _Runtime:
     def publish_event(self, event: Event) -> None:
         if event.t < 0:  # events before step 0 (e.g. a bad message while waiting to start)
             event = dataclasses.replace(event, t=0)
-        if event.kind == "bad_message":
-            self.counts["rejected"] += 1
-            d = event.detail
+        d = event.detail
+        if event.kind == "barrier_timeout" and d.get("phase") == "step":
+            log.warning("agent %d: step %d: no output from %s after %s s: treating them as lost",
+                        self.me, event.t, d.get("missing"), d.get("waited_s"))
+        elif event.kind == "gossip_failed":
+            log.info("agent %d: step %d: gossip with %s given up (%s): publishing without an exchange",
+                     self.me, event.t, d.get("partner"), d.get("reason"))
+        elif event.kind == "bad_message":
             log.warning("agent %d: rejected %s%s at step %d: %s", self.me, d.get("kind", "message"),
                         f" on {d['key']}" if "key" in d else f" from {d['sender']}" if "sender" in d else "",
                         event.t, d.get("reason"))

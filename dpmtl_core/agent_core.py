@@ -4,17 +4,37 @@ In the spirit of h11: the core never touches a socket, a clock or a thread. A tr
 in-process simulator, or the Zenoh runtime in ``agents/``) feeds it events and sends what it
 returns:
 
-    msgs = core.start_step()          # step t begins: publish ỹ_i[t], or first ask the partner
-    msgs = core.receive(msg)          # a neighbour's Output, a GossipRequest, a GossipReply
-    msgs = core.gossip_failed()       # the transport gave up on the partner's reply
-    core.neighbour_lost(j)            # liveliness lost: drop j from barrier and partner choice
+    msgs = core.start_step(now)       # step t begins: publish ỹ_i[t], or first ask the partner
+    got = core.receive(msg, now)      # a neighbour's Output, a GossipRequest, a GossipReply
+    send(got.messages)                # what to send in answer; got.refusal: why it was refused
+    msgs = core.gossip_failed(now)    # the transport knows the partner's reply will not come
+    msgs = core.neighbour_lost(j)     # liveliness lost: drop j from barrier and partner choice
+    core.heard(j, now)                # a sign of life from j without a message (its token)
     if core.ready: record = core.finish_step()   # estimate, bound, control, advance
+
+**Time is data** (DESIGN D11, aioquic's timer pattern). ``now`` is a time in seconds on a clock
+the transport chooses (the runtime's monotonic clock, a test's fake clock); the core never reads
+one. With :class:`Timeouts` given, the core keeps its deadlines itself: the transport asks
+``core.next_deadline()`` (None: nothing to wait for), waits for input at most until then, and
+calls ``core.on_deadline(now)`` when it has passed, sending what it returns. The deadlines:
+
+* **gossip reply**: ``gossip_s`` after the request went out (``start_step``) the exchange is
+  given up: the output is published without a partner (applied by neither side) and a
+  ``gossip_failed`` event is recorded (as it is for every abandoned exchange).
+* **barrier**: a live neighbour j whose output of step t is missing is timed out at
+  ``max(own output of step t, last message heard from j) + barrier_s + slack_s``
+  (:meth:`barrier_due`): a ``barrier_timeout`` event (phase ``"step"``) names the neighbours
+  timed out together, and each is dropped as if lost (a ``neighbour_lost`` event).
+
+Without time-outs (the lock-step simulator, which delivers everything) there are no deadlines
+and ``now`` may be left at 0.
 
 Its result for a step does not depend on the order in which that step's events arrive: outputs
 and requests are kept by (step, sender) and used only in ``finish_step``, sorted by agent id.
 The true state, the inputs and the plan stay inside the core; only ỹ_i and ζ_i leave it, in
 messages. ``take_events()`` hands out what happened besides steps (lost neighbours, rejected
-messages).
+messages, time-outs, abandoned exchanges); ``counts`` are the agent's message counts (outputs
+``published``, ``gossip`` requests sent, ``rejected`` incoming messages), the only ones kept.
 
 What every agent needs besides the scenario, the :class:`Setup` (the gossip design P, V, λ2 and
 the error bound ρ), is computed once per run by the launcher and handed to the agents as plain
@@ -39,6 +59,8 @@ from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Outp
 from dpmtl_core.scenario import Scenario
 
 NO_AGENT = 0  # the "active" field of step 0, when nobody gossips
+#: The message counts an agent keeps (:attr:`AgentCore.counts`).
+MESSAGE_COUNTS = ("published", "gossip", "rejected")
 
 #: Schema version of :meth:`Setup.to_wire`.
 SETUP_VERSION = 1
@@ -207,14 +229,54 @@ def _wire_matrix(name: str, v: object, shape: tuple[int, int]) -> np.ndarray:
     return np.array(v, dtype=float).reshape(shape)
 
 
+@dataclass(frozen=True)
+class Timeouts:
+    """The time-outs (s) of a transport with a clock; see the module docstring.
+
+    ``barrier_s``: how long a neighbour's missing output is waited for; ``gossip_s``: how long the
+    partner's reply is; ``slack_s``: added to the barrier, because a neighbour may legitimately be
+    one solve and one exchange behind (:meth:`of` makes it the solve time limit + ``gossip_s``).
+    """
+
+    barrier_s: float
+    gossip_s: float
+    slack_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("barrier_s", "gossip_s", "slack_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0) or (name != "slack_s" and v == 0):
+                raise ValueError(f"{name} must be a finite number > 0 (slack_s >= 0), got {v!r}")
+
+    @classmethod
+    def of(cls, scenario: Scenario, barrier_s: float, gossip_s: float | None = None) -> "Timeouts":
+        """The time-outs of a run of ``scenario``: ``gossip_s`` defaults to half of ``barrier_s``,
+        the slack is the controller's solve time limit + ``gossip_s``."""
+        gossip_s = barrier_s / 2 if gossip_s is None else gossip_s
+        return cls(float(barrier_s), float(gossip_s), float(scenario.time_limit_s) + float(gossip_s))
+
+
+@dataclass(frozen=True)
+class Received:
+    """What :meth:`AgentCore.receive` made of a message: the ``messages`` to send in answer, and
+    ``refusal``, the reason the message was refused (None if it was taken). A refused message is
+    also recorded as a ``bad_message`` event and counted as ``rejected``. An output the core no
+    longer needs (of a past step) is not refused: it is dropped silently."""
+
+    messages: list[Message]
+    refusal: str | None = None
+
+
 class AgentCore:
     """Agent ``agent`` (id 1..n) of ``scenario``. See the module docstring for the event contract."""
 
     def __init__(self, scenario: Scenario, agent: int, setup: Setup | None = None,
-                 noise_rng: np.random.Generator | None = None, strategy: str = "lp-first") -> None:
+                 noise_rng: np.random.Generator | None = None, strategy: str = "lp-first",
+                 timeouts: Timeouts | None = None) -> None:
         """``setup`` defaults to :meth:`Setup.of` the scenario; ``noise_rng`` to the scenario's
         choice: the seeded ``privacy_noise`` stream of this agent, or OS entropy; ``strategy``
-        is the controller's (:data:`dpmtl_core.controller.STRATEGIES`)."""
+        is the controller's (:data:`dpmtl_core.controller.STRATEGIES`); ``timeouts`` the
+        deadlines the core keeps (None: none, as in the lock-step simulator)."""
         self.sc, self.id = scenario, agent
         spec = scenario.agents[agent - 1]
         self.spec = spec
@@ -242,11 +304,17 @@ class AgentCore:
         self._events: list[Event] = []
         self._finished = True
         self.done = False
+        self.timeouts = timeouts
+        self._published_at: float | None = None    # when this step's own output went out
+        self._requested_at: float | None = None    # when this step's gossip request went out
+        self._last_heard: dict[int, float] = {}    # neighbour -> its last message or sign of life
+        self._counts = dict.fromkeys(MESSAGE_COUNTS, 0)
 
     # -- events -----------------------------------------------------------------------------
 
-    def start_step(self) -> list[Message]:
-        """Begin step t+1: draw the noise, then ask the partner (if active) or publish."""
+    def start_step(self, now: float = 0.0) -> list[Message]:
+        """Begin step t+1 at time ``now``: draw the noise, then ask the partner (if active) or
+        publish."""
         if self.done:
             raise RuntimeError(f"agent {self.id}: the run is over ({self.sc.steps} steps)")
         if self.t >= 0 and not self._finished:
@@ -256,63 +324,125 @@ class AgentCore:
         self.y = self.spec.c * self.s + self.noise.draw()
         self.partner = self.committed = self._reply = None
         self._published = self._finished = False
+        self._published_at = self._requested_at = None
         out: list[Message] = []
         if t >= 1 and self.schedule.active(t) + 1 == self.id:
             self.partner = self._draw_partner(t)
         if self.partner is not None:
+            self._requested_at = now
+            self._counts["gossip"] += 1
             out.append(GossipRequest(self.id, self.partner, t, self.estimator.zeta_tuple()))
         else:
-            out.append(self._publish())
+            out.append(self._publish(now))
         request = self._requests.get(t)
         if request is not None:
             out.append(self._answer(request))
         return out
 
-    def receive(self, msg: Message) -> list[Message]:
-        """Take a message from a neighbour; return what to send in answer (maybe nothing)."""
+    def receive(self, msg: Message, now: float = 0.0) -> Received:
+        """Take a message from a neighbour at time ``now``: what to send in answer (maybe
+        nothing), and why it was refused, if it was."""
+        if not isinstance(msg, (Output, GossipRequest, GossipReply)):
+            raise TypeError(f"not a message: {msg!r}")
+        self.heard(msg.sender, now)
         if isinstance(msg, Output):
             if msg.sender in self.neighbours and msg.t >= max(self.t, 0):
                 self._outputs.setdefault(msg.t, {}).setdefault(msg.sender, msg)
-            return []
+            return Received([])
         if isinstance(msg, GossipRequest):
             if msg.target != self.id or msg.sender not in self.neighbours or not 1 <= msg.t < self.sc.steps \
                     or self.schedule.active(msg.t) + 1 != msg.sender or msg.t < self.t:
-                self._reject(msg, "gossip request from an agent that is not this step's active neighbour")
-                return []
+                return self._refuse(msg, "gossip request from an agent that is not this step's active neighbour")
             self._requests.setdefault(msg.t, msg)
-            return [self._answer(msg)] if msg.t == self.t and not self._finished else []
-        if isinstance(msg, GossipReply):
-            if msg.t != self.t or msg.sender != self.partner or self._published:
-                self._reject(msg, "unexpected gossip reply")
-                return []
-            self._reply = msg
-            return [self._publish(committed=msg.sender)]
-        raise TypeError(f"not a message: {msg!r}")
+            return Received([self._answer(msg)] if msg.t == self.t and not self._finished else [])
+        if msg.t != self.t or msg.sender != self.partner or self._published:
+            return self._refuse(msg, "unexpected gossip reply")
+        self._reply = msg
+        return Received([self._publish(now, committed=msg.sender)])
 
-    def gossip_failed(self) -> list[Message]:
-        """The partner did not answer: publish without committing (neither side averages)."""
+    def heard(self, agent: int, now: float) -> None:
+        """A sign of life from neighbour ``agent`` at ``now`` (a message, or its token appearing):
+        its barrier deadline counts from the latest one."""
+        if agent in self.neighbours:
+            self._last_heard[agent] = max(now, self._last_heard.get(agent, now))
+
+    def gossip_failed(self, now: float = 0.0, reason: str = "no reply") -> list[Message]:
+        """The partner's reply will not come (``reason``): publish without committing (neither
+        side averages) and record a ``gossip_failed`` event. Nothing if no exchange is open."""
         if self.partner is None or self._published:
             return []
-        return [self._publish()]
+        waited = now - self._requested_at if self._requested_at is not None else 0.0
+        self._events.append(Event("gossip_failed", self.id, self.t,
+                                  {"partner": self.partner, "reason": reason, "waited_s": round(waited, 3)}))
+        return [self._publish(now)]
 
-    def neighbour_lost(self, agent: int) -> list[Message]:
+    def neighbour_lost(self, agent: int, now: float = 0.0) -> list[Message]:
         """Neighbour ``agent`` is gone: the barrier and the partner choice no longer count it."""
         if agent not in self.live:
             return []
         self.live.discard(agent)
         self._events.append(Event("neighbour_lost", self.id, self.t, {"neighbour": agent}))
-        if self.partner == agent and not self._published:
-            return [self._publish()]
+        if self.partner == agent:
+            return self.gossip_failed(now, "partner lost")
         return []
 
+    # -- time -------------------------------------------------------------------------------
+
+    def barrier_due(self, agent: int) -> float | None:
+        """When neighbour ``agent``'s missing output of this step times out: ``barrier_s +
+        slack_s`` after the later of this agent's own output of the step and the last sign of
+        life from ``agent``; None if nothing is waited for from it (or there are no time-outs)."""
+        if self.timeouts is None or self._published_at is None or self._finished or agent not in self.waiting_for:
+            return None
+        since = max(self._published_at, self._last_heard.get(agent, self._published_at))
+        return since + self.timeouts.barrier_s + self.timeouts.slack_s
+
+    def next_deadline(self) -> float | None:
+        """The earliest time at which :meth:`on_deadline` has something to do; None: none."""
+        if self.timeouts is None or self.t < 0 or self._finished:
+            return None
+        if not self._published:
+            return None if self._requested_at is None else self._requested_at + self.timeouts.gossip_s
+        due = [d for d in map(self.barrier_due, sorted(self.waiting_for)) if d is not None]
+        return min(due) if due else None
+
+    def on_deadline(self, now: float) -> list[Message]:
+        """Act on the deadlines that have passed at ``now``; return what to send. Before its
+        deadline nothing happens, so calling it early is harmless."""
+        if self.timeouts is None or self.t < 0 or self._finished:
+            return []
+        out: list[Message] = []
+        if not self._published and self._requested_at is not None \
+                and now >= self._requested_at + self.timeouts.gossip_s:
+            out += self.gossip_failed(now, "time-out")
+        if self._published_at is not None:
+            missing = sorted(j for j in self.waiting_for if now >= self.barrier_due(j))  # type: ignore[operator]
+            if missing:
+                self._events.append(Event("barrier_timeout", self.id, self.t, {
+                    "missing": missing, "waited_s": round(now - self._published_at, 3), "phase": "step"}))
+                for j in missing:
+                    out += self.neighbour_lost(j, now)
+        return out
+
     def reject(self, reason: str, detail: dict | None = None) -> None:
-        """The transport dropped a malformed message: log it as an event."""
+        """The transport dropped a malformed message: log it as an event (and count it)."""
+        self._counts["rejected"] += 1
         self._events.append(Event("bad_message", self.id, self.t, {"reason": reason, **(detail or {})}))
 
     def take_events(self) -> list[Event]:
-        """Events since the last call (lost neighbours, rejected messages)."""
+        """Events since the last call (lost neighbours, rejected messages, time-outs, ...)."""
         events, self._events = self._events, []
         return events
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages so far: outputs ``published``, ``gossip`` requests sent, ``rejected`` ones."""
+        return dict(self._counts)
+
+    @property
+    def published(self) -> bool:
+        """True once this step's own output has gone out."""
+        return self._published
 
     @property
     def waiting_for(self) -> set[int]:
@@ -366,16 +496,19 @@ class AgentCore:
         index = self.schedule.partner(t, row, live)
         return None if index is None else index + 1
 
-    def _publish(self, committed: int | None = None) -> Output:
+    def _publish(self, now: float, committed: int | None = None) -> Output:
         self._published = True
+        self._published_at = now
+        self._counts["published"] += 1
         self.committed = committed
         return Output(self.id, self.t, _tup(self.y), committed)
 
     def _answer(self, request: GossipRequest) -> GossipReply:
         return GossipReply(self.id, request.sender, request.t, self.estimator.zeta_tuple(), _tup(self.y))
 
-    def _reject(self, msg: Message, reason: str) -> None:
+    def _refuse(self, msg: Message, reason: str) -> Received:
         self.reject(reason, {"sender": msg.sender, "t": msg.t, "kind": type(msg).__name__})
+        return Received([], reason)
 
 
 def _tup(v: np.ndarray) -> tuple[float, ...]:

@@ -102,8 +102,10 @@ class StepRecord:
         return d
 
 
-#: Kinds of :class:`Event`.
-EVENT_KINDS = ("start", "neighbour_lost", "bad_message", "fallback", "barrier_timeout", "end")
+#: Kinds of :class:`Event`. ``gossip_failed``: an exchange was given up (no reply in time, the
+#: partner lost) and the output went out without a partner; its detail names the ``partner``
+#: and the ``reason``.
+EVENT_KINDS = ("start", "neighbour_lost", "bad_message", "fallback", "barrier_timeout", "gossip_failed", "end")
 
 
 @dataclass(frozen=True)

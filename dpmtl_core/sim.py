@@ -12,8 +12,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
-from dpmtl_core.agent_core import AgentCore, Setup
-from dpmtl_core.messages import Event, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.agent_core import MESSAGE_COUNTS, AgentCore, Setup
+from dpmtl_core.messages import Event, Message, Output, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
 
@@ -39,7 +39,7 @@ def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
         if on_message is not None:
             on_message(m)
         for j in cores[m.sender].neighbours if isinstance(m, Output) else (m.target,):
-            queue.extend(cores[j].receive(m))
+            queue.extend(cores[j].receive(m).messages)
 
 
 def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = None,
@@ -63,16 +63,8 @@ def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = No
     cores = {a.id: AgentCore(scenario, a.id, setup, strategy=strategy) for a in scenario.agents}
     records: list[StepRecord] = []
     events: list[Event] = []
-    counts = {"published": 0, "gossip": 0, "rejected": 0}
-
-    def count(m: Message) -> None:
-        if isinstance(m, Output):
-            counts["published"] += 1
-        elif isinstance(m, GossipRequest):
-            counts["gossip"] += 1
-
     for t in range(scenario.steps):
-        deliver(cores, [m for core in cores.values() for m in core.start_step()], count)
+        deliver(cores, [m for core in cores.values() for m in core.start_step()])
         step = []
         for i, core in cores.items():
             if not core.ready:
@@ -84,7 +76,7 @@ def simulate(scenario: Scenario, steps: int | None = None, seed: int | None = No
         records.extend(step)
         if on_step is not None:
             on_step(t, step)
-    counts["rejected"] = sum(e.kind == "bad_message" for e in events)
+    counts = {k: sum(core.counts[k] for core in cores.values()) for k in MESSAGE_COUNTS}
     wall = time.perf_counter() - start
     summary = summarize(scenario, records, events, counts, wall_s=wall)
     return RunResult(scenario, records, events, summary, counts)

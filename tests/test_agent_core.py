@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dpmtl_core import scenario, sim
-from dpmtl_core.agent_core import AgentCore, Setup
+from dpmtl_core.agent_core import AgentCore, Setup, Timeouts
 from dpmtl_core.messages import GossipReply, GossipRequest, Output
 
 pytestmark = pytest.mark.core
@@ -30,7 +30,7 @@ def _drive(sc, steps: int, rng: np.random.Generator | None):
             sent.append(m)
             targets = sc.neighbours(m.sender) if isinstance(m, Output) else (m.target,)
             for j in targets:
-                pending += cores[j].receive(m)
+                pending += cores[j].receive(m).messages
         for i in sorted(cores):
             records.append(cores[i].finish_step())
     return records, sent
@@ -59,12 +59,15 @@ def test_gossip_only_with_the_steps_active_neighbour():
     core = AgentCore(sc, 1, setup)
     core.start_step()                                # step 0: nobody gossips
     impostor = GossipRequest(sender=3, target=1, t=1, zeta=(0.0, 0.0))   # 3 is not a neighbour of 1
-    assert core.receive(impostor) == []
+    got = core.receive(impostor)
+    assert got.messages == [] and "active neighbour" in got.refusal
     stray = GossipReply(sender=2, target=1, t=0, zeta=(0.0, 0.0), y=(0.0, 0.0))
-    assert core.receive(stray) == []
+    got = core.receive(stray)
+    assert got.messages == [] and got.refusal == "unexpected gossip reply"
     events = core.take_events()
     assert [e.kind for e in events] == ["bad_message", "bad_message"]
     assert "active neighbour" in events[0].detail["reason"]
+    assert core.counts == {"published": 1, "gossip": 0, "rejected": 2}
 
 
 def test_lost_neighbour_leaves_the_barrier_and_the_partner_choice():
@@ -190,3 +193,128 @@ def test_disagreement_names_the_entry_beyond_the_tolerance(case_setup):
     V[0, 1] += 1e-9
     other = dataclasses.replace(setup, design=dataclasses.replace(setup.design, V=V))
     assert setup.disagreement(other).startswith("V[0, 1] = ")
+
+
+# --------------------------------------------------------------------------- time is data (D11)
+
+TIMEOUTS = Timeouts(barrier_s=0.004, gossip_s=0.002, slack_s=0.001)  # seconds on a fake clock
+EPS = 1e-9
+
+
+def _cores_after_step_0(steps: int = 3):
+    """The case study's cores with time-outs, step 0 done in lock-step at time 0 (a fake clock)."""
+    sc = scenario.load("case_study").with_run(steps=steps)
+    setup = Setup.of(sc)
+    cores = {a.id: AgentCore(sc, a.id, setup, timeouts=TIMEOUTS) for a in sc.agents}
+    sim.deliver(cores, [m for c in cores.values() for m in c.start_step(0.0)])
+    for c in cores.values():
+        assert c.next_deadline() is None      # everyone heard: nothing to wait for
+        c.finish_step()
+        c.take_events()
+    return sc, setup, cores
+
+
+def _deliver_except(cores, msgs, now: float, drop) -> None:
+    """In-memory delivery at time ``now`` of ``msgs`` and what they cause, except messages for
+    which ``drop(m)`` holds (a silent agent, a lost request)."""
+    pending = [m for m in msgs if not drop(m)]
+    while pending:
+        m = pending.pop(0)
+        for j in cores[m.sender].neighbours if isinstance(m, Output) else (m.target,):
+            if j in cores:
+                pending += [r for r in cores[j].receive(m, now).messages if not drop(r)]
+
+
+def test_a_silent_neighbour_is_dropped_exactly_at_its_barrier_deadline():
+    sc, _, cores = _cores_after_step_0()
+    silent = 3
+    others = {i: c for i, c in cores.items() if i != silent}
+    _deliver_except(others, [m for c in others.values() for m in c.start_step(1.0)], 1.0,
+                    lambda m: m.sender == silent or getattr(m, "target", None) == silent)
+    for i in sc.neighbours(silent):
+        core = cores[i]
+        # a gossip exchange with the silent agent times out first; then the barrier counts
+        gossip = core.next_deadline() if not core.published else None
+        if gossip is not None:
+            assert gossip == 1.0 + TIMEOUTS.gossip_s
+            _deliver_except(others, core.on_deadline(gossip), gossip, lambda m: False)
+            assert [e.kind for e in core.take_events()] == ["gossip_failed"]
+        assert core.waiting_for == {silent}
+        last = 0.0  # its last message: its output of step 0, heard at time 0
+        due = max(1.0 if gossip is None else gossip, last) + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
+        assert core.barrier_due(silent) == core.next_deadline() == due
+        assert core.on_deadline(due - EPS) == [] and core.take_events() == []
+        assert core.waiting_for == {silent} and not core.ready
+        assert core.on_deadline(due) == []   # it had published: nothing more to send
+        events = core.take_events()
+        assert [e.kind for e in events] == ["barrier_timeout", "neighbour_lost"]
+        assert events[0].detail["missing"] == [silent] and events[0].detail["phase"] == "step"
+        assert events[1].detail == {"neighbour": silent}
+        assert silent not in core.live and core.ready and core.next_deadline() is None
+    # the others did not wait for it; nobody waits for anything now
+    assert all(c.ready for c in others.values())
+
+
+def test_a_late_message_moves_the_barrier_deadline():
+    """The deadline counts from the last sign of life: a neighbour that is itself waiting (it
+    sent its gossip request, or its token reappeared) gets the whole time-out again."""
+    sc, setup, cores = _cores_after_step_0()
+    i = next(i for i in cores if i != setup.schedule.active(1) + 1)  # publishes at once
+    core, j = cores[i], sc.neighbours(i)[0]
+    core.start_step(1.0)
+    assert core.published
+    first = core.barrier_due(j)
+    assert first == 1.0 + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
+    core.heard(j, 1.003)
+    assert core.barrier_due(j) == 1.003 + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
+    assert core.on_deadline(first) == [] and j in core.waiting_for
+
+
+def test_the_gossip_reply_time_out_publishes_uncommitted_and_says_why():
+    sc, setup, cores = _cores_after_step_0()
+    active = setup.schedule.active(1) + 1
+    msgs = {i: c.start_step(1.0) for i, c in cores.items()}
+    (request,) = [m for m in msgs[active] if isinstance(m, GossipRequest)]
+    partner = request.target
+    # the request is lost: the partner never sees it, the active agent waits for the reply
+    _deliver_except(cores, [m for ms in msgs.values() for m in ms if m is not request], 1.0, lambda m: False)
+    core = cores[active]
+    due = 1.0 + TIMEOUTS.gossip_s
+    assert core.next_deadline() == due and not core.published
+    assert core.on_deadline(due - EPS) == [] and core.take_events() == []
+    (out,) = core.on_deadline(due)
+    assert isinstance(out, Output) and out.partner is None and out.t == 1
+    (event,) = core.take_events()
+    assert event.kind == "gossip_failed" and event.t == 1
+    assert event.detail["partner"] == partner and event.detail["reason"] == "time-out"
+    _deliver_except(cores, [out], due, lambda m: False)
+    # the reply that comes after all is refused, with its reason
+    late = GossipReply(sender=partner, target=active, t=1, zeta=(0.0, 0.0), y=(0.0, 0.0))
+    got = core.receive(late, due + 0.001)
+    assert got.messages == [] and got.refusal == "unexpected gossip reply"
+    assert [e.kind for e in core.take_events()] == ["bad_message"]
+    records = {i: c.finish_step() for i, c in cores.items() if c.ready}
+    assert set(records) == set(cores)
+    assert records[active].partner is None and records[partner].partner is None  # applied by neither
+
+
+def test_losing_the_partner_gives_the_exchange_up():
+    sc, setup, cores = _cores_after_step_0()
+    active = setup.schedule.active(1) + 1
+    core = cores[active]
+    (request,) = core.start_step(1.0)
+    assert isinstance(request, GossipRequest)
+    (out,) = core.neighbour_lost(request.target, 1.5)
+    assert out.partner is None
+    assert [(e.kind, e.detail.get("reason")) for e in core.take_events()] == \
+        [("neighbour_lost", None), ("gossip_failed", "partner lost")]
+
+
+def test_without_time_outs_there_are_no_deadlines_and_the_counts_are_the_cores():
+    sc = scenario.load("case_study").with_run(steps=2)
+    result = sim.simulate(sc)
+    # 4 outputs per step; one request at step 1 (step 0 has no active agent)
+    assert result.messages == {"published": 8, "gossip": 1, "rejected": 0}
+    core = AgentCore(sc, 1, Setup.of(sc))
+    core.start_step()
+    assert core.waiting_for and core.next_deadline() is None and core.on_deadline(1e9) == []
