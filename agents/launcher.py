@@ -330,6 +330,7 @@ def report_text(run_dir: Path) -> tuple[str, list[str]]:
         ("system spec phi_s (centroid eta)", system),
         (f"certificate (gamma_min = {sc.gamma_min:g})", certificate),
         ("fallbacks", str(s["fallbacks"])),
+        ("gossip given up", str(sum(e.kind == "gossip_failed" for e in log.events))),
         ("messages", msg),
         ("lost agents", ", ".join(f"{x['agent']} (seen by {x['seen_by']} at t = {x['t']})" for x in lost) or "none"),
         ("wall time", f"{wall:.1f} s" if isinstance(wall, (int, float)) else "n/a"),

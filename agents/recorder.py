@@ -307,7 +307,7 @@ class Recorder:
                 self._ends[item.agent] = dict(item.detail)
                 self._gone_due.pop(item.agent, None)
         self._writer.append_event(item)
-        if item.kind in ("neighbour_lost", "barrier_timeout", "fallback"):
+        if item.kind in ("neighbour_lost", "barrier_timeout", "gossip_failed", "fallback"):
             log.info("recorder of run %s: %s of agent %d at step %d: %s", self.run_id, item.kind,
                      item.agent, item.t, item.detail)
         if self.on_event is not None:

@@ -202,3 +202,25 @@ def test_write_summary(tmp_path):
         write_summary(tmp_path, {"x": math.nan})
     assert json.loads(path.read_text())["b"] == 1
     assert [p.name for p in tmp_path.iterdir()] == [runlog.SUMMARY_FILE]
+
+
+def test_a_given_up_exchange_is_logged_and_counted_in_the_report(tmp_path):
+    """A ``gossip_failed`` event passes the validator, survives the log and the report counts it."""
+    from agents.launcher import report_text
+    from dpmtl_core import scenario, sim
+
+    sc = scenario.load("case_study").with_run(steps=2)
+    result = sim.simulate(sc)
+    run = tmp_path / "r"
+    w = RunLogWriter(run, ctx=ProtocolContext.for_scenario(sc), seed=sc.seed, scenario=sc.resolved(),
+                     noise=sc.noise, transport="inproc")
+    given_up = Event("gossip_failed", 1, 1, {"partner": 2, "reason": "time-out", "waited_s": 0.002})
+    for r in result.records:
+        w.append_step(r)
+    w.append_event(given_up)
+    w.close()
+    log = read_run(run)
+    assert same(log.events, [given_up])
+    table, _ = report_text(run)
+    (line,) = [x for x in table.splitlines() if x.startswith("gossip given up")]
+    assert line.split()[-1] == "1"
