@@ -81,9 +81,9 @@ their step.
   as lost for the rest of the run, exactly as if their tokens had gone: the run goes on without
   them, even if they come back later. This deadline is the core's (``core.next_deadline()``,
   ``core.on_deadline(now)``, DESIGN D11): the loop only waits on its queue until then and hands
-  the core the monotonic clock's ``now`` with every event. At the start the rule is simpler: neighbours that are not
-  alive ``barrier_timeout`` seconds after this agent declared its token are lost from step 0 on
-  (a ``barrier_timeout`` event with ``"phase": "start"``).
+  the core the monotonic clock's ``now`` with every event. At the start the rule is simpler:
+  neighbours that are not alive ``barrier_timeout`` seconds after this agent declared its token
+  are lost from step 0 on (a ``barrier_timeout`` event with ``"phase": "start"``).
 * A gossip exchange that gets no accepted reply within ``gossip_timeout`` (default: half the
   barrier time-out) is abandoned: the agent publishes its output without a partner and records a
   ``gossip_failed`` event (also when the partner is lost, or the get never ends: the core's
@@ -94,8 +94,8 @@ their step.
 
 **Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
 counts (``core.counts``: ``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming
-messages) and
-returns 0. The session is closed in ``finally`` on every path; held queries are dropped first.
+messages) and returns 0. The session is closed in ``finally`` on every path; held queries are
+dropped first.
 
 **Determinism.** The core's result for a step does not depend on the order of that step's
 messages, and the noise and the gossip schedule come from the scenario seed, so the records are
