@@ -210,7 +210,8 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         setup, source, rejected = got
         # The core before the token (the controller takes a moment): the agent shows up alive
         # only when it can compute.
-        core = AgentCore(scenario, agent_id, setup, timeouts=runtime_timeouts(scenario, barrier_timeout, gossip_timeout))
+        timeouts = runtime_timeouts(scenario, barrier_timeout, gossip_timeout)
+        core = AgentCore(scenario, agent_id, setup, timeouts=timeouts)
         for reason in rejected:
             core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
         info = {"setup": source, "setup_digest": setup.digest()}
@@ -528,7 +529,8 @@ class _Runtime:
         got = self.core.receive(msg, time.monotonic())
         self.send(got.messages)
         self.flush_events()
-        if slot in self.held and (got.refusal is not None or msg.t <= self.core.t):  # not answered now, and never will be
+        # not answered now, and never will be
+        if slot in self.held and (got.refusal is not None or msg.t <= self.core.t):
             self.refuse(self.held.pop(slot), got.refusal or "request not accepted")
 
     def on_reply(self, t: int, target: int, reply: zenoh.Reply) -> None:
