@@ -93,6 +93,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--setup", choices=("served", "compute"), default="served",
                    help="served: use the gossip design and error bound the recorder serves (default); "
                         "compute: compute them here and stop if they differ from the served ones")
+    p.add_argument("--strategy", choices=("lp-first", "baseline"), default="lp-first",  # controller.STRATEGIES
+                   help="how the controller solves a step (default lp-first; baseline: a MILP every round, for the bench)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr (default INFO)")
     return p
@@ -143,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
                                credentials=args.credentials, lease_ms=lease_ms, setup_mode=args.setup,
-                               **kwargs)
+                               strategy=args.strategy, **kwargs)
     except KeyboardInterrupt:
         return 130
 

@@ -149,7 +149,7 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
               lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
               barrier_timeout: float = DEFAULT_BARRIER_TIMEOUT_S,
               gossip_timeout: float | None = None,
-              setup_mode: str = "served") -> int:
+              setup_mode: str = "served", strategy: str = "lp-first") -> int:
     """Run agent ``agent_id`` of ``scenario`` (its ``steps`` and ``seed`` already applied) in run
     ``run_id`` as a client of the router at ``connect``; return the exit status (0: all steps done).
 
@@ -157,7 +157,8 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
     (``connect`` and ``lease_ms`` still override its endpoint and lease). ``credentials``: the
     agent's credential file in the secure profile (:mod:`agents.security`). ``barrier_timeout``
     (s): see the module docstring; ``gossip_timeout`` (s) defaults to half of it.
-    ``setup_mode``: ``"served"`` or ``"compute"`` (see the module docstring).
+    ``setup_mode``: ``"served"`` or ``"compute"`` (see the module docstring). ``strategy``: the
+    controller's (:data:`dpmtl_core.controller.STRATEGIES`).
     """
     if not 1 <= agent_id <= scenario.n:
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
@@ -191,7 +192,7 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         # The core before the token (the controller takes a moment): the agent shows up alive
         # only when it can compute.
         timeouts = runtime_timeouts(scenario, barrier_timeout, gossip_timeout)
-        core = AgentCore(scenario, agent_id, setup, timeouts=timeouts)
+        core = AgentCore(scenario, agent_id, setup, timeouts=timeouts, strategy=strategy)
         for reason in rejected:
             core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
         info = {"setup": source, "setup_digest": setup.digest()}

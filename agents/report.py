@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, Stopped, err
+from dpmtl_core.metrics import percentile
 from dpmtl_core.scenario import ScenarioError
 
 
@@ -107,14 +108,6 @@ def _yes(x: Any) -> str:
     return "n/a" if x is None else ("yes" if x else "NO")
 
 
-def _percentile(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    import numpy as np
-
-    return float(np.percentile(np.array(values, dtype=float), q))
-
-
 def _columns(rows: list[list[str]], right: Sequence[bool]) -> list[str]:
     widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
     out = []
@@ -175,7 +168,7 @@ def report_text(run_dir: Path) -> tuple[str, list[str]]:
         row += [_fmt(e) for e in err]
         if is_case_study:
             row.append(_fmt(PAPER_ESTIMATION_ERROR.get(a.id), 1))
-        row += [_fmt(_percentile(solve, 50), 1), _fmt(_percentile(solve, 95), 1)]
+        row += [_fmt(percentile(solve, 50), 1), _fmt(percentile(solve, 95), 1)]
         rows.append(row)
     right = [True, False, True] + [True] * sc.dim + ([True] if is_case_study else []) + [True, True]
     lines += _columns(rows, right)

@@ -1,4 +1,4 @@
-"""``python -m benchmarks [--quick] [--out FILE]`` (``python launch.py bench``): how fast the controller and the runtime are.
+"""``python -m benchmarks [--quick] [--out FILE] [--strategy S]`` (``python launch.py bench``): how fast the controller and the runtime are.
 
 Prints a table on stdout (progress on stderr) and writes the figures as JSON to ``FILE``
 (default ``runs/bench-<UTC time>.json``). ``--quick`` is a smoke run of every section with tiny
@@ -12,10 +12,14 @@ Sections (the JSON keys):
     The case study (``case_study``) in process: agent 1's per-step Diff-MILP solve time (median,
     p95, max; ``make_step``, lazy tangent cuts included) and every agent's, the MILP size
     (``rows`` before lazy cuts, ``rows_after_cuts`` at the end of the replay), and build once and
-    update in place against rebuilding every step: agent 1's recorded inputs of the first
+    update in place against rebuilding every step: agent 1's recorded step problems of the first
     ``replay_steps`` steps replayed both ways (``update_ms``, ``rebuild_ms`` = build + solve,
-    their median ratio). ``replay_matches_run`` checks that the in-place replay applied the
-    recorded inputs.
+    their median ratio). ``strategies``: every recorded step problem of agent 1 solved by a fresh
+    controller of each strategy (``lp-first``, the default, and ``baseline``, a MILP from scratch
+    every round of cuts), one after the other on each step, so both meet the same steps and the
+    same load: solve and step times, MILP solves, ``ratio_median`` and ``ratio_total``
+    (baseline / lp-first), ``same_optimum_steps`` (same attempt, costs within N h²/4 plus both
+    MIP gaps) and ``lp_first_replay_matches_run`` (the replay applied the run's inputs).
 ``baseline``
     Side by side with ``benchmarks.baseline_cvxpy`` (the textbook encoding built with cvxpy and
     solved by HiGHS through cvxpy) on the same per-step problem, at the steps in ``rows[*].t``
@@ -31,7 +35,15 @@ Sections (the JSON keys):
     The case study, ``steps`` steps, in process and over Zenoh (embedded router, recorder in this
     process, one OS process per agent): total wall time (process start-up included), time to the
     first completed step and per step after it, their ratios, and whether both transports gave
-    the same records (DESIGN D1).
+    the same records (DESIGN D1); ``launch_py_wall_s``: ``python launch.py --steps N`` timed as a
+    user runs it (launcher start-up, router, agent processes, report and plots).
+``startup``
+    An agent process from start to ready for step 0 (:mod:`benchmarks.startup`), median of
+    ``repeats``: handed the launcher's setup (``served_s``) and computing its own
+    (``--setup compute``, ``compute_s``), and their ratio.
+``gossip``
+    Boyd's SDP for a grid (8×8: 64 agents) with the default solver and with SCS through cvxpy,
+    wall and CPU seconds, their ratios and both λ2 (``same_lambda2``: within 1e-7).
 ``controller_vs_n``
     The controller alone against n (generated ``swarm`` on a ring, agent 1 at t = 0) with
     ``others = "cooperative"`` and ``"zero"``: rows, columns, binaries, build ms, first solve
@@ -77,6 +89,7 @@ import numpy as np
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
 from benchmarks import baseline_cvxpy
+from dpmtl_core.metrics import spread
 
 SCHEMA = "dpmtl-bench/1"
 #: The directory that holds this package (the working directory of the bench's child processes).
@@ -127,12 +140,8 @@ def _log(msg: str) -> None:
 
 def stats(values: Sequence[float]) -> dict[str, float]:
     """Median, 95th percentile and maximum (ms or s, as given)."""
-    a = np.asarray(list(values), dtype=float)
-    a = a[np.isfinite(a)]
-    if not a.size:
-        return {"median": 0.0, "p95": 0.0, "max": 0.0, "count": 0}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
-            "count": int(a.size)}
+    a = [float(v) for v in values if math.isfinite(v)]
+    return {**{k: v or 0.0 for k, v in spread(a).items()}, "count": len(a)}
 
 
 # -------------------------------------------------------------------------- in process
@@ -415,7 +424,8 @@ class _MemorySampler(threading.Thread):
         self.join()
 
 
-def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> dict[str, Any]:
+def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
+                   strategy: str = "lp-first") -> dict[str, Any]:
     """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
     (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
     memory and exit statuses."""
@@ -433,7 +443,7 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float) -> di
                        on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
         start = time.perf_counter()
         for a in sc.agents:
-            cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed)
+            cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed) + ["--strategy", strategy]
             cmd += ["--barrier-timeout", str(BARRIER_TIMEOUT_S), "--log-level", "WARNING"]
             children.start(a.id, cmd, workdir / f"{run_id}-agent{a.id}.log")
         sampler = _MemorySampler({i: p.pid for i, p in children.procs.items()})
@@ -471,9 +481,12 @@ def _per_step_s(step_ends: list[float]) -> float:
 
 
 def end_to_end_section(inproc: dict[str, Any], sizes: Sizes, workdir: Path) -> dict[str, Any]:
+    """Section ``end_to_end``: the in-process run against the same run over Zenoh (the same
+    strategy), wall times, per step, and whether the records are identical."""
     sc = inproc["scenario"]
     _log(f"end to end: the case study over Zenoh, {sc.steps} steps")
-    net = run_over_zenoh(sc, "case_study", workdir, max(sizes.run_timeout_s, 120.0 + 5.0 * sc.steps))
+    net = run_over_zenoh(sc, "case_study", workdir, max(sizes.run_timeout_s, 120.0 + 5.0 * sc.steps),
+                         inproc["strategy"])
     if not net["finished"]:
         raise RuntimeError(f"the case study over Zenoh did not finish: exit statuses {net['codes']}; "
                            f"logs in {workdir}")
@@ -492,7 +505,8 @@ def end_to_end_section(inproc: dict[str, Any], sizes: Sizes, workdir: Path) -> d
     }
 
 
-def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path) -> dict[str, Any]:
+def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path,
+              strategy: str = "lp-first") -> dict[str, Any]:
     """One ``swarm`` run over Zenoh (see the module docstring)."""
     from dpmtl_core import gossip, scenario
     from dpmtl_core.agent_core import Setup
@@ -511,7 +525,7 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path)
         setup = Setup.of(sc)
         ctrl = make_controller(sc, 1, setup.design.V, setup.rho)
     _log(f"scale: {sc.name} ({sc.n} processes, {sc.steps} steps, others = {sc.others})")
-    net = run_over_zenoh(sc, str(path), workdir, sizes.run_timeout_s)
+    net = run_over_zenoh(sc, str(path), workdir, sizes.run_timeout_s, strategy)
     recs = net["records"]
     steps_done = len(net["step_ends"])
     per_agent = {}
@@ -612,6 +626,18 @@ def table(res: dict[str, Any]) -> list[str]:
     ])
     lines.append(f"Zenoh / in process: wall {e['wall_ratio']:.2f}, per step {e['per_step_ratio']:.2f}; "
                  f"same records: {_fmt(e['records_identical'])}")
+    lines.append(f"python launch.py --steps {e['launch_py_steps']} (as a user runs it: start-up, router, "
+                 f"four agent processes, report and plots): {e['launch_py_wall_s']:.1f} s")
+    st, g = res["startup"], res["gossip"]
+    lines += ["", "3b. Agent start-up and the gossip design"]
+    lines += _grid(["", "new", "old", "old / new"], [
+        [f"agent process start to ready for step 0, s (median of {st['repeats']}; old: --setup compute)",
+         st["served_s"], st["compute_s"], st["ratio"]],
+        [f"gossip SDP, {g['graph']} ({g['n']} agents), s (median of {g['repeats']}; new {g['new_solver']}, "
+         f"old {g['old_solver']} through cvxpy)", g["new_s"], g["old_s"], g["ratio"]],
+        ["  the same, CPU s", g["new_cpu_s"], g["old_cpu_s"], g["cpu_ratio"]],
+    ])
+    lines.append(f"lambda2 new {g['lambda2_new']:.10f}, old {g['lambda2_old']:.10f}: same {_fmt(g['same_lambda2'])}")
     lines += ["", "4a. The controller against n (swarm ring, agent 1, t = 0)"]
     lines += _grid(["n", "others", "rows", "cols", "binaries", "build ms", "first solve ms", "re-solve ms", "complete"],
                    [[r["n"], r["others"], r["rows"], r["cols"], r["binaries"], r["build_ms"], r["solve_ms"],
@@ -675,20 +701,20 @@ def launch_py_s(steps: int, workdir: Path) -> float:
     included) as a user runs it, for ``steps`` steps."""
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "launch.py", "--steps", str(steps), "--out", str(workdir / "launch")],
-                          cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True)
+                          cwd=SOURCE_ROOT, stdin=subprocess.DEVNULL, capture_output=True, text=True)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
         raise RuntimeError(f"python launch.py failed ({proc.returncode}): {proc.stderr[-2000:]}")
     return wall
 
 
-def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
+def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> dict[str, Any]:
     """Every section; returns the JSON-able result."""
     start = time.perf_counter()
     load0 = list(os.getloadavg())
     _log(f"case study in process, {sizes.case_steps} steps")
     with StdoutToStderr():
-        inproc = case_study_inproc(sizes.case_steps)
+        inproc = case_study_inproc(sizes.case_steps, strategy)
         _log("controller: update in place against rebuild, and the cvxpy baseline")
         controller, baseline = controller_section(inproc, sizes)
     e2e = end_to_end_section(inproc, sizes, workdir)
@@ -700,9 +726,9 @@ def run(sizes: Sizes, mode: str, workdir: Path) -> dict[str, Any]:
     _log("gossip SDP")
     gossip = gossip_section(sizes)
     sweep = controller_vs_n(sizes)
-    scale = [scale_row(g, n, r, sizes, workdir) for g, n, r in sizes.scale]
+    scale = [scale_row(g, n, r, sizes, workdir, strategy) for g, n, r in sizes.scale]
     return {
-        "schema": SCHEMA, "mode": mode,
+        "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": {"cpus": os.cpu_count() or 0, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
                     "platform": platform.platform(), "versions": _versions()},
@@ -730,22 +756,26 @@ def check_finite(obj: Any, where: str = "") -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="dpmtl bench",
-        description="Measure the controller, the cvxpy baseline, the runtime over Zenoh and swarms of up to "
-                    "32 agents: a table on stdout, every figure as JSON. The full run takes about 25 minutes "
-                    "on 2 cores; --quick under 2.")
+        description="Measure the controller (its two solve strategies side by side), the cvxpy baseline, "
+                    "the runtime over Zenoh, agent start-up, the gossip SDP and swarms of up to 32 agents: a "
+                    "table on stdout, every figure as JSON. --quick runs every section at tiny sizes.")
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every section")
     parser.add_argument("--out", type=Path, metavar="FILE",
                         help="where to write the JSON (default: runs/bench-<UTC time>.json)")
+    parser.add_argument("--strategy", choices=("lp-first", "baseline"), default="lp-first",
+                        help="the controller's strategy in the end-to-end and scale runs (default lp-first; "
+                             "section 1b always runs both on the same steps)")
     args = parser.parse_args(argv)
     out = args.out or Path("runs") / f"bench-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}.json"
     mode = "quick" if args.quick else "full"
     workdir = Path(tempfile.mkdtemp(prefix="dpmtl-bench-"))
     try:
-        res = run(QUICK if args.quick else FULL, mode, workdir)
+        res = run(QUICK if args.quick else FULL, mode, workdir, args.strategy)
     except Exception as e:
         print(f"dpmtl bench: failed: {type(e).__name__}: {e} (working files kept in {workdir})", file=sys.stderr)
         return 1
-    res["command"] = "python launch.py bench" + (" --quick" if args.quick else "") + f" --out {out}"
+    res["command"] = ("python launch.py bench" + (" --quick" if args.quick else "")
+                      + (f" --strategy {args.strategy}" if args.strategy != "lp-first" else "") + f" --out {out}")
     bad = check_finite(res)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, sort_keys=False) + "\n", encoding="utf-8")

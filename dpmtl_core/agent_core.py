@@ -58,7 +58,6 @@ from dpmtl_core.estimation import AgentEstimator
 from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 
-NO_AGENT = 0  # the "active" field of step 0, when nobody gossips
 #: The message counts an agent keeps (:attr:`AgentCore.counts`).
 MESSAGE_COUNTS = ("published", "gossip", "rejected")
 
@@ -477,7 +476,7 @@ class AgentCore:
             self._events.append(Event("fallback", self.id, t, {"reason": plan.fallback}))
         record = StepRecord(
             t=t, agent=self.id, s=_tup(self.s), u=_tup(plan.u), y=_tup(self.y), zeta=_tup(est.zeta),
-            estimate=_tup(est.z), active=self.schedule.active(t) + 1 if t >= 1 else NO_AGENT, partner=partner,
+            estimate=_tup(est.z), active=self.schedule.active(t) + 1 if t >= 1 else gossip.NO_AGENT, partner=partner,
             rho=_tup(self.rho[t]), certified=plan.certified, confidence=plan.confidence,
             robustness=plan.robustness, milp_status=plan.status, fallback=plan.fallback,
             objective=plan.objective, solve_ms=plan.solve_ms)

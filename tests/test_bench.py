@@ -48,7 +48,11 @@ STATS = {"median", "p95", "max", "count"}
 def test_quick_bench_writes_a_table_of_finite_figures(quick):
     res, stdout = quick
     assert res["schema"] == bench.SCHEMA and res["mode"] == "quick"
-    assert set(res) >= {"machine", "controller", "baseline", "end_to_end", "controller_vs_n", "scale", "wall_s", "command"}
+    assert set(res) >= {"machine", "controller", "baseline", "end_to_end", "startup", "gossip", "controller_vs_n",
+                        "scale", "wall_s", "command"}
+    assert res["strategy"] == "lp-first"
+    assert 0 < res["startup"]["served_s"] and 0 < res["startup"]["compute_s"]
+    assert res["gossip"]["same_lambda2"] and res["gossip"]["n"] == 9
     assert bench.check_finite(res) == []
 
     c = res["controller"]
@@ -71,7 +75,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
 
     e = res["end_to_end"]
     assert e["steps"] == bench.QUICK.case_steps and e["records_identical"]
-    assert e["inproc_wall_s"] > 0 and e["zenoh_wall_s"] > 0
+    assert e["inproc_wall_s"] > 0 and e["zenoh_wall_s"] > 0 and e["launch_py_wall_s"] > 0
 
     sweep = res["controller_vs_n"]
     assert [(r["n"], r["others"]) for r in sweep] == [(n, o) for n in bench.QUICK.sweep_n for o in ("cooperative", "zero")]
@@ -87,7 +91,8 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
         assert r["complete"] and r["exit_ok"] and r["steps_done"] == bench.QUICK.scale_steps
         assert r["rss_mib"]["peak_median"] > 10          # read from /proc while the processes ran
         assert r["messages_per_step"]["outputs"] == r["n"]
-    for heading in ("1. Diff-MILP", "2. Against the cvxpy baseline", "3. case_study end to end",
+    for heading in ("1. Diff-MILP", "1b. The solve strategies", "2. Against the cvxpy baseline",
+                    "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh"):
         assert heading in stdout
 
