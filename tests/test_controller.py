@@ -165,11 +165,12 @@ def _meets_constraints(sc, agent: int, plan) -> list[str]:
 @pytest.mark.slow
 @pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2), ("swarm8", 3)])
 def test_plans_are_optimal_for_the_exact_milp(name, agent):
-    """Replayed steps (the first 60: the approach, the certificate's onset, the steady state):
-    the plan's cost equals the exact MILP's (every tangent cut of the grid, MIP gap 0) within the
-    tangent-cut bound N h²/4 plus HiGHS' MIP gap, the same attempt stands, and every plan meets
-    its constraints."""
-    steps = 30 if name == "swarm8" else 60
+    """Replayed steps (the shipped scenarios' first 60: the approach, the certificate's onset,
+    the steady state; agent 4's first 25, where a certified attempt is infeasible; the 8-ring's
+    first 20, whose approach needs the MILP): the plan's cost equals the exact MILP's (every
+    tangent cut of the grid, MIP gap 0) within the tangent-cut bound N h²/4 plus HiGHS' MIP gap,
+    the same attempt stands, and every plan meets its constraints."""
+    steps = 20 if name == "swarm8" else 25 if agent == 4 else 60   # the extras run shorter
     result, plans = _run_problems(name, steps, agent)
     sc = result.scenario
     setup = Setup.of(sc)
@@ -180,7 +181,9 @@ def test_plans_are_optimal_for_the_exact_milp(name, agent):
     cut_bound = planned * 2 * sc.horizon * sc.dim * h * h / 4
     assert len(plans) == steps and not plans[0].certified
     if name == "case_study":   # the certificate's onset is among the replayed steps
-        assert 0 < result.summary["certified_from_step"] < 60
+        assert 0 < result.summary["certified_from_step"] < steps
+    if agent == 4:             # a certified attempt that is infeasible, so the next one stands
+        assert any(pl.attempt == 1 for pl in plans)
     if name == "swarm8":       # the approach needs the MILP, the rest is closed by LPs
         assert any(pl.milp_solves for pl in plans) and not all(pl.milp_solves for pl in plans)
     for plan in plans:

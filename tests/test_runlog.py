@@ -206,7 +206,7 @@ def test_write_summary(tmp_path):
 
 def test_a_given_up_exchange_is_logged_and_counted_in_the_report(tmp_path):
     """A ``gossip_failed`` event passes the validator, survives the log and the report counts it."""
-    from agents.launcher import report_text
+    from agents.report import report_text
     from dpmtl_core import scenario, sim
 
     sc = scenario.load("case_study").with_run(steps=2)
