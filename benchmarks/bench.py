@@ -239,7 +239,7 @@ def controller_section(run: dict[str, Any], sizes: Sizes) -> tuple[dict[str, Any
     controller = {
         "scenario": sc.name, "agent": 1, "steps": sc.steps, "strategy": run["strategy"],
         "rows": fresh.num_rows, "cols": fresh.num_cols, "binaries": fresh.num_binaries,
-        "rows_after_cuts": int(kept.highs.milp.getNumRow() if hasattr(kept.highs, "milp") else kept.highs.getNumRow()),
+        "rows_after_cuts": kept.rows_now,
         "build_ms": float(np.median(builds)),
         "solve_ms": stats(own),
         "solve_ms_all_agents": stats([r.solve_ms for r in result.records]),
@@ -342,7 +342,7 @@ def sweep_point(n: int, others: str) -> None:
         warm = c.solve(problem)
         warm_ms = (time.perf_counter() - t0) * 1e3
     print(json.dumps({"solve_ms": cold_ms, "warm_solve_ms": warm_ms, "status": plan.status,
-                      "warm_status": warm.status, "rows_after_cuts": int(c.highs.milp.getNumRow()),
+                      "warm_status": warm.status, "rows_after_cuts": c.rows_now,
                       "objective": plan.objective}), flush=True)
 
 

@@ -256,6 +256,12 @@ class Controller:
         self._mip_abs_gap = float(milp.getOptionValue("mip_abs_gap")[1])
         return _Twin(milp, m.build(time_limit=None if self.exact else sc.time_limit_s, options=gap, relaxed=True))
 
+    @property
+    def rows_now(self) -> int:
+        """Rows in the model now: :attr:`num_rows` plus the tangent cuts added so far."""
+        milp = self.highs if self.strategy == "baseline" else self.highs.milp
+        return int(milp.getNumRow())
+
     def _reach_maps(self) -> None:
         """Precompute the step's reachable box (:meth:`_reach_box`): the unforced trajectory is
         linear in the initial values, ŝ_l[k] = a_l^k ŝ_l[0] and ζ̂[k] = V^k ζ̂[0] + G[k] ŝ[0] with

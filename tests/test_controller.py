@@ -220,3 +220,14 @@ def test_reach_box_holds_every_trajectory_and_is_attained():
                 if k < K:
                     nxt = a * x + b * sign[:, k] * umax
                     z, x = c.V @ z + nxt - x, nxt
+
+
+@pytest.mark.parametrize("strategy", ["lp-first", "baseline"])
+def test_rows_now_counts_the_lazy_cuts(strategy):
+    sc = scenario.load("case_study")
+    setup = Setup.of(sc)
+    c = make_controller(sc, 1, setup.design.V, setup.rho, strategy)
+    assert c.rows_now == c.num_rows
+    s_hat = np.array([a.initial for a in sc.agents])
+    c.make_step(0, s_hat[0], s_hat, s_hat)
+    assert c.rows_now > c.num_rows          # step 0 needs cuts beyond the initial nine per scalar
