@@ -52,7 +52,8 @@ Sections (the JSON keys):
     is then a lower bound).
 ``scale``
     ``swarm`` scenarios over Zenoh, one process per agent: per row n, graph and grid shape, the
-    controller mode, wall per step (after the first step) and start-up, per-agent solve ms,
+    controller mode, wall per step (after the first step, and over the second half of the steps,
+    once the agents have reached their goals) and start-up, per-agent solve ms,
     MILP size per agent, resident memory per agent process (peak VmHWM and last VmRSS from
     ``/proc/<pid>/status``, in MiB), messages per step, the gossip SDP time, and how many agent
     specs and whether the system spec were met (evaluated only when the run has ≥ H steps).
@@ -545,6 +546,7 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path,
         "exit_ok": all(c == 0 for c in net["codes"].values()),
         "wall_s": net["wall_s"], "startup_s": net["first_step_s"],
         "wall_per_step_ms": _per_step_s(net["step_ends"]) * 1e3,
+        "wall_per_step_rest_ms": _per_step_s(net["step_ends"][len(net["step_ends"]) // 2:]) * 1e3,
         "solve_ms": stats([r.solve_ms for r in recs]),
         "agent_median_solve_ms_max": float(max(np.median(v) for v in per_agent.values())) if per_agent else 0.0,
         "fallbacks": int(sum(r.fallback is not None for r in recs)),
@@ -643,9 +645,10 @@ def table(res: dict[str, Any]) -> list[str]:
                    [[r["n"], r["others"], r["rows"], r["cols"], r["binaries"], r["build_ms"], r["solve_ms"],
                      r["warm_solve_ms"], r["complete"]] for r in res["controller_vs_n"]])
     lines += ["", "4b. Scale over Zenoh, one process per agent"]
-    lines += _grid(["n", "graph", "others", "steps", "ms/step", "start s", "solve med", "solve p95", "rows", "cols",
+    lines += _grid(["n", "graph", "others", "steps", "ms/step", "2nd half", "start s", "solve med", "solve p95", "rows", "cols",
                     "bin", "MiB/agent", "msg/step", "SDP ms", "fallbacks", "specs", "done"],
-                   [[r["n"], r["shape"], r["others"], r["steps_done"], r["wall_per_step_ms"], r["startup_s"],
+                   [[r["n"], r["shape"], r["others"], r["steps_done"], r["wall_per_step_ms"],
+                     r["wall_per_step_rest_ms"], r["startup_s"],
                      r["solve_ms"]["median"], r["solve_ms"]["p95"], r["milp"]["rows"], r["milp"]["cols"],
                      r["milp"]["binaries"], r["rss_mib"]["peak_median"], r["messages_per_step"]["total"],
                      r["gossip_sdp_ms"], r["fallbacks"],

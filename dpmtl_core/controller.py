@@ -79,6 +79,13 @@ STRATEGIES = ("lp-first", "baseline")
 #: are exactly 0 or 1; this only absorbs round-off).
 _INTEGRALITY_TOL = 1e-9
 
+#: HiGHS options of the ``"lp-first"`` MILP. These models are small (tens of binaries) with
+#: weak big-M relaxations, and the sub-MIP and feasibility-jump heuristics cost more than the
+#: branching they save: on the 32-agent swarm's first steps they are half of a MILP solve
+#: (README, "Speed and scale"). Options change how fast HiGHS proves an optimum, not what it is.
+_MILP_OPTIONS = {"mip_heuristic_run_rins": False, "mip_heuristic_run_rens": False,
+                 "mip_heuristic_run_feasibility_jump": False}
+
 
 @dataclass(frozen=True)
 class Attempt:
@@ -199,6 +206,7 @@ class Controller:
         self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last H − 1 steps
         self._offsets_at: tuple[int, dict] = (-1, {})    # the offsets of one step, computed once
         self._possible: dict[frozenset, bool] = {}        # _certifiable by pattern
+        self._last_guess = 0                              # see _truth_fixed
         self.highs = self._build()
 
     # -- model ------------------------------------------------------------------------------
@@ -248,13 +256,14 @@ class Controller:
         self._shift = (pairs[:, 0].copy(), pairs[:, 1].copy())   # leaf binary at j ← its value at j + 1
         self.num_rows, self.num_cols = m.num_rows, m.num_cols
         self.num_binaries = int(self._binaries.size)
-        gap = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0} if self.exact else None
-        milp = m.build(time_limit=None if self.exact else sc.time_limit_s, options=gap)
+        gap = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0} if self.exact else {}
+        limit = None if self.exact else sc.time_limit_s
         if self.strategy == "baseline":
-            return milp
+            return m.build(time_limit=limit, options=gap)
+        milp = m.build(time_limit=limit, options={**_MILP_OPTIONS, **gap})
         self._mip_rel_gap = float(milp.getOptionValue("mip_rel_gap")[1])   # what HiGHS calls optimal
         self._mip_abs_gap = float(milp.getOptionValue("mip_abs_gap")[1])
-        return _Twin(milp, m.build(time_limit=None if self.exact else sc.time_limit_s, options=gap, relaxed=True))
+        return _Twin(milp, m.build(time_limit=limit, options=gap, relaxed=True))
 
     @property
     def rows_now(self) -> int:
@@ -480,7 +489,9 @@ class Controller:
             if result.status == "infeasible":
                 return result, solves              # the relaxation is infeasible: so is the MILP
             if result.status == "optimal" and not self._integral(result.x):
-                result = self._truth_fixed(result)
+                result, incumbent = self._truth_fixed(result)
+                if incumbent is not None and start is None:
+                    start = (np.arange(incumbent.size, dtype=np.int32), incumbent)
             if not (result.status == "optimal" and self._integral(result.x)):
                 start = start or self._shifted_start()
                 if start is not None:
@@ -521,31 +532,78 @@ class Controller:
         z = x[self._binaries]
         return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
 
-    def _truth_fixed(self, relaxed: encoding.SolveResult) -> encoding.SolveResult:
-        """The relaxation's optimum with its predicate indicators fixed to their truth values
-        on its signal (:meth:`FormulaEncoding.indicator_values`), re-solved as an LP: returned
-        when it is integral and its cost is the relaxation's within HiGHS' MIP gap (then it is
-        a MILP optimum: the relaxation's cost is a lower bound); else ``relaxed``."""
-        lp = self.highs.lp
-        parts = [enc.indicator_values(relaxed.x) for enc in (self._own, self._sys)]
+    def _truth_fixed(self, relaxed: encoding.SolveResult) -> tuple[encoding.SolveResult, np.ndarray | None]:
+        """A MILP optimum found by LPs alone, if one of a few integral guesses gives one; else
+        ``relaxed``; and the cheapest integral point the guesses found (a MIP start) or None. Each guess fixes binaries and re-solves the relaxation; it is accepted when
+        the result is integral and costs the relaxation's optimum within HiGHS' MIP gap (the
+        relaxation's cost is a lower bound, so it is then a MILP optimum). The guesses, in order:
+
+        1. the predicate indicators at their truth values on the relaxation's signal (the
+           encoding's completeness assignment, :meth:`FormulaEncoding.indicator_values`);
+        2. the same on the signal of the previous plan shifted by one step (its inputs from
+           j + 1, then zero): the receding horizon's own candidate, which meets the tasks
+           whenever the previous plan did, and costs nothing where the tangent-cut cost is flat
+           around u = 0 (|u| ≤ h/2), where agents at rest often plan such moves;
+        3. every binary rounded up from its relaxed value (an indicator at 1 only asks its
+           predicate to hold, which the relaxed signal nearly does);
+        4. the previous plan's binaries shifted by one step.
+
+        The guess that closed the last step closed this way is tried first (at rest, the same
+        one closes step after step).
+        """
+        def on_shifted_plan():
+            shifted = self._shifted_plan()
+            return None if shifted is None else self._truth_values(shifted)
+
+        b = self._binaries.astype(np.int32)
+        guesses = [lambda: self._truth_values(relaxed.x), on_shifted_plan,
+                   lambda: (b, np.ceil(relaxed.x[b] - _INTEGRALITY_TOL)), self._shifted_start]
+        first = self._last_guess     # the guess that closed the last such step goes first
+        best = None
+        for k in [first] + [k for k in range(len(guesses)) if k != first]:
+            guess = guesses[k]()
+            if guess is None or not guess[0].size:
+                continue
+            fixed = self._fixed_lp(*guess)
+            if fixed.status != "optimal" or not self._integral(fixed.x):
+                continue
+            if self._within_gap(fixed.objective, relaxed.objective):
+                self._last_guess = k
+                return dataclasses.replace(fixed, bound=relaxed.objective), None
+            if best is None or fixed.objective < best.objective:
+                best = fixed
+        return relaxed, None if best is None else best.x
+
+    def _truth_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The binary predicate indicators' truth values on the signal in ``x``."""
+        parts = [enc.indicator_values(x) for enc in (self._own, self._sys)]
         cols = np.concatenate([c for c, _ in parts])
         vals = np.concatenate([v for _, v in parts])
         keep = np.isin(cols, self._binaries)
-        cols, vals = cols[keep], vals[keep]
-        if not cols.size:
-            return relaxed
+        return cols[keep], vals[keep]
+
+    def _shifted_plan(self) -> np.ndarray | None:
+        """The relaxation's point with every planned input fixed to the previous solution's,
+        shifted by one step (zero at the end); None without a previous solution or if that
+        point is not feasible."""
+        if self._previous_x is None:
+            return None
+        u = self._previous_x[self._inputs]
+        shifted = np.concatenate([u[:, 1:], np.zeros_like(u[:, :1])], axis=1)
+        result = self._fixed_lp(self._inputs.ravel(), shifted.ravel())
+        return result.x if result.status == "optimal" else None
+
+    def _fixed_lp(self, cols: np.ndarray, vals: np.ndarray) -> encoding.SolveResult:
+        """The relaxation re-solved with columns ``cols`` fixed at ``vals`` (clipped to their
+        bounds); the bounds are restored after."""
+        lp, cols = self.highs.lp, np.asarray(cols, dtype=np.int32)
         _, _, _, lower, upper, _ = lp.getCols(cols.size, cols)
         vals = np.clip(vals, lower, upper)
         lp.changeColsBounds(cols.size, cols, vals, vals)
         try:
-            fixed = encoding.solve(lp)
+            return encoding.solve(lp)
         finally:
             lp.changeColsBounds(cols.size, cols, lower, upper)
-        if fixed.status != "optimal" or not self._integral(fixed.x):
-            return relaxed
-        if not self._within_gap(fixed.objective, relaxed.objective):
-            return relaxed
-        return dataclasses.replace(fixed, bound=relaxed.objective)
 
     def _shifted_start(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous solution's leaf binaries one step on (the value at signal index j + 1 as

@@ -840,15 +840,16 @@ def l1_cost(milp: MILP, cols: np.ndarray) -> np.ndarray:
 _EXACT = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
 
 
-def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int = 0) -> bool:
-    """Whether the encoding of ``formula`` at start ``t`` is feasible on the fixed float signal
-    (T, d): the signal is imposed as column bounds and HiGHS decides."""
+def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int | Iterable[int] = 0) -> bool:
+    """Whether the encoding of ``formula`` at start ``t`` (or at every start of a sequence, all
+    in one model) is feasible on the fixed float signal (T, d): the signal is imposed as column
+    bounds and HiGHS decides."""
     sig = np.asarray(signal, dtype=float)
     if sig.ndim != 2 or not np.isfinite(sig).all():
         raise ValueError(f"signal must be a finite array of shape (T, d), got shape {sig.shape}")
     milp = MILP()
     cols = milp.add_vars(sig.size, sig.ravel(), sig.ravel()).reshape(sig.shape)
-    encode(milp, formula, cols, [t], margin)
+    encode(milp, formula, cols, [t] if isinstance(t, int) else list(t), margin)
     result = milp.solve(options=_EXACT)
     if result.status in ("optimal", "infeasible"):
         return result.status == "optimal"

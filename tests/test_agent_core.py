@@ -158,7 +158,8 @@ BAD_SETUPS = [
 
 
 @pytest.mark.parametrize("path, value, field, words", BAD_SETUPS,
-                         ids=[f"{'.'.join(map(str, b[0]))}={b[1]!r}" for b in BAD_SETUPS])
+                         ids=[f"{'.'.join(map(str, b[0]))}=" + ("deleted" if b[1] is _DELETE else repr(b[1]))
+                              for b in BAD_SETUPS])
 def test_a_malformed_setup_is_refused_naming_the_field(case_setup, path, value, field, words):
     from dpmtl_core.agent_core import SetupError
 

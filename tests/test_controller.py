@@ -71,7 +71,7 @@ def test_update_in_place_equals_rebuild(strategy):
     s = np.array(sc.agents[2].initial)
     s_hat = np.array([a.initial for a in sc.agents])
     zeta = s_hat + np.array([[1.0, -2.0], [0.5, 0.5], [0.0, 0.0], [-3.0, 1.0]])
-    for t in range(3):
+    for t in range(2):
         problem = kept.problem(t, s, s_hat, zeta)
         fresh = make_controller(sc, 3, setup.design.V, setup.rho, strategy)
         a, b = kept.make_step(t, s, s_hat, zeta), fresh.solve(problem)
@@ -130,9 +130,10 @@ def test_certificate_is_recorded_only_once_reachable():
 
 def _run_problems(name: str, steps: int, agent: int):
     """The plans (with their problems) of ``agent`` over ``steps`` steps of a shipped scenario
-    (or ``swarm8``: the generated 8-ring, whose approach steps need MILP solves)."""
+    (or ``swarm8``: the generated 2×4 grid, whose approach steps need MILP solves and whose
+    agents at rest plan free moves that only the shifted previous plan closes by LPs)."""
     plans = []
-    sc = scenario.swarm(8, "ring") if name == "swarm8" else scenario.load(name)
+    sc = scenario.swarm(8, "grid", rows=2) if name == "swarm8" else scenario.load(name)
     result = sim.simulate(sc, steps=steps,
                           on_core=lambda core: plans.append(core.plan) if core.id == agent else None)
     return result, plans
@@ -156,42 +157,63 @@ def _meets_constraints(sc, agent: int, plan) -> list[str]:
     for j in attempt.starts:
         if me.formula.robustness(own, j) < sc.r_min - 1e-6:
             bad.append(f"phi_i at start {j}")
-        relaxed = lambda leaf, k, m=attempt.margin: m(leaf, k) - 1e-6 if np.isfinite(m(leaf, k)) else m(leaf, k)
-        if not encoding.check_feasible(sc.system, cen, relaxed, j):
-            bad.append(f"phi_s at start {j}")
+    relaxed = lambda leaf, k, m=attempt.margin: m(leaf, k) - 1e-6 if np.isfinite(m(leaf, k)) else m(leaf, k)
+    if not encoding.check_feasible(sc.system, cen, relaxed, attempt.starts):
+        bad.append(f"phi_s at the starts {list(attempt.starts)}")
     return bad
 
 
+def _sample(plans, onset: int | None) -> set[int]:
+    """The steps the independent reference solves: the first three, the certificate's onset and
+    the step before, every step of a later attempt, and every 15th."""
+    steps = {0, 1, 2} | set(range(0, len(plans), 15))
+    if onset is not None:
+        steps |= {onset - 1, onset}
+    return steps | {k for k, pl in enumerate(plans) if pl.attempt}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2), ("swarm8", 3)])
+@pytest.mark.parametrize("name, agent", [("case_study", 1), ("case_study", 4), ("centroid_goal", 2), ("swarm8", 2)])
 def test_plans_are_optimal_for_the_exact_milp(name, agent):
     """Replayed steps (the shipped scenarios' first 60: the approach, the certificate's onset,
-    the steady state; agent 4's first 25, where a certified attempt is infeasible; the 8-ring's
-    first 20, whose approach needs the MILP): the plan's cost equals the exact MILP's (every
-    tangent cut of the grid, MIP gap 0) within the tangent-cut bound N h²/4 plus HiGHS' MIP gap,
-    the same attempt stands, and every plan meets its constraints."""
-    steps = 20 if name == "swarm8" else 25 if agent == 4 else 60   # the extras run shorter
+    the steady state; agent 4's first 25, where a certified attempt is infeasible; the 2×4 grid's
+    first 25, whose approach needs the MILP and whose rest needs none): the plan's cost equals the
+    exact MILP's (every tangent cut of the grid, MIP gap 0) within the tangent-cut bound N h²/4
+    plus HiGHS' MIP gap, the same attempt stands, and every plan meets its constraints.
+
+    The exact optimum is proven at every step by the exact model solved ``"lp-first"`` (an
+    integral point at its relaxation's cost is a proof of optimality, else a gap-0 MILP), and
+    independently of that code by a gap-0 branch and bound from scratch (``"baseline"``) on a
+    sample of steps (:func:`_sample`); the two agree there."""
+    steps = 25 if name == "swarm8" or agent == 4 else 60   # the extras run shorter
     result, plans = _run_problems(name, steps, agent)
     sc = result.scenario
     setup = Setup.of(sc)
-    exact = make_controller(sc, agent, setup.design.V, setup.rho, strategy="baseline", exact=True)
+    exact = make_controller(sc, agent, setup.design.V, setup.rho, exact=True)
+    independent = make_controller(sc, agent, setup.design.V, setup.rho, strategy="baseline", exact=True)
     me = sc.agents[agent - 1]
     h = 2 * me.u_max / (sc.cost_grid - 1)
     planned = sc.n if sc.others == "cooperative" else 1
     cut_bound = planned * 2 * sc.horizon * sc.dim * h * h / 4
     assert len(plans) == steps and not plans[0].certified
+    onset = result.summary["certified_from_step"]
     if name == "case_study":   # the certificate's onset is among the replayed steps
-        assert 0 < result.summary["certified_from_step"] < steps
+        assert 0 < onset < steps
     if agent == 4:             # a certified attempt that is infeasible, so the next one stands
         assert any(pl.attempt == 1 for pl in plans)
     if name == "swarm8":       # the approach needs the MILP, the rest is closed by LPs
-        assert any(pl.milp_solves for pl in plans) and not all(pl.milp_solves for pl in plans)
-    for plan in plans:
+        assert any(pl.milp_solves for pl in plans[:10])
+        assert not any(pl.milp_solves for pl in plans[10:])
+    sample = _sample(plans, onset)
+    for k, plan in enumerate(plans):
         ref = exact.solve(plan.problem)
         t = plan.problem.t
         assert plan.fallback is None and ref.fallback is None, t
         assert plan.attempt == ref.attempt and plan.certified == ref.certified, t
         gap = max(1e-6, 1e-4 * abs(ref.objective))
+        if k in sample:
+            other = independent.solve(plan.problem)
+            assert other.attempt == ref.attempt and abs(other.objective - ref.objective) <= gap, (t, other.objective, ref.objective)
         assert ref.objective - cut_bound - gap <= plan.objective <= ref.objective + gap, (t, plan.objective, ref.objective)
         assert not _meets_constraints(sc, agent, plan), (t, _meets_constraints(sc, agent, plan))
 

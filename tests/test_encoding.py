@@ -151,6 +151,15 @@ def test_feasible_iff_robustness_at_least_margin(case, margin):
     assert check_feasible(formula, signal, margin, t) == (rho >= margin)
 
 
+def test_several_starts_are_feasible_iff_each_is():
+    """check_feasible at a sequence of starts is one model that holds iff every start does."""
+    formula = parse("F[0,2] x >= 1")
+    signal = np.array([[0.0], [2.0], [0.0], [0.0], [0.0]])     # met from starts 0 and 1 only
+    assert [check_feasible(formula, signal, 0.5, t) for t in range(3)] == [True, True, False]
+    assert check_feasible(formula, signal, 0.5, [0, 1])
+    assert not check_feasible(formula, signal, 0.5, [0, 1, 2])
+
+
 @settings(max_examples=150, deadline=None)
 @given(formula_and_signal(with_regions=False))
 def test_feasible_iff_robustness_with_loose_bounds(case):
