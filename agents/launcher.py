@@ -100,7 +100,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Run a dpmtl scenario (by default the paper's four-agent case study) with one "
                     "process per agent over Zenoh, record it and report. "
                     f"'{PROG} report DIR' prints the table of a recorded run and redraws its plots; "
-                    f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale.",
+                    f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale; "
+                    f"'{PROG} audit [--help]' audits the privacy claim empirically.",
         epilog="exit status: 0 done, 1 failed, 2 bad command line or scenario, "
                "130 interrupted (Ctrl-C), 143 terminated (SIGTERM)")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -137,6 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return report.report(argv[1:])
     if argv and argv[0] == "bench":
         return bench(argv[1:])
+    if argv and argv[0] == "audit":
+        from agents import audit
+
+        return audit.main(argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     if args.listen and args.connect:

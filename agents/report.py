@@ -215,7 +215,22 @@ def report_text(run_dir: Path) -> tuple[str, list[str]]:
     ]
     width = max(len(k) for k, _ in facts)
     lines += [f"{k.ljust(width)}  {v}" for k, v in facts]
+    lines += [""] + privacy_lines(s["privacy"])
     return "\n".join(lines), notes
+
+
+def privacy_lines(section: dict[str, Any]) -> list[str]:
+    """The privacy block under the results table: one row per agent, the run's line, warnings."""
+    rows = [["agent", "mechanism", "Delta = |c| nu", "sigma", "epsilon", "delta", "covers"]]
+    for i, a in section["agents"].items():
+        rows.append([i, a["mechanism"], _fmt(a["sensitivity"], 4), _fmt(a["sigma"], 4), _fmt(a["epsilon"], 4),
+                     _fmt(a["delta"], 4), "outputs and zeta" if a["holds"] else "outputs only"])
+    lines = ["privacy (per agent, over the whole run; adjacency: two state trajectories of the agent "
+             "at l2 distance <= nu)"]
+    lines += _columns(rows, [True, False, True, True, True, True, False])
+    lines.append(f"privacy: {section['run']}")
+    lines += [f"warning: {w}" for w in section["warnings"]]
+    return lines
 
 
 def _draw(run_dir: Path) -> list[Path]:

@@ -45,9 +45,13 @@ How a step is solved (``strategy``):
   hot-started from the previous round's basis (a few simplex pivots when little changed). Its
   optimum is a lower bound on the MILP's, so when its binaries come out integral it *is* a MILP
   optimum (exact: no gap, no tolerance beyond HiGHS' feasibility tolerances), and when it is
-  infeasible so is the MILP. Only otherwise is the MILP solved, from the MIP start of the
-  previous plan shifted by one step. After the steps that reach the goal, the relaxation is
-  integral almost every time, and a step costs a few LP pivots instead of a MILP solve.
+  infeasible so is the MILP. When it is fractional, a few integral guesses (the indicators'
+  truth values on its signal or on the shifted previous plan's, rounded-up binaries; see
+  ``_truth_fixed``) are tried as LPs with those binaries fixed: one that is integral at the
+  relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, from the cheapest
+  integral point the guesses found (or the previous plan's binaries shifted by one step) as
+  MIP start. After the steps that reach the goal, a step costs a few LP pivots instead of a
+  MILP solve.
 * ``"baseline"``: every round is a MILP solved from scratch (the strategy before ``"lp-first"``,
   kept for the bench's side-by-side figures).
 

@@ -241,6 +241,9 @@ class ConsensusInput:
     The public filter runs in both modes (it is the agent's recorded "own estimate").
     Parameters are agent i's scalars: ``a``, ``b``, ``c``, ``sigma2`` (σ_i², output units²),
     ``q`` (state units²), ``prior_mean`` shape (d,), ``prior_var`` (per coordinate).
+    A ``prior_mean`` of shape (m, d) runs m independent copies at once (the privacy audit's
+    trials, :mod:`dpmtl_core.audit`): then every ``y``, ``true_state`` and result is (m, d), and
+    each row is the number one copy computes, bit for bit.
     """
 
     def __init__(
@@ -258,9 +261,10 @@ class ConsensusInput:
             raise ValueError(f"mode must be one of {', '.join(CONSENSUS_MODES)}, got {mode!r}")
         self._mode: str = mode
         prior = np.asarray(prior_mean, dtype=float)
-        if prior.ndim != 1:
-            raise ValueError(f"prior_mean must have shape (d,), got {prior.shape}")
-        self._filter = KalmanFilter(a, b, c, sigma2, q, prior[None, :], prior_var)
+        if prior.ndim not in (1, 2):
+            raise ValueError(f"prior_mean must have shape (d,) or (m, d), got {prior.shape}")
+        self._batch = prior.ndim == 2
+        self._filter = KalmanFilter(a, b, c, sigma2, q, prior if self._batch else prior[None, :], prior_var)
         self._steps = 0
 
     @property
@@ -270,8 +274,8 @@ class ConsensusInput:
 
     @property
     def public_estimate(self) -> FloatArray:
-        """Agent i's public estimate of its own state, shape (d,)."""
-        return self._filter.mean[0]
+        """Agent i's public estimate of its own state, shape (d,) (or (m, d))."""
+        return self._filter.mean if self._batch else self._filter.mean[0]
 
     @property
     def public_var(self) -> float:
@@ -285,16 +289,18 @@ class ConsensusInput:
         then updates. ``true_state`` s_i[t] is required in ``"true-state"`` mode and ignored in
         ``"public"`` mode.
         """
-        d = self._filter.d
-        y_row = finite_vector("y", y, d)[None, :]
+        m, d = self._filter.n, self._filter.d
+        y_rows = _rows("y", y, m, d) if self._batch else finite_vector("y", y, d)[None, :]
         if self._steps > 0:
             self._filter.predict(None)
-        self._filter.update(y_row, np.ones(1, dtype=bool))
+        self._filter.update(y_rows, np.ones(m, dtype=bool))
         self._steps += 1
         if self._mode == "public":
             return self.public_estimate
         if true_state is None:
             raise ValueError("true_state is required in consensus mode 'true-state'")
+        if self._batch:
+            return _rows("true_state", np.broadcast_to(true_state, (m, d)), m, d)
         return finite_vector("true_state", true_state, d)
 
 
@@ -313,16 +319,25 @@ def consensus_update(
     ζ_k[t] = ½(ζ_k[t−1] + ζ_l[t−1]) + z_k[t] − z_k[t−1] if k exchanged with l at t
     (``partner_zeta_prev`` = ζ_l[t−1]), else ζ_k[t] = ζ_k[t−1] + z_k[t] − z_k[t−1]
     (``partner_zeta_prev`` None). Start with ζ_k[0] = z_k[0]. Both sides of an exchange compute
-    the same average bit for bit (floating-point addition commutes).
+    the same average bit for bit (floating-point addition commutes). Arguments of shape (m, d)
+    (broadcast against each other) update m copies at once, each row as one copy would.
     """
     prev = np.asarray(zeta_prev, dtype=float)
-    if prev.ndim != 1:
-        raise ValueError(f"zeta_prev must have shape (d,), got {prev.shape}")
-    d = prev.shape[0]
-    base = finite_vector("zeta_prev", prev, d)
+    if prev.ndim not in (1, 2):
+        raise ValueError(f"zeta_prev must have shape (d,) or (m, d), got {prev.shape}")
+
+    def check(name: str, value: ArrayLike) -> FloatArray:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape[-1:] != prev.shape[-1:] or arr.ndim > 2:
+            raise ValueError(f"{name} must have shape {prev.shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite, got {arr}")
+        return arr
+
+    base = check("zeta_prev", prev)
     if partner_zeta_prev is not None:
-        base = 0.5 * (base + finite_vector("partner_zeta_prev", partner_zeta_prev, d))
-    return base + (finite_vector("z_now", z_now, d) - finite_vector("z_prev", z_prev, d))
+        base = 0.5 * (base + check("partner_zeta_prev", partner_zeta_prev))
+    return base + (check("z_now", z_now) - check("z_prev", z_prev))
 
 
 def gossip_round(

@@ -12,6 +12,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from dpmtl_core import privacy
 from dpmtl_core.messages import Event, StepRecord
 from dpmtl_core.scenario import Scenario
 
@@ -105,4 +106,5 @@ def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event]
         "messages": dict(messages or {"published": 0, "gossip": 0, "rejected": 0}),
         "lost_agents": lost,
         "wall_s": wall_s,
+        "privacy": privacy.report(scenario),
     }

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 from numbers import Integral, Real
 
 import numpy as np
@@ -161,3 +162,64 @@ class GaussianNoise:
     def draw(self) -> np.ndarray:
         """One sample v ∈ R^dim, independent of every earlier draw."""
         return self.rng.normal(0.0, self.sigma, size=self.dim)
+
+
+# -- the privacy report of a run ------------------------------------------------------------------
+
+_MECHANISM_NAMES = {"classic": "Gaussian, classic calibration (Le Ny & Pappas 2014)",
+                    "analytic": "Gaussian, analytic calibration (Balle & Wang 2018)"}
+
+
+def report(scenario: Any) -> dict[str, Any]:
+    """What a run of ``scenario`` guarantees about each agent's privacy, in plain JSON types: the
+    ``privacy`` section of the run summary (README, "Privacy").
+
+    Per agent: the mechanism, Δ = |c| ν, σ, (ε, δ), the adjacency relation in words, the
+    consensus input and the noise source; ``run``: one line for the whole run; ``warnings``: one
+    line for each way the guarantee is void or weak (``true-state`` consensus input, ``seeded``
+    noise, δ ≥ 1/T).
+    """
+    T = scenario.steps
+    agents, warnings = {}, []
+    public = scenario.consensus_input == "public"
+    for a in scenario.agents:
+        sensitivity = output_sensitivity(a.c, a.nu)
+        sigma = gaussian_sigma(a.epsilon, a.delta, sensitivity, scenario.mechanism)
+        agents[str(a.id)] = {
+            "mechanism": scenario.mechanism,
+            "mechanism_name": _MECHANISM_NAMES[scenario.mechanism],
+            "c": float(a.c), "nu": float(a.nu), "sensitivity": sensitivity, "sigma": sigma,
+            "epsilon": float(a.epsilon), "delta": float(a.delta),
+            "adjacency": (f"two state trajectories of agent {a.id} at l2 distance <= nu = {a.nu:g} "
+                          f"over the whole run ({T} steps, all coordinates)"),
+            "protects": ("everything agent {0} sends: its noisy outputs, and the zeta_{0} it gossips "
+                         "(computed from noisy outputs only)" if public else
+                         "its noisy outputs only: the zeta_{0} it gossips carries its true state").format(a.id),
+            "consensus_input": scenario.consensus_input,
+            "noise": scenario.noise,
+            "holds": public,
+        }
+    if not public:
+        warnings.append("consensus input 'true-state': each zeta_i on the wire is computed from the "
+                        "agent's true state, so what an agent gossips is not covered by (epsilon, delta)")
+    if scenario.noise == "seeded":
+        warnings.append("noise 'seeded': anyone with the seed and the log can subtract the noise; "
+                        "for simulation only (use privacy.noise = \"os-entropy\" to deploy)")
+    weak = [a.id for a in scenario.agents if a.delta >= 1.0 / T]
+    if weak:
+        deltas = ", ".join(f"{a.delta:g}" for a in scenario.agents if a.id in weak)
+        warnings.append(f"delta >= 1/T = {1.0 / T:.3g} for agent{'s' if len(weak) > 1 else ''} "
+                        f"{', '.join(map(str, weak))} ({deltas}): such a delta allows the output to "
+                        "reveal the whole trajectory with that probability")
+    def span(values: list[float]) -> str:
+        lo, hi = min(values), max(values)
+        return f"{lo:.3g}" if lo == hi else f"{lo:.3g}..{hi:.3g}"
+
+    eps = span([a.epsilon for a in scenario.agents])
+    dels = span([a.delta for a in scenario.agents])
+    run = (f"each agent's outputs are ({eps}, {dels})-DP "
+           f"for its whole {T}-step trajectory ({scenario.mechanism} Gaussian mechanism); "
+           + ("everything on the wire is post-processing of them" if public else
+              "the gossiped zeta_i are not (true-state consensus input)")
+           + (f"; {len(warnings)} warning{'s' if len(warnings) > 1 else ''}" if warnings else ""))
+    return {"agents": agents, "run": run, "warnings": warnings}

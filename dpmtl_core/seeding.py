@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 #: The purposes of random draws. Append only: the index of a purpose is part of its stream.
-PURPOSES = ("privacy_noise", "gossip_schedule", "monte_carlo", "scenario")
+PURPOSES = ("privacy_noise", "gossip_schedule", "monte_carlo", "scenario", "audit")
 
 #: Agent index used for draws that belong to no agent (the shared gossip schedule, say).
 SHARED = 0

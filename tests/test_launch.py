@@ -57,12 +57,13 @@ def only_run_dir(out: Path) -> Path:
 
 
 def table_rows(stdout: str) -> dict[int, list[str]]:
-    """Agent id -> the cells of its row in the results table."""
+    """Agent id -> the cells of its row in the results table (the first table; the privacy
+    table below it has rows per agent too)."""
     rows = {}
     for line in stdout.splitlines():
         cells = line.split()
         if cells and cells[0].isdigit() and len(cells) > 5:
-            rows[int(cells[0])] = cells
+            rows.setdefault(int(cells[0]), cells)
     return rows
 
 
@@ -114,6 +115,12 @@ def test_table_names_every_agent_and_the_papers_figures(inproc_run):
             assert f"{e:.2f}" in rows[int(agent)]
     assert "certificate" in proc.stdout and "fallbacks" in proc.stdout and "wall time" in proc.stdout
     assert str(run_dir) in proc.stdout
+    # the privacy block under the table: each agent's σ from the summary, the run's line, warnings
+    assert summary["privacy"]["run"] in proc.stdout
+    for agent, entry in summary["privacy"]["agents"].items():
+        assert any(line.split()[:4] == [agent, "classic", f"{entry['sensitivity']:.4f}", f"{entry['sigma']:.4f}"]
+                   for line in proc.stdout.splitlines()), agent
+    assert sum(line.startswith("warning: ") for line in proc.stdout.splitlines()) == len(summary["privacy"]["warnings"]) == 2
     # stdout holds the table only: progress, notes and libraries' banners go to stderr
     assert "HiGHS" not in proc.stdout and "steps (" in proc.stderr
 
@@ -301,3 +308,26 @@ def test_sigint_stops_every_agent_and_keeps_the_log(tmp_path):
     assert sorted(table_rows(rep.stdout)) == [1, 2, 3, 4]
     assert f"{summary['steps']} of 60 steps" in rep.stdout
     assert sorted(table_rows(stdout)) == [1, 2, 3, 4]
+
+
+def test_audit_prints_the_table_and_writes_json_and_plot(tmp_path):
+    """``launch.py audit``: a row per audited agent, the JSON keys the README names, audit.png
+    beside the JSON; a bad agent id is refused with exit 2, naming it."""
+    out = tmp_path / "a" / "audit.json"
+    proc = launch("audit", "--agent", "1", "--agent", "3", "--trials", "2000", "--consensus-input", "true-state",
+                  "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(out.read_text())
+    assert [r["agent"] for r in doc["results"]] == [1, 3]
+    for r in doc["results"]:
+        assert {"agent", "epsilon_claimed", "delta", "epsilon_lower_bound", "trials", "consensus_input",
+                "mechanism", "attacks"} <= set(r)
+        assert r["consensus_input"] == "true-state" and r["trials"] == 2000
+        assert r["epsilon_lower_bound"] > r["epsilon_claimed"]
+        assert set(r["attacks"]) == {"likelihood ratio", "logistic regression"}
+        row = next(line.split() for line in proc.stdout.splitlines() if line.split()[:1] == [str(r["agent"])])
+        assert row[-1] == "REFUTED" and f"{r['epsilon_lower_bound']:.3f}" in row
+    assert (out.parent / "audit.png").read_bytes()[:8] == PNG_MAGIC
+    assert "HiGHS" not in proc.stdout
+    bad = launch("audit", "--agent", "9", "--out", str(out))
+    assert bad.returncode == 2 and "--agent 9: the scenario's agents are 1..4" in bad.stderr

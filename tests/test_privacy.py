@@ -17,6 +17,7 @@ from dpmtl_core.privacy import (
     gaussian_sigma,
     output_sensitivity,
 )
+from dpmtl_core import privacy, scenario, sim
 from dpmtl_core.seeding import generator
 
 pytestmark = pytest.mark.core
@@ -236,3 +237,67 @@ def test_the_classic_constant_is_norm_isf_exactly():
         for eps in (0.1, LOG(3), LOG(6), 5.0):
             k = float(norm.isf(delta))
             assert _classic_kappa(eps, delta) == (k + math.sqrt(k * k + 2.0 * eps)) / (2.0 * eps)
+
+
+# --- the privacy report of a run -----------------------------------------------------------------
+
+
+def test_the_report_states_each_agents_mechanism_and_guarantee():
+    sc = scenario.load("case_study")
+    rep = privacy.report(sc)
+    assert sorted(rep["agents"]) == ["1", "2", "3", "4"]
+    for a in sc.agents:
+        entry = rep["agents"][str(a.id)]
+        assert entry["sensitivity"] == pytest.approx(abs(a.c) * a.nu, rel=1e-15)
+        assert entry["sigma"] == privacy.agent_sigma(a, "classic")
+        assert (entry["epsilon"], entry["delta"]) == (a.epsilon, a.delta)
+        assert entry["mechanism"] == "classic" and entry["holds"] is True
+        assert f"at l2 distance <= nu = {a.nu:g} over the whole run ({sc.steps} steps" in entry["adjacency"]
+        assert (entry["consensus_input"], entry["noise"]) == ("public", "seeded")
+    assert "post-processing" in rep["run"]
+    # the paper's δ = 0.1–0.4 are far above 1/T, and the noise is seeded: two warnings
+    assert len(rep["warnings"]) == 2
+    assert any("seeded" in w for w in rep["warnings"])
+    assert any("delta >= 1/T = 0.002 for agents 1, 2, 3, 4" in w for w in rep["warnings"])
+
+
+def test_the_report_warns_only_where_the_guarantee_is_void_or_weak():
+    raw = scenario.load("case_study").resolved()
+    raw["estimator"]["consensus_input"] = "true-state"
+    leaky = privacy.report(scenario.from_mapping(raw, "leaky"))
+    assert any("true-state" in w and "not covered" in w for w in leaky["warnings"])
+    assert not any(a["holds"] for a in leaky["agents"].values())
+    assert "not" in leaky["run"]
+    raw = scenario.load("case_study").resolved()
+    raw["privacy"]["noise"] = "os-entropy"
+    for entry in raw["agents"]:
+        entry["delta"] = 1e-5
+    quiet = privacy.report(scenario.from_mapping(raw, "deployable"))
+    assert quiet["warnings"] == [] and "warning" not in quiet["run"]
+    assert all(a["holds"] and a["noise"] == "os-entropy" for a in quiet["agents"].values())
+
+
+def test_every_run_summary_carries_the_report():
+    sc = scenario.load("case_study", steps=30)
+    summary = sim.simulate(sc).summary
+    assert summary["privacy"] == privacy.report(sc)
+
+
+@pytest.mark.parametrize("mechanism", ["analytic", "classic"])
+def test_sigma_agrees_with_an_independent_accountant(mechanism):
+    """Google's dp-accounting PLD accountant, given each case-study agent's σ/Δ: its ε at the
+    agent's δ equals the agent's ε to 1e-6 for the analytic mechanism (the calibration is
+    exact) and is at most ε for the classic one (a sufficient condition, so σ is larger)."""
+    import dp_accounting
+    from dp_accounting.pld import pld_privacy_accountant
+
+    for a in scenario.load("case_study").agents:
+        sensitivity = output_sensitivity(a.c, a.nu)
+        sigma = privacy.gaussian_sigma(a.epsilon, a.delta, sensitivity, mechanism)
+        accountant = pld_privacy_accountant.PLDAccountant(value_discretization_interval=1e-4)
+        accountant.compose(dp_accounting.GaussianDpEvent(noise_multiplier=sigma / sensitivity))
+        eps = accountant.get_epsilon(a.delta)
+        if mechanism == "analytic":
+            assert eps == pytest.approx(a.epsilon, abs=1e-6), a.id
+        else:
+            assert eps <= a.epsilon + 1e-9, a.id
