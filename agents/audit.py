@@ -46,15 +46,10 @@ def _parser() -> argparse.ArgumentParser:
 def _scenario(args: argparse.Namespace):
     from dpmtl_core import scenario as scenario_mod
 
+    changes = {k: v for k, v in (("estimator.consensus_input", args.consensus_input),
+                                 ("privacy.mechanism", args.mechanism)) if v is not None}
     sc = scenario_mod.load(args.scenario)
-    if args.consensus_input is None and args.mechanism is None:
-        return sc
-    raw = sc.resolved()
-    if args.consensus_input is not None:
-        raw.setdefault("estimator", {})["consensus_input"] = args.consensus_input
-    if args.mechanism is not None:
-        raw.setdefault("privacy", {})["mechanism"] = args.mechanism
-    return scenario_mod.from_mapping(raw, f"{sc.source} (audit overrides)")
+    return sc.with_values(changes) if changes else sc
 
 
 def table(results: Sequence[Any]) -> list[str]:
@@ -69,35 +64,6 @@ def table(results: Sequence[Any]) -> list[str]:
                      f"{lr:.3f}", f"{lg:.3f}", f"{r.epsilon_lower_bound / r.epsilon_claimed:.2f}",
                      "REFUTED" if r.epsilon_lower_bound > r.epsilon_claimed else "not refuted"])
     return _columns(rows, [True, False, False, True, True, True, True, True, False])
-
-
-def draw(results: Sequence[Any], path: Path) -> Path:
-    """``audit.png``: per agent, β against α for each attack, the (ε, δ) region's boundary and G_μ."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from dpmtl_core.audit import gaussian_tradeoff
-
-    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False)
-    alpha = np.linspace(0, 1, 401)
-    for ax, r in zip(axes[0], results):
-        boundary = np.maximum.reduce([np.zeros_like(alpha), 1 - r.delta - np.exp(r.epsilon_claimed) * alpha,
-                                      np.exp(-r.epsilon_claimed) * (1 - r.delta - alpha)])
-        ax.fill_between(alpha, 0, boundary, color="0.85", label=f"excluded by ({r.epsilon_claimed:.2f}, {r.delta:g})")
-        ax.plot(alpha, gaussian_tradeoff(r.mu, alpha), "k--", lw=1, label=f"G_mu, mu = {r.mu:.2f}")
-        for a in r.attacks:
-            ax.plot(*a.curve, lw=1.2, label=f"{a.name}: eps_lb {a.epsilon_lower_bound:.2f}")
-        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="false positive rate", ylabel="false negative rate",
-               title=f"agent {r.agent} ({r.mechanism}, {r.consensus_input})")
-        ax.set_aspect("equal")
-        ax.legend(fontsize=6, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
 
 
 def main(argv: Sequence[str]) -> int:
@@ -133,7 +99,9 @@ def main(argv: Sequence[str]) -> int:
     tmp = args.out.with_suffix(args.out.suffix + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     tmp.replace(args.out)
-    png = draw(results, args.out.with_name("audit.png"))
+    from agents import plots
+
+    png = plots.draw_audit(results, args.out.with_name("audit.png"))
     print(f"privacy audit of {sc.name}: {args.trials} trials per trajectory, seed {args.seed}, {wall:.1f} s")
     print("\n".join(table(results)))
     print("eps_lb: one-sided 95 % lower bound on epsilon at the agent's delta (Clopper-Pearson, held-out trials)")

@@ -101,7 +101,9 @@ def _parser() -> argparse.ArgumentParser:
                     "process per agent over Zenoh, record it and report. "
                     f"'{PROG} report DIR' prints the table of a recorded run and redraws its plots; "
                     f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale; "
-                    f"'{PROG} audit [--help]' audits the privacy claim empirically.",
+                    f"'{PROG} audit [--help]' audits the privacy claim empirically; "
+                    f"'{PROG} sweep [--help]' runs parameter sweeps; "
+                    f"'{PROG} export DIR' writes a run's records as one table.",
         epilog="exit status: 0 done, 1 failed, 2 bad command line or scenario, "
                "130 interrupted (Ctrl-C), 143 terminated (SIGTERM)")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -142,6 +144,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from agents import audit
 
         return audit.main(argv[1:])
+    if argv and argv[0] == "sweep":
+        from agents import sweep
+
+        return sweep.main(argv[1:])
+    if argv and argv[0] == "export":
+        from agents import export
+
+        return export.main(argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     if args.listen and args.connect:

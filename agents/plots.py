@@ -13,7 +13,9 @@ PNG files written with matplotlib's non-interactive Agg backend:
 * ``certificate.png`` — each agent's planned agent-level robustness, and the certified lower
   bound on P(η satisfies φ_s) against γ_min, with the steps where every agent is certified shaded.
 
-Only the steps for which every agent has a record are drawn (as in the run's summary).
+Only the steps for which every agent has a record are drawn (as in the run's summary). The
+figures of the other commands are here too: ``audit.png`` (:func:`draw_audit`) and ``sweep.png``
+(:func:`draw_sweep`).
 """
 
 from __future__ import annotations
@@ -420,3 +422,65 @@ def draw_all(run_dir: str | os.PathLike[str]) -> list[Path]:
 
 
 __all__ = ["CERTIFICATE", "CONSENSUS", "FILES", "PATHS", "draw_all"]
+
+
+# -- the figures of dpmtl audit and dpmtl sweep ---------------------------------------------
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def draw_audit(results: Sequence[Any], path: Path) -> Path:
+    """``audit.png``: per agent, β against α for each attack, the (ε, δ) region's boundary and G_μ."""
+    from dpmtl_core.audit import gaussian_tradeoff
+
+    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False)
+    alpha = np.linspace(0, 1, 401)
+    for ax, r in zip(axes[0], results):
+        boundary = np.maximum.reduce([np.zeros_like(alpha), 1 - r.delta - np.exp(r.epsilon_claimed) * alpha,
+                                      np.exp(-r.epsilon_claimed) * (1 - r.delta - alpha)])
+        ax.fill_between(alpha, 0, boundary, color="0.85", label=f"excluded by ({r.epsilon_claimed:.2f}, {r.delta:g})")
+        ax.plot(alpha, gaussian_tradeoff(r.mu, alpha), "k--", lw=1, label=f"G_mu, mu = {r.mu:.2f}")
+        for a in r.attacks:
+            ax.plot(*a.curve, lw=1.2, label=f"{a.name}: eps_lb {a.epsilon_lower_bound:.2f}")
+        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="false positive rate", ylabel="false negative rate",
+               title=f"agent {r.agent} ({r.mechanism}, {r.consensus_input})")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=6, loc="upper right")
+    return _save(fig, path)
+
+
+def draw_sweep(per_point: list[dict[str, Any]], varied: list[str], path: Path) -> Path:
+    """``sweep.png``: each metric of :data:`~dpmtl_core.sweep.PLOTTED` against the first varied
+    key, one line per combination of the other keys, the 95 % intervals as bands."""
+    from dpmtl_core.sweep import PLOTTED
+
+    x_key, others = varied[0], varied[1:]
+    fig, axes = plt.subplots(1, len(PLOTTED), figsize=(3.8 * len(PLOTTED), 3.4), squeeze=False)
+    groups: dict[tuple, list[dict]] = {}
+    for row in per_point:
+        groups.setdefault(tuple(row[k] for k in others), []).append(row)
+    numeric = all(isinstance(r[x_key], (int, float)) and not isinstance(r[x_key], bool) for r in per_point)
+    labels = sorted({repr(r[x_key]) for r in per_point}) if not numeric else None
+    for ax, metric in zip(axes[0], PLOTTED):
+        for group, rows in groups.items():
+            rows = sorted(rows, key=lambda r: r[x_key] if numeric else repr(r[x_key]))
+            x = np.array([r[x_key] if numeric else labels.index(repr(r[x_key])) for r in rows], dtype=float)
+            y = np.array([r[metric] for r in rows], dtype=float)
+            lo = np.array([r[f"{metric}_lo"] for r in rows], dtype=float)
+            hi = np.array([r[f"{metric}_hi"] for r in rows], dtype=float)
+            name = ", ".join(f"{k}={v}" for k, v in zip(others, group)) or None
+            line, = ax.plot(x, y, marker="o", ms=3, label=name)
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+        if numeric and len({r[x_key] for r in per_point}) > 2 and min(r[x_key] for r in per_point) > 0:
+            ax.set_xscale("log")
+        if labels:
+            ax.set_xticks(range(len(labels)), labels)
+        ax.set(xlabel=x_key, title=metric.replace("_", " "))
+        if others:
+            ax.legend(fontsize=6)
+    return _save(fig, path)

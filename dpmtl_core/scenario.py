@@ -30,6 +30,7 @@ paper's syntax defines (closed ``[a,b]`` is accepted too).
 
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -256,6 +257,15 @@ class Scenario:
         """The scenario as a plain mapping (the file's layout) with every default filled in."""
         return _resolved(self)
 
+    def with_values(self, changes: Mapping[str, Any]) -> "Scenario":
+        """The scenario with dotted keys set (as in the file: ``{"privacy.mechanism":
+        "analytic", "agents.*.epsilon": 2.0}``; see :func:`set_key`), validated like a file."""
+        raw = copy.deepcopy(self.resolved())
+        for key, value in changes.items():
+            set_key(raw, key, value)
+        label = ", ".join(f"{k}={v!r}" for k, v in changes.items())
+        return from_mapping(raw, f"{self.source} with {label}", short_run_ok=True)
+
 
 def _sections(*classes: type) -> dict[str, dict[str, Any]]:
     """section -> key -> field, for every ``"section.key"`` field of ``classes``, in order."""
@@ -271,6 +281,38 @@ def _sections(*classes: type) -> dict[str, dict[str, Any]]:
 _SECTIONS = _sections(Scenario, AgentSpec)
 _AGENT_KEYS = {f.metadata["path"].rpartition(".")[2] for f in fields(AgentSpec) if "path" in f.metadata}
 _TOP = set(_SECTIONS) | {"regions", "agents"}
+
+
+def set_key(raw: dict[str, Any], key: str, value: Any, scale: bool = False) -> None:
+    """Set dotted ``key`` (``section.key``, ``agents.*.key`` for every agent, ``agents.ID.key``
+    for one) in a resolved scenario mapping, in place; ``scale``: multiply the value there by
+    ``value``. ValueError naming the key when there is no such key."""
+    parts = key.split(".")
+    if parts[0] == "agents":
+        if len(parts) != 3:
+            raise ValueError(f"{key}: expected agents.*.KEY or agents.ID.KEY")
+        who, field = parts[1], parts[2]
+        ids = [a["id"] for a in raw["agents"]]
+        if who != "*" and (not who.isdigit() or int(who) not in ids):
+            raise ValueError(f"{key}: no agent with id {who} (ids: {', '.join(map(str, ids))})")
+        targets = [a for a in raw["agents"] if who == "*" or a["id"] == int(who)]
+        for a in targets:
+            if field not in a:
+                raise ValueError(f"{key}: agents have no key {field!r} (known: {', '.join(a)})")
+            a[field] = a[field] * value if scale else value
+        return
+    if len(parts) != 2 or parts[0] not in raw or not isinstance(raw[parts[0]], dict):
+        raise ValueError(f"{key}: expected SECTION.KEY with a section of the scenario "
+                         f"({', '.join(k for k, v in raw.items() if isinstance(v, dict))}) or agents.*.KEY")
+    section, field = parts
+    if field not in raw[section]:
+        raise ValueError(f"{key}: section [{section}] has no key {field!r} (known: {', '.join(raw[section])})")
+    if scale:
+        current = raw[section][field]
+        if not isinstance(current, (int, float)) or isinstance(current, bool):
+            raise ValueError(f"{key}*: the scenario's value {current!r} is not a number")
+        value = current * value
+    raw[section][field] = value
 
 
 def shipped() -> list[str]:

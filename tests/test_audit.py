@@ -16,10 +16,8 @@ pytestmark = pytest.mark.core
 
 
 def _case_study(consensus_input: str = "public", mechanism: str = "classic") -> scenario.Scenario:
-    raw = scenario.load("case_study").resolved()
-    raw["estimator"]["consensus_input"] = consensus_input
-    raw["privacy"]["mechanism"] = mechanism
-    return scenario.from_mapping(raw, f"case study, {consensus_input}, {mechanism}")
+    return scenario.load("case_study").with_values({"estimator.consensus_input": consensus_input,
+                                                    "privacy.mechanism": mechanism})
 
 
 @pytest.fixture(scope="module", params=["public", "true-state"])

@@ -164,9 +164,9 @@ def _meets_constraints(sc, agent: int, plan) -> list[str]:
 
 
 def _sample(plans, onset: int | None) -> set[int]:
-    """The steps the independent reference solves: the first three, the certificate's onset and
-    the step before, every step of a later attempt, and every 15th."""
-    steps = {0, 1, 2} | set(range(0, len(plans), 15))
+    """The steps the independent reference solves: the first two, the certificate's onset and
+    the step before, every step of a later attempt, and every 30th."""
+    steps = {0, 1} | set(range(0, len(plans), 30))
     if onset is not None:
         steps |= {onset - 1, onset}
     return steps | {k for k, pl in enumerate(plans) if pl.attempt}

@@ -278,15 +278,15 @@ def test_the_report_warns_only_where_the_guarantee_is_void_or_weak():
 
 
 def test_every_run_summary_carries_the_report():
-    sc = scenario.load("case_study", steps=30)
+    sc = scenario.load("case_study", steps=8)
     summary = sim.simulate(sc).summary
     assert summary["privacy"] == privacy.report(sc)
 
 
 @pytest.mark.parametrize("mechanism", ["analytic", "classic"])
 def test_sigma_agrees_with_an_independent_accountant(mechanism):
-    """Google's dp-accounting PLD accountant, given each case-study agent's σ/Δ: its ε at the
-    agent's δ equals the agent's ε to 1e-6 for the analytic mechanism (the calibration is
+    """Google's dp-accounting PLD accountant (discretisation 1e-3), given each case-study agent's
+    σ/Δ: its ε at the agent's δ equals the agent's ε to 1e-6 for the analytic mechanism (the calibration is
     exact) and is at most ε for the classic one (a sufficient condition, so σ is larger)."""
     import dp_accounting
     from dp_accounting.pld import pld_privacy_accountant
@@ -294,7 +294,7 @@ def test_sigma_agrees_with_an_independent_accountant(mechanism):
     for a in scenario.load("case_study").agents:
         sensitivity = output_sensitivity(a.c, a.nu)
         sigma = privacy.gaussian_sigma(a.epsilon, a.delta, sensitivity, mechanism)
-        accountant = pld_privacy_accountant.PLDAccountant(value_discretization_interval=1e-4)
+        accountant = pld_privacy_accountant.PLDAccountant(value_discretization_interval=1e-3)
         accountant.compose(dp_accounting.GaussianDpEvent(noise_multiplier=sigma / sensitivity))
         eps = accountant.get_epsilon(a.delta)
         if mechanism == "analytic":

@@ -1,0 +1,93 @@
+"""``dpmtl export RUN_DIR``: a run log as one tidy table, one row per (t, agent), that pandas,
+polars or a spreadsheet read without this package.
+
+Columns: ``t``, ``agent``; per coordinate d = 1..D ``s_d``, ``u_d``, ``y_d`` (the noisy output),
+``zeta_d``, ``eta_d`` (the true centroid at t), ``estimate_d`` (the agent's own estimate z_i),
+``rho_d``; then ``active``, ``partner`` (empty: none), ``robustness``, ``certified``,
+``confidence``, ``milp_status``, ``fallback`` (empty: none), ``objective``, ``solve_ms``. Only
+whole steps (every agent recorded) are exported; for a cut log the command says how many.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+from pathlib import Path
+from typing import Any, Sequence
+
+from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, err
+
+
+def rows(run_dir: Path) -> tuple[list[str], list[dict[str, Any]], str | None]:
+    """(columns, rows, note) of the run in ``run_dir``; the note says what a cut log lacks."""
+    from agents.runlog import read_run
+    from dpmtl_core.metrics import trajectories
+
+    log = read_run(run_dir)
+    n = len(log.header["scenario"]["agents"])
+    tr = trajectories(log.records, n)
+    whole = set(int(t) for t in tr["t"])
+    eta = {int(t): tr["eta"][k] for k, t in enumerate(tr["t"])}
+    records = sorted((r for r in log.records if r.t in whole), key=lambda r: (r.t, r.agent))
+    dim = len(records[0].s) if records else int(log.header["scenario"]["environment"]["dim"])
+    per_coord = ("s", "u", "y", "zeta", "eta", "estimate", "rho")
+    columns = ["t", "agent"] + [f"{f}_{d + 1}" for f in per_coord for d in range(dim)] + [
+        "active", "partner", "robustness", "certified", "confidence", "milp_status", "fallback", "objective",
+        "solve_ms"]
+    out = []
+    for r in records:
+        row: dict[str, Any] = {"t": r.t, "agent": r.agent}
+        for f in per_coord:
+            values = eta[r.t] if f == "eta" else getattr(r, f)
+            row.update({f"{f}_{d + 1}": float(v) for d, v in enumerate(values)})
+        row.update(active=r.active, partner=r.partner, robustness=r.robustness, certified=r.certified,
+                   confidence=r.confidence, milp_status=r.milp_status, fallback=r.fallback, objective=r.objective,
+                   solve_ms=r.solve_ms)
+        out.append(row)
+    note = None
+    if log.truncated or len(whole) < len({r.t for r in log.records}):
+        note = (f"the run log was cut (no end frame): exported its {len(whole)} whole steps"
+                if log.truncated else f"exported the {len(whole)} steps that every agent recorded")
+    return columns, out, note
+
+
+def main(argv: Sequence[str]) -> int:
+    """``dpmtl export RUN_DIR [--format csv|parquet] [--out FILE]``: the exit status."""
+    p = argparse.ArgumentParser(prog=f"{PROG} export",
+                                description="Write a run's step records as one table, a row per (t, agent).")
+    p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a run directory (runs/<run-id>/)")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv", help="csv (default) or parquet (needs pyarrow)")
+    p.add_argument("--out", type=Path, metavar="FILE", help="where to write (default: RUN_DIR/steps.csv or .parquet)")
+    args = p.parse_args(argv)
+    from agents.runlog import LOG_FILE, RunLogError
+
+    if not (args.run_dir / LOG_FILE).is_file():
+        err(f"error: {args.run_dir}: no {LOG_FILE} (not a run directory)")
+        return EXIT_USAGE
+    try:
+        columns, table, note = rows(args.run_dir)
+    except RunLogError as e:
+        err(f"error: {e}")
+        return EXIT_FAILED
+    out = args.out or args.run_dir / f"steps.{args.format}"
+    tmp = out.with_name(f".{out.name}.tmp")
+    if args.format == "parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            err("error: --format parquet needs pyarrow (pip install pyarrow); --format csv needs nothing")
+            return EXIT_USAGE
+        pq.write_table(pa.Table.from_pylist([{c: r[c] for c in columns} for r in table]), tmp)
+    else:
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in table)
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+    tmp.replace(out)
+    if note:
+        err(note)
+    print(f"{len(table)} rows ({len({r['t'] for r in table})} steps x agents) in {out}")
+    return EXIT_OK
