@@ -47,7 +47,7 @@ How a step is solved (``strategy``):
   optimum (exact: no gap, no tolerance beyond HiGHS' feasibility tolerances), and when it is
   infeasible so is the MILP. When it is fractional, a few integral guesses (the indicators'
   truth values on its signal or on the shifted previous plan's, rounded-up binaries; see
-  ``_truth_fixed``) are tried as LPs with those binaries fixed: one that is integral at the
+  ``_by_guesses``) are tried as LPs with those binaries fixed: one that is integral at the
   relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, from the cheapest
   integral point the guesses found (or the previous plan's binaries shifted by one step) as
   MIP start. After the steps that reach the goal, a step costs a few LP pivots instead of a
@@ -210,7 +210,7 @@ class Controller:
         self.history: list[tuple[np.ndarray, np.ndarray]] = []   # (s, ζ_i) of the last H − 1 steps
         self._offsets_at: tuple[int, dict] = (-1, {})    # the offsets of one step, computed once
         self._possible: dict[frozenset, bool] = {}        # _certifiable by pattern
-        self._last_guess = 0                              # see _truth_fixed
+        self._last_guess = 0                              # see _by_guesses
         self.highs = self._build()
 
     # -- model ------------------------------------------------------------------------------
@@ -493,7 +493,7 @@ class Controller:
             if result.status == "infeasible":
                 return result, solves              # the relaxation is infeasible: so is the MILP
             if result.status == "optimal" and not self._integral(result.x):
-                result, incumbent = self._truth_fixed(result)
+                result, incumbent = self._by_guesses(result)
                 if incumbent is not None and start is None:
                     start = (np.arange(incumbent.size, dtype=np.int32), incumbent)
             if not (result.status == "optimal" and self._integral(result.x)):
@@ -536,11 +536,13 @@ class Controller:
         z = x[self._binaries]
         return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
 
-    def _truth_fixed(self, relaxed: encoding.SolveResult) -> tuple[encoding.SolveResult, np.ndarray | None]:
-        """A MILP optimum found by LPs alone, if one of a few integral guesses gives one; else
-        ``relaxed``; and the cheapest integral point the guesses found (a MIP start) or None. Each guess fixes binaries and re-solves the relaxation; it is accepted when
-        the result is integral and costs the relaxation's optimum within HiGHS' MIP gap (the
-        relaxation's cost is a lower bound, so it is then a MILP optimum). The guesses, in order:
+    def _by_guesses(self, relaxed: encoding.SolveResult) -> tuple[encoding.SolveResult, np.ndarray | None]:
+        """(a MILP optimum found by LPs alone, or ``relaxed`` if no guess gives one; the cheapest
+        integral point the guesses found, a MIP start, or None).
+
+        Each guess fixes binaries and re-solves the relaxation. It is accepted when the result is
+        integral and costs the relaxation's optimum within HiGHS' MIP gap: the relaxation's cost
+        is a lower bound, so that point is a MILP optimum. The guesses, in order:
 
         1. the predicate indicators at their truth values on the relaxation's signal (the
            encoding's completeness assignment, :meth:`FormulaEncoding.indicator_values`);

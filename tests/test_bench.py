@@ -34,7 +34,7 @@ def quick(tmp_path_factory):
 
 
 SCALE_KEYS = {"n", "graph", "shape", "others", "steps", "horizon", "steps_done", "complete", "exit_ok", "wall_s",
-              "startup_s", "wall_per_step_ms", "solve_ms", "agent_median_solve_ms_max", "fallbacks", "milp",
+              "startup_s", "wall_per_step_ms", "wall_per_step_rest_ms", "solve_ms", "agent_median_solve_ms_max", "fallbacks", "milp",
               "rss_mib", "messages_per_step", "gossip_sdp_ms", "lambda2", "agent_specs_met", "system_spec_met"}
 BASELINE_KEYS = {"t", "ours_build_ms", "ours_solve_ms", "ours_objective", "ours_rows", "ours_cols", "ours_binaries",
                  "cvxpy_construct_ms", "cvxpy_compile_ms", "cvxpy_build_ms", "cvxpy_solve_ms", "cvxpy_total_ms",
@@ -91,6 +91,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
         assert r["complete"] and r["exit_ok"] and r["steps_done"] == bench.QUICK.scale_steps
         assert r["rss_mib"]["peak_median"] > 10          # read from /proc while the processes ran
         assert r["messages_per_step"]["outputs"] == r["n"]
+        assert r["wall_per_step_ms"] > 0 and r["wall_per_step_rest_ms"] > 0   # 3 steps: the rest is steps 1..2
     for heading in ("1. Diff-MILP", "1b. The solve strategies", "2. Against the cvxpy baseline",
                     "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh"):
