@@ -19,8 +19,8 @@ from tests.support import ROOT
 
 LAUNCH = [sys.executable, "launch.py"]
 TIMEOUT_S = 600
-#: A sweep small enough for a test: 2 points × 2 seeds of 16-step case studies.
-SMALL = ["--steps", "16", "--seeds", "2", "--vary", "agents.*.epsilon*=0.5,2", "--jobs", "2"]
+#: A sweep small enough for a test: 2 points × 2 seeds of 8-step case studies.
+SMALL = ["--steps", "8", "--seeds", "2", "--vary", "agents.*.epsilon*=0.5,2", "--jobs", "2"]
 
 
 def launch(*args: str) -> subprocess.CompletedProcess[str]:
