@@ -89,5 +89,5 @@ def main(argv: Sequence[str]) -> int:
     tmp.replace(out)
     if note:
         err(note)
-    print(f"{len(table)} rows ({len({r['t'] for r in table})} steps x agents) in {out}")
+    print(f"{len(table)} rows ({len({r['t'] for r in table})} steps x {len({r['agent'] for r in table})} agents) in {out}")
     return EXIT_OK
