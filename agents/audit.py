@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from agents.runlog import atomic
 from agents.supervise import EXIT_OK, EXIT_USAGE, PROG, StdoutToStderr, err
 from dpmtl_core.scenario import ScenarioError
 
@@ -96,9 +97,8 @@ def main(argv: Sequence[str]) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {"scenario": sc.name, "seed": args.seed, "run_steps": run.scenario.steps, "wall_s": wall,
            "confidence": 0.95, "results": [r.to_dict() for r in results]}
-    tmp = args.out.with_suffix(args.out.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    tmp.replace(args.out)
+    with atomic(args.out) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     from agents import plots
 
     png = plots.draw_audit(results, args.out.with_name("audit.png"))

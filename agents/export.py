@@ -3,9 +3,10 @@ polars or a spreadsheet read without this package.
 
 Columns: ``t``, ``agent``; per coordinate d = 1..D ``s_d``, ``u_d``, ``y_d`` (the noisy output),
 ``zeta_d``, ``eta_d`` (the true centroid at t), ``estimate_d`` (the agent's own estimate z_i),
-``rho_d``; then ``active``, ``partner`` (empty: none), ``robustness``, ``certified``,
-``confidence``, ``milp_status``, ``fallback`` (empty: none), ``objective``, ``solve_ms``. Only
-whole steps (every agent recorded) are exported; for a cut log the command says how many.
+``rho_d``; then ``active``, ``partner``, ``robustness``, ``certified``, ``confidence``,
+``milp_status``, ``fallback``, ``objective``, ``solve_ms``. A missing value (no partner, no
+fallback, a NaN objective) is an empty cell. Only whole steps (every agent recorded) are
+exported; for a cut log the command says how many.
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
+from agents.runlog import atomic
 from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, err
 
 
@@ -52,6 +55,31 @@ def rows(run_dir: Path) -> tuple[list[str], list[dict[str, Any]], str | None]:
     return columns, out, note
 
 
+def _cell(v: Any) -> Any:
+    """A CSV cell: empty for a missing value (None or NaN)."""
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else v
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], columns: list[str]) -> None:
+    """``rows`` as CSV with a header of ``columns`` (missing values empty), written atomically."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, columns, lineterminator="\n", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows({k: _cell(v) for k, v in r.items()} for r in rows)
+    with atomic(path) as tmp:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+
+
+def write_parquet(path: Path, rows: list[dict[str, Any]], columns: list[str]) -> None:
+    """``rows`` as a parquet table of ``columns``, written atomically (ImportError without pyarrow)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in rows])
+    with atomic(path) as tmp:
+        pq.write_table(table, tmp)
+
+
 def main(argv: Sequence[str]) -> int:
     """``dpmtl export RUN_DIR [--format csv|parquet] [--out FILE]``: the exit status."""
     p = argparse.ArgumentParser(prog=f"{PROG} export",
@@ -71,22 +99,14 @@ def main(argv: Sequence[str]) -> int:
         err(f"error: {e}")
         return EXIT_FAILED
     out = args.out or args.run_dir / f"steps.{args.format}"
-    tmp = out.with_name(f".{out.name}.tmp")
     if args.format == "parquet":
         try:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
+            write_parquet(out, table, columns)
         except ImportError:
             err("error: --format parquet needs pyarrow (pip install pyarrow); --format csv needs nothing")
             return EXIT_USAGE
-        pq.write_table(pa.Table.from_pylist([{c: r[c] for c in columns} for r in table]), tmp)
     else:
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in table)
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
-    tmp.replace(out)
+        write_csv(out, table, columns)
     if note:
         err(note)
     print(f"{len(table)} rows ({len({r['t'] for r in table})} steps x {len({r['agent'] for r in table})} agents) in {out}")

@@ -19,6 +19,7 @@ frame is an error that names the file and the byte offset.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -27,7 +28,7 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Iterator
 
 import msgpack
 
@@ -266,11 +267,23 @@ def read_run(directory: str | os.PathLike[str]) -> RunLog:
     return RunLog(directory, header, records, events, truncated=end is None)
 
 
+@contextlib.contextmanager
+def atomic(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; it replaces ``path`` when the block ends
+    without an error, so a reader never sees a half-written file (and a failed write leaves
+    the old file, or none)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def write_summary(directory: str | os.PathLike[str], summary: dict[str, Any]) -> Path:
     """Write ``summary.json`` (strict JSON: sorted keys, indented, no NaN) atomically."""
     path = Path(directory) / SUMMARY_FILE
     text = json.dumps(summary, sort_keys=True, indent=2, allow_nan=False) + "\n"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    with atomic(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     return path

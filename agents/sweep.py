@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import csv
+import contextlib
 import json
-import math
 import os
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from agents.export import write_csv, write_parquet
+from agents.runlog import atomic
 from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, StdoutToStderr, err
 from dpmtl_core.scenario import ScenarioError
 
@@ -50,23 +51,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs") / "sweep", metavar="DIR",
                    help="output directory (default: runs/sweep)")
     return p
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-
-
-def _csv_text(rows: list[dict[str, Any]], columns: list[str]) -> str:
-    import io
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, columns, lineterminator="\n", extrasaction="ignore")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
-    return buf.getvalue()
 
 
 def _executor(args: argparse.Namespace):
@@ -151,21 +135,15 @@ def main(argv: Sequence[str]) -> int:
                     continue
                 key = sweep.run_key(point.scenario, seed)
                 done[key] = {"point": point.values, "seed": seed, "metrics": metrics}
-                _write_atomic(runs_dir / f"{key}.json", json.dumps(done[key]) + "\n")
+                with atomic(runs_dir / f"{key}.json") as tmp:
+                    tmp.write_text(json.dumps(done[key]) + "\n", encoding="utf-8")
                 progress.update(n)
     progress.close()
     results, per_point, result_cols, point_cols = tables(points, done, seeds)
-    _write_atomic(args.out / "results.csv", _csv_text(results, result_cols))
-    _write_atomic(args.out / "points.csv", _csv_text(per_point, point_cols))
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        tmp = args.out / ".results.parquet.tmp"
-        pq.write_table(pa.Table.from_pylist([{c: r.get(c) for c in result_cols} for r in results]), tmp)
-        tmp.replace(args.out / "results.parquet")
-    except ImportError:
-        pass
+    write_csv(args.out / "results.csv", results, result_cols)
+    write_csv(args.out / "points.csv", per_point, point_cols)
+    with contextlib.suppress(ImportError):      # parquet where pyarrow is installed
+        write_parquet(args.out / "results.parquet", results, result_cols)
     if varies:
         from agents import plots
 

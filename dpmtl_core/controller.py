@@ -63,10 +63,11 @@ chosen among ties also depends on the basis the previous step left.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import highspy
@@ -519,18 +520,12 @@ class Controller:
     def _converge_cuts(self, x: np.ndarray) -> encoding.SolveResult:
         """Fix the binaries at their values in ``x`` and add cuts on the LP until none is
         violated; return that LP's result (a feasible point of the MILP with every cut)."""
-        lp, b = self.highs.lp, self._binaries.astype(np.int32)
-        _, _, _, lower, upper, _ = lp.getCols(b.size, b)
-        fixed = np.clip(np.round(x[b]), lower, upper)
-        lp.changeColsBounds(b.size, b, fixed, fixed)
-        try:
+        b = self._binaries.astype(np.int32)
+        with self._fixed(b, np.round(x[b])):
             while True:
-                result = encoding.solve(lp)
+                result = encoding.solve(self.highs.lp)
                 if not result.has_solution or not self._cuts.separate(self.highs, result.x):
-                    break
-        finally:
-            lp.changeColsBounds(b.size, b, lower, upper)
-        return result
+                    return result
 
     def _integral(self, x: np.ndarray) -> bool:
         z = x[self._binaries]
@@ -600,14 +595,20 @@ class Controller:
         return result.x if result.status == "optimal" else None
 
     def _fixed_lp(self, cols: np.ndarray, vals: np.ndarray) -> encoding.SolveResult:
-        """The relaxation re-solved with columns ``cols`` fixed at ``vals`` (clipped to their
-        bounds); the bounds are restored after."""
+        """The relaxation re-solved with columns ``cols`` fixed at ``vals``."""
+        with self._fixed(cols, vals):
+            return encoding.solve(self.highs.lp)
+
+    @contextlib.contextmanager
+    def _fixed(self, cols: np.ndarray, vals: np.ndarray) -> Iterator[None]:
+        """The LP with columns ``cols`` fixed at ``vals`` (clipped to their bounds) for the
+        block; the bounds are restored after."""
         lp, cols = self.highs.lp, np.asarray(cols, dtype=np.int32)
         _, _, _, lower, upper, _ = lp.getCols(cols.size, cols)
         vals = np.clip(vals, lower, upper)
         lp.changeColsBounds(cols.size, cols, vals, vals)
         try:
-            return encoding.solve(lp)
+            yield
         finally:
             lp.changeColsBounds(cols.size, cols, lower, upper)
 
