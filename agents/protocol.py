@@ -306,6 +306,22 @@ def _bool(v: Any, ctx: Ctx) -> bool:
     return v
 
 
+def _xid(v: Any, ctx: Ctx) -> int | None:
+    return None if v is None else _int(v, 0, MAX_INT)
+
+
+def _exchanges(v: Any, ctx: Ctx) -> tuple[tuple[int, int, int], ...]:
+    """A free-running output's decisions: [[neighbour, decided xid, committed xid], ...] (−1: none)."""
+    if type(v) is not list:
+        raise ProtocolError(f"expected an array, got {type(v).__name__}")
+    out = []
+    for entry in v:
+        if type(entry) is not list or len(entry) != 3:
+            raise ProtocolError("expected [agent, decided, committed] triples")
+        out.append((_agent(entry[0], ctx), _int(entry[1], -1, MAX_INT), _int(entry[2], -1, MAX_INT)))
+    return tuple(out)
+
+
 def _event_kind(v: Any, ctx: Ctx) -> str:
     if _text(v) not in EVENT_KINDS:
         raise ProtocolError(f"unknown event {v!r}; known: {', '.join(EVENT_KINDS)}")
@@ -352,6 +368,9 @@ class _Schema:
     key_field: str                           # the id that must equal the key's agent id
     other: str | None = None                 # an id that must differ from key_field
     renamed: tuple[tuple[str, str], ...] = ()  # (wire name, attribute name)
+    # Fields of free-running runs only, with their defaults: left out of the payload when at
+    # the default, so a lock-step payload is what it was.
+    optional: tuple[tuple[str, Callable[[Any, Ctx], Any], Any], ...] = ()
 
     def attribute(self, wire_name: str) -> str:
         return dict(self.renamed).get(wire_name, wire_name)
@@ -360,13 +379,13 @@ class _Schema:
 _SCHEMAS = {s.cls: s for s in (
     _Schema("output", Output, {
         "sender": _agent, "t": _step, "y": _vector, "partner": _opt_agent,
-    }, key_field="sender", other="partner"),
+    }, key_field="sender", other="partner", optional=(("exchanges", _exchanges, ()),)),
     _Schema("gossip_request", GossipRequest, {
         "sender": _agent, "target": _agent, "t": _step, "zeta": _vector,
-    }, key_field="target", other="sender"),
+    }, key_field="target", other="sender", optional=(("xid", _xid, None), ("fresh", _bool, False))),
     _Schema("gossip_reply", GossipReply, {
         "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "y": _vector,
-    }, key_field="sender", other="target"),
+    }, key_field="sender", other="target", optional=(("xid", _xid, None), ("fresh", _bool, False))),
     _Schema("step", StepRecord, {
         "t": _step,
         "agent": _agent,
@@ -407,10 +426,11 @@ def _validate(m: dict[str, Any], kinds: tuple[str, ...], ctx: Ctx,
     names = set(m) - {"v", "kind"}
     if missing := set(schema.fields) - names:
         raise ProtocolError(f"{kind}: missing field(s) {', '.join(sorted(missing))}")
-    if unknown := names - set(schema.fields):
+    if unknown := names - set(schema.fields) - {name for name, _, _ in schema.optional}:
         raise ProtocolError(f"{kind}: unknown field(s) {', '.join(sorted(map(str, unknown)))}")
     values = {}
-    for name, check in schema.fields.items():
+    checks = [*schema.fields.items(), *((name, check) for name, check, _ in schema.optional if name in m)]
+    for name, check in checks:
         try:
             values[name] = check(m[name], ctx)
         except ProtocolError as e:
@@ -450,6 +470,8 @@ def encode(msg: Output | GossipRequest | GossipReply | StepRecord | Event,
         raise TypeError(f"cannot encode {type(msg).__name__}")
     m = {"v": VERSION, "kind": schema.kind}
     m.update((name, _plain(getattr(msg, schema.attribute(name)))) for name in schema.fields)
+    m.update((name, _plain(getattr(msg, name))) for name, _, default in schema.optional
+             if getattr(msg, name) != default)
     _, values = _validate(m, (schema.kind,), ctx, None)
     data = msgpack.packb({"v": VERSION, "kind": schema.kind, **values}, use_bin_type=True)
     if len(data) > MAX_PAYLOAD_BYTES:

@@ -260,10 +260,12 @@ class Received:
     """What :meth:`AgentCore.receive` made of a message: the ``messages`` to send in answer, and
     ``refusal``, the reason the message was refused (None if it was taken). A refused message is
     also recorded as a ``bad_message`` event and counted as ``rejected``. An output the core no
-    longer needs (of a past step) is not refused: it is dropped silently."""
+    longer needs (of a past step) is not refused: it is dropped silently. ``declined`` (free-running
+    cores only): a valid gossip request this agent cannot take now (it is in an exchange)."""
 
     messages: list[Message]
     refusal: str | None = None
+    declined: bool = False
 
 
 class AgentCore:

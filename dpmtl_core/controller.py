@@ -138,8 +138,8 @@ class Plan:
     solve_ms: float
     all_inputs: np.ndarray   # (n, 2H, d) every agent's planned inputs (0 for the unplanned)
     milp_solves: int         # MILP solves this step (the rest were LP relaxations)
-    problem: StepProblem     # what was solved
-    attempt: int             # the index of the attempt in problem.attempts that gave the plan
+    problem: StepProblem | None   # what was solved (None: nothing, see Controller.missed)
+    attempt: int             # the index of the attempt in problem.attempts that gave the plan (−1: none)
 
 
 def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> np.ndarray:
@@ -407,6 +407,35 @@ class Controller:
         P = self.H - 1
         self.history = (self.history + [(problem.s, problem.zeta_hat[self.i])])[-max(P, 1):]
         return plan
+
+    def checkpoint(self) -> tuple:
+        """What :meth:`make_step` changes (the fallback, the MIP start, the past), to
+        :meth:`restore` when its plan comes too late to be applied."""
+        return self.previous, self._previous_x, list(self.history)
+
+    def restore(self, state: tuple) -> None:
+        """Undo the steps since :meth:`checkpoint` returned ``state``."""
+        self.previous, self._previous_x, history = state
+        self.history = list(history)
+
+    def missed(self, t: int, s: np.ndarray, zeta_i: np.ndarray, reason: str) -> Plan:
+        """The plan of step ``t`` when no solve came in time (a deadline miss, or a step the agent
+        did not run): the previous plan shifted by one step (u = 0 past its end, or throughout
+        if there is none). It becomes the past and the next fallback as a solved plan does; it
+        certifies nothing (confidence 0) and is no MIP start. ``s``: s_i[t]; ``zeta_i``: ζ_i[t]."""
+        d, K = self.sc.dim, self.K
+        s = np.asarray(s, dtype=float)
+        inputs = np.zeros((K, d)) if self.previous is None else np.vstack([self.previous[1:], np.zeros((1, d))])
+        self.previous, self._previous_x = inputs, None
+        self.history = (self.history + [(s, np.asarray(zeta_i, dtype=float))])[-max(self.H - 1, 1):]
+        all_inputs = np.zeros((self.sc.n, K, d))
+        all_inputs[self.i] = inputs
+        states = self._rollout(s, inputs)
+        robustness = float(self.me.formula.robustness_trace(states[:self.me.formula.horizon])[0])
+        return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=np.full((K + 1, d), np.nan),
+                    status="missed", fallback=reason, certified=False, confidence=0.0, robustness=robustness,
+                    objective=math.nan, solve_ms=0.0, all_inputs=all_inputs, milp_solves=0, problem=None,
+                    attempt=-1)
 
     def solve(self, problem: StepProblem) -> Plan:
         """Solve ``problem`` in the model (its attempts in order) and return the :class:`Plan`;

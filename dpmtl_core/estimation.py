@@ -445,6 +445,14 @@ class ConsensusCopy:
         self._zeta = new
         self._s_hat = s_now
 
+    def set_row(self, row: int, value: ArrayLike) -> None:
+        """Row ``row`` is known to be ``value`` now (a free-running exchange, decided between
+        steps: the own row, and the partner's post-exchange ζ)."""
+        n, d = self._zeta.shape
+        if not 0 <= row < n:
+            raise ValueError(f"row must be in 0..{n - 1}, got {row}")
+        self._zeta[row] = finite_vector("value", value, d)
+
 
 # --------------------------------------------------------------------------------------------
 # one agent's estimator, put together

@@ -22,33 +22,48 @@ class Output:
     ``partner`` commits a gossip exchange: it is set only by the step's active agent, and only
     when the exchange with that partner completed; the partner applies the pairwise average only
     when it sees its own id here, so an exchange is applied by both sides or by neither.
+
+    ``exchanges`` (free-running runs only, :mod:`dpmtl_core.freerun`): for each neighbour the
+    sender has asked, ``(neighbour, decided, committed)``: the id of the last exchange with it
+    the sender has decided, and of the last one it committed (−1: none). It is repeated in every
+    output, so a partner waiting for the decision learns it from any output that arrives.
     """
 
     sender: int
     t: int
     y: Vector
     partner: int | None = None
+    exchanges: tuple[tuple[int, int, int], ...] = ()
 
 
 @dataclass(frozen=True)
 class GossipRequest:
-    """The active agent ``sender`` asks ``target`` to exchange at step ``t``; carries ζ_sender[t−1]."""
+    """The active agent ``sender`` asks ``target`` to exchange at step ``t``; carries ζ_sender[t−1].
+
+    Free-running (:mod:`dpmtl_core.freerun`): ``t`` is the sender's step, ``zeta`` its ζ now,
+    ``xid`` the exchange's id (increasing per sender), ``fresh`` True while the sender has
+    rejoined and not yet exchanged (it takes the partner's ζ instead of averaging)."""
 
     sender: int
     target: int
     t: int
     zeta: Vector
+    xid: int | None = None
+    fresh: bool = False
 
 
 @dataclass(frozen=True)
 class GossipReply:
-    """``sender`` answers a :class:`GossipRequest` of ``target``: ζ_sender[t−1] and ỹ_sender[t]."""
+    """``sender`` answers a :class:`GossipRequest` of ``target``: ζ_sender[t−1] and ỹ_sender[t]
+    (free-running: its ζ and last ỹ now, the request's ``t`` and ``xid``, and its own ``fresh``)."""
 
     sender: int
     target: int
     t: int
     zeta: Vector
     y: Vector
+    xid: int | None = None
+    fresh: bool = False
 
 
 Message = Output | GossipRequest | GossipReply
@@ -104,8 +119,11 @@ class StepRecord:
 
 #: Kinds of :class:`Event`. ``gossip_failed``: an exchange was given up (no reply in time, the
 #: partner lost) and the output went out without a partner; its detail names the ``partner``
-#: and the ``reason``.
-EVENT_KINDS = ("start", "neighbour_lost", "bad_message", "fallback", "barrier_timeout", "gossip_failed", "end")
+#: and the ``reason``. Free-running runs add ``neighbour_back`` (a lost neighbour's token or
+#: outputs are back) and ``rejoin`` (an agent restarted with ``--rejoin``; detail: the steps it
+#: missed).
+EVENT_KINDS = ("start", "neighbour_lost", "bad_message", "fallback", "barrier_timeout", "gossip_failed", "end",
+               "neighbour_back", "rejoin")
 
 
 @dataclass(frozen=True)

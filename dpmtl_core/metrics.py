@@ -71,8 +71,9 @@ def _spec(formula, signal: np.ndarray) -> dict[str, Any]:
 
 def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event] = (),
               messages: Mapping[str, int] | None = None, wall_s: float | None = None,
-              seed: int | None = None) -> dict[str, Any]:
-    """The run summary (see the module docstring); plain JSON-able types only."""
+              seed: int | None = None, clock: str = "lockstep") -> dict[str, Any]:
+    """The run summary (see the module docstring); plain JSON-able types only. A free-running
+    run (``clock`` ``"virtual"`` or ``"wall"``) also has :func:`async_summary` under ``async``."""
     n = scenario.n
     tr = trajectories(records, n)
     steps = len(tr["t"])
@@ -107,4 +108,62 @@ def summarize(scenario: Scenario, records: list[StepRecord], events: list[Event]
         "lost_agents": lost,
         "wall_s": wall_s,
         "privacy": privacy.report(scenario),
+        **({"async": async_summary(scenario, records, events, clock)} if clock != "lockstep" else {}),
+    }
+
+
+#: What ``summary["async"]["certificate"]`` says: no certificate is claimed for free-running steps.
+NO_CERTIFICATE = ("none: the bound rho of THEORY section 5 assumes lock-step steps (one exchange per step, "
+                  "every output of the step heard); free-running steps are recorded uncertified, confidence 0")
+
+
+def async_summary(scenario: Scenario, records: Iterable[StepRecord], events: Iterable[Event],
+                  clock: str) -> dict[str, Any]:
+    """What a free-running run adds to the summary (DESIGN D12), per agent id where it says so.
+
+    ``deadline_misses``: steps whose own solve was not applied (``milp_status == "missed"``: a
+    solve past the deadline, or a step the agent did not run, counted also as ``not_run``);
+    ``data_age_periods``: median, p95 and max over ticks × neighbours of how many steps old the
+    newest output held from the neighbour was; ``exchanges`` applied, requests ``declined``,
+    exchanges ``aborted``, ``stale`` outputs (too late to use), from the agents' ``end`` events
+    (summed over a rejoined agent's processes); ``lost`` and ``back``: neighbour_lost and
+    neighbour_back events; ``rejoined``: rejoin events, with the first step run and the steps missed.
+    """
+    from dpmtl_core.freerun import NOT_RUN
+
+    ids = [str(a.id) for a in scenario.agents]
+    misses, not_run = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0)
+    for r in records:
+        if r.milp_status == "missed":
+            misses[str(r.agent)] += 1
+            not_run[str(r.agent)] += r.fallback == NOT_RUN
+    counts = {k: dict.fromkeys(ids, 0) for k in ("exchanges", "declined", "aborted", "stale", "gossip")}
+    ages: dict[int, int] = {}
+    events = list(events)
+    for e in events:
+        if e.kind != "end" or "ages" not in e.detail:
+            continue
+        for k in counts:
+            counts[k][str(e.agent)] += int(e.detail.get(k, 0))
+        for age, c in e.detail["ages"].items():
+            ages[int(age)] = ages.get(int(age), 0) + int(c)
+    age_values = np.repeat(np.array(sorted(ages), dtype=float), [ages[a] for a in sorted(ages)]) if ages else []
+    return {
+        "clock": clock,
+        "period_s": scenario.period_s,
+        "certified": False,
+        "certificate": NO_CERTIFICATE,
+        "deadline_misses": misses,
+        "not_run": not_run,
+        "data_age_periods": spread(age_values),
+        "exchanges": counts["exchanges"],
+        "requests": counts["gossip"],
+        "declined": counts["declined"],
+        "aborted": counts["aborted"],
+        "stale": counts["stale"],
+        "lost": [{"agent": e.detail.get("neighbour"), "seen_by": e.agent, "t": e.t}
+                 for e in events if e.kind == "neighbour_lost"],
+        "back": [{"agent": e.detail.get("neighbour"), "seen_by": e.agent, "t": e.t}
+                 for e in events if e.kind == "neighbour_back"],
+        "rejoined": [{"agent": e.agent, "t": e.t, **e.detail} for e in events if e.kind == "rejoin"],
     }

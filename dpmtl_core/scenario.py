@@ -9,7 +9,8 @@ File layout (every section but ``[scenario]`` is optional and falls back to the 
 defaults below; unknown keys are errors, so a typo never silently becomes a default)::
 
     [scenario]    name, description
-    [run]         steps (τ), seed (root of the SeedSequence tree)
+    [run]         steps (τ), seed (root of the SeedSequence tree), period_s (T: the period of a
+                  free-running agent's clock, s)
     [environment] dim (|D|), bound (S0: public bound |s_d| ≤ S0 on every coordinate)
     [regions]     NAME = { lo = [...], hi = [...] }  (box; ±inf sides allowed)
                   NAME = { a = [...], b = ... }      (half-plane a·x ≤ b)
@@ -23,6 +24,16 @@ defaults below; unknown keys are errors, so a typo never silently becomes a defa
                   prior_variance (Σ0 per coordinate), lipschitz = [L1, L2]
     [controller]  horizon (H; 0 = the longest formula's), r_min, cost = "quadratic" | "l1",
                   cost_grid, time_limit_s, others = "cooperative" | "zero"
+    [network]     free-running runs only (``dpmtl_core.freerun``, ``freesim``): latency_s, jitter_s
+                  (a message takes latency_s + jitter_s·U[0, 1) s), loss (probability a message is
+                  lost), drift (each clock's rate error is uniform in ±drift), offset_s (each
+                  clock's start offset is uniform in [0, offset_s)), lease_s (silence after which
+                  a neighbour counts as lost), deadline (the MILP's deadline, a fraction of the
+                  period), exchange_timeout_s (0: 2(latency_s + jitter_s) + period_s/2),
+                  max_age (periods a late output may be behind and still update its step)
+    [faults]      free-running simulator only: stalls, crashes, slow = [{agent, at, periods}]:
+                  agent frozen (SIGSTOP) / killed and rejoined / solving past the deadline for
+                  ``periods`` periods from its step ``at``
 
 Agent ids are 1..n in order. Windows in formulas are integer steps, half-open ``[a,b)`` as the
 paper's syntax defines (closed ``[a,b]`` is accepted too).
@@ -129,6 +140,27 @@ def _lipschitz(v: Any) -> tuple[float, float]:
     return lip[0], lip[1]
 
 
+def _faults(v: Any) -> tuple[tuple[int, int, int], ...]:
+    """[{agent, at, periods}, ...] as (agent, at, periods) triples; the agent ids and steps are
+    checked against the run in :func:`from_mapping`."""
+    if not isinstance(v, list):
+        raise _Bad(f"must be a list of {{agent, at, periods}} tables, got {v!r}")
+    out = []
+    for k, entry in enumerate(v):
+        if not isinstance(entry, dict) or set(entry) != {"agent", "at", "periods"}:
+            raise _Bad(f"entry {k}: must be a table with exactly the keys agent, at, periods, got {entry!r}")
+        for key, lo in (("agent", 1), ("at", 0), ("periods", 1)):
+            x = entry[key]
+            if isinstance(x, bool) or not isinstance(x, int) or x < lo:
+                raise _Bad(f"entry {k}: {key} must be an integer >= {lo}, got {x!r}")
+        out.append((entry["agent"], entry["at"], entry["periods"]))
+    return tuple(out)
+
+
+def _fault_tables(v: tuple[tuple[int, int, int], ...]) -> list[dict[str, int]]:
+    return [{"agent": a, "at": t, "periods": p} for a, t, p in v]
+
+
 def _listed(v: Any) -> Any:
     """A value as the file writes it: tuples become lists."""
     return [_listed(x) for x in v] if isinstance(v, tuple) else v
@@ -220,7 +252,25 @@ class Scenario:
     cost_grid: int = _key("controller.cost_grid", _integer(3), 33)
     time_limit_s: float = _key("controller.time_limit_s", _number(0, lo_open=True), 5.0)
     others: str = _key("controller.others", _choice("cooperative", "zero"), "cooperative")
+    period_s: float = _key("run.period_s", _number(0, lo_open=True), 1.0)
+    latency_s: float = _key("network.latency_s", _number(0), 0.0)
+    jitter_s: float = _key("network.jitter_s", _number(0), 0.0)
+    loss: float = _key("network.loss", _number(0, 1, hi_open=True), 0.0)
+    drift: float = _key("network.drift", _number(0, 0.1), 0.0)
+    offset_s: float = _key("network.offset_s", _number(0), 0.0)
+    lease_s: float = _key("network.lease_s", _number(0, lo_open=True), 10.0)
+    deadline: float = _key("network.deadline", _number(0, 1, lo_open=True), 0.8)
+    exchange_timeout_s: float = _key("network.exchange_timeout_s", _number(0), 0.0)
+    max_age: int = _key("network.max_age", _integer(1), 16)
+    stalls: tuple[tuple[int, int, int], ...] = _key("faults.stalls", _faults, (), out=_fault_tables)
+    crashes: tuple[tuple[int, int, int], ...] = _key("faults.crashes", _faults, (), out=_fault_tables)
+    slow: tuple[tuple[int, int, int], ...] = _key("faults.slow", _faults, (), out=_fault_tables)
     raw: Mapping[str, Any] = field(compare=False, repr=False)
+
+    @property
+    def exchange_timeout(self) -> float:
+        """How long (s) a free-running agent waits for its partner's reply."""
+        return self.exchange_timeout_s or 2 * (self.latency_s + self.jitter_s) + self.period_s / 2
 
     @property
     def n(self) -> int:
@@ -416,6 +466,14 @@ def from_mapping(data: Mapping[str, Any], source: str = "<scenario>", *, short_r
         raise err("run.steps", f"the run ({v['steps']} steps) is shorter than the horizon H = {horizon}")
     if v["system_r_min"] is None:
         v["system_r_min"] = v["r_min"]
+    for kind in ("stalls", "crashes", "slow"):
+        for k, (agent, at, periods) in enumerate(v[kind]):
+            if agent > len(agents):
+                raise err(f"faults.{kind}[{k}].agent", f"agent {agent} is not defined (ids are 1..{len(agents)})")
+            if at + periods > v["steps"] and not short_run_ok:
+                raise err(f"faults.{kind}[{k}]", f"steps {at}..{at + periods - 1} go past the run ({v['steps']} steps)")
+            if kind == "crashes" and at == 0:
+                raise err(f"faults.{kind}[{k}].at", "an agent can crash at step 1 at the earliest")
     v.update(regions=regions, agents=agents, edges=edges, system=system, horizon=horizon)
     return Scenario(source=source, raw=_plain(data), **v)
 

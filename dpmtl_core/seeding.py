@@ -10,16 +10,17 @@ from __future__ import annotations
 import numpy as np
 
 #: The purposes of random draws. Append only: the index of a purpose is part of its stream.
-PURPOSES = ("privacy_noise", "gossip_schedule", "monte_carlo", "scenario", "audit")
+PURPOSES = ("privacy_noise", "gossip_schedule", "monte_carlo", "scenario", "audit", "gossip_clock", "network")
 
 #: Agent index used for draws that belong to no agent (the shared gossip schedule, say).
 SHARED = 0
 
 
-def generator(seed: int, purpose: str, agent: int = SHARED) -> np.random.Generator:
+def generator(seed: int, purpose: str, agent: int = SHARED, index: int | None = None) -> np.random.Generator:
     """The generator of ``purpose`` for ``agent`` under root ``seed``.
 
-    ``agent`` is the agent's id (ids start at 1; 0 is :data:`SHARED`).
+    ``agent`` is the agent's id (ids start at 1; 0 is :data:`SHARED`). ``index`` names one more
+    stream of the same (purpose, agent), e.g. a rejoined agent's, by the step it rejoined at.
     """
     if purpose not in PURPOSES:
         raise ValueError(f"unknown random purpose {purpose!r}; known: {', '.join(PURPOSES)}")
@@ -27,7 +28,8 @@ def generator(seed: int, purpose: str, agent: int = SHARED) -> np.random.Generat
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if agent < 0:
         raise ValueError(f"agent must be >= 0, got {agent}")
-    seq = np.random.SeedSequence(entropy=int(seed), spawn_key=(PURPOSES.index(purpose), int(agent)))
+    key = (PURPOSES.index(purpose), int(agent)) + (() if index is None else (int(index),))
+    seq = np.random.SeedSequence(entropy=int(seed), spawn_key=key)
     return np.random.Generator(np.random.PCG64(seq))
 
 

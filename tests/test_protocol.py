@@ -134,8 +134,42 @@ def test_round_trip(key_agent, msg, decode):
 
 def test_schemas_cover_every_field_of_the_message_classes():
     for schema in P._BY_KIND.values():
-        assert {schema.attribute(name) for name in schema.fields} == {
+        assert {schema.attribute(name) for name in schema.fields} | {name for name, _, _ in schema.optional} == {
             f.name for f in dataclasses.fields(schema.cls)}, schema.kind
+
+
+FREE_EXAMPLES = [
+    (1, Output(1, 3, (1.0, 2.0), None, ((2, 5, -1), (4, 7, 7))), P.decode_output),
+    (2, GossipRequest(1, 2, 3, (0.0, 1.0), 25, True), P.decode_gossip_request),
+    (2, GossipReply(2, 1, 3, (0.0, 1.0), (1.0, 1.0), 25, False), P.decode_gossip_reply),
+]
+
+
+@pytest.mark.parametrize("key_agent, msg, decode", FREE_EXAMPLES)
+def test_free_running_fields_round_trip_and_stay_off_lock_step_payloads(key_agent, msg, decode):
+    assert decode(key_agent, P.encode(msg, CTX), CTX) == msg
+    lock_step = dataclasses.replace(msg, **{name: default for name, _, default in P._SCHEMAS[type(msg)].optional})
+    wire = msgpack.unpackb(P.encode(lock_step, CTX))
+    assert not {name for name, _, _ in P._SCHEMAS[type(msg)].optional} & set(wire)
+
+
+@pytest.mark.parametrize("field, value, reason", [
+    ("exchanges", [[2, 5]], "triples"), ("exchanges", [[9, 5, 5]], "not an agent"),
+    ("exchanges", [[2, -2, 5]], "out of range"), ("exchanges", 3, "expected an array"),
+])
+def test_bad_free_running_output_fields_are_rejected(field, value, reason):
+    m = msgpack.unpackb(P.encode(Output(1, 3, (1.0, 2.0)), CTX))
+    m[field] = value
+    with pytest.raises(P.ProtocolError, match=reason):
+        P.decode_output(1, msgpack.packb(m), CTX)
+
+
+def test_bad_exchange_ids_are_rejected():
+    m = msgpack.unpackb(P.encode(GossipRequest(1, 2, 3, (0.0, 1.0), 25), CTX))
+    for bad, reason in ((-1, "out of range"), ("7", "expected an int")):
+        m["xid"] = bad
+        with pytest.raises(P.ProtocolError, match=reason):
+            P.decode_gossip_request(2, msgpack.packb(m), CTX)
 
 
 def test_event_kind_travels_as_event():

@@ -1,0 +1,506 @@
+"""The free-running agent: a sans-IO core that ticks on its own clock and never waits (DESIGN D12).
+
+The lock-step core (:mod:`dpmtl_core.agent_core`) starts step t + 1 only when every neighbour's
+output of step t is in, and every agent derives one gossip schedule from the seed. Here each
+agent steps on its own clock with period T (``[run] period_s``) and uses what it holds:
+
+* **Ticks.** Step k is due at ``start + k·T`` on the agent's clock. At a tick the agent draws its
+  noise and publishes ỹ_i[k] at once (:meth:`FreeCore.on_deadline`), then estimates and solves
+  (:meth:`FreeCore.solve`) and applies (:meth:`FreeCore.finish_tick`). The MILP's deadline is
+  ``deadline·T`` after the tick was due: a plan that is later is discarded and the previous plan
+  shifted by one step is applied (``milp_status = "missed"``). Steps the agent did not run at all
+  (it was frozen, or its process was dead) are caught up at the next tick with the shifted plan
+  too; each such step is a deadline miss.
+* **Outputs with their step stamps.** ỹ_j[k] heard from a neighbour is kept by (k, j) and used in
+  the Kalman filter at step k, however late it came, as long as k is within ``max_age`` periods
+  of the current step (a fixed-lag filter, :class:`FreeEstimator`); older ones are discarded and
+  counted (``stale``). A row not heard at a step is predicted.
+* **Poisson gossip.** The agent wakes at the events of its own Poisson clock of rate
+  1/(n·T): over the network one wake per period, as the lock-step schedule has one active agent per
+  step. A wake picks a partner by the agent's row of P over its live neighbours and sends a
+  :class:`~dpmtl_core.messages.GossipRequest` with its ζ_i (a snapshot) and an exchange id
+  ``xid`` (``step·8 + count``: increasing, also across a rejoin). An agent in an exchange (asking,
+  or answering and not yet told the outcome) declines (:attr:`Received.declined`); a wake while
+  in an exchange is skipped.
+* **Atomic exchanges.** The partner answers with its own ζ snapshot and waits. The asking agent
+  commits when the reply arrives within ``exchange_timeout``, and aborts otherwise. Its decision
+  goes out in every later output: ``exchanges`` lists, per neighbour, the id of the last
+  exchange decided and of the last committed, so the partner learns it from any output that
+  arrives, and applies iff the committed id is its own (a later one cannot have been committed
+  while it waited). Both then apply the same pairwise W of the snapshots in delta form,
+  ζ ← ζ + (ζ_other − ζ_own)/2, so Σ ζ is preserved whatever happened to ζ in between. A
+  partner whose asker is lost stops waiting but keeps the snapshots: if the asker comes back
+  and says it committed, the exchange is applied late; so both apply it or neither.
+* **No certificate.** The bound ρ of THEORY §5 assumes the lock-step model (one exchange per
+  step, outputs of the same step). Free-running steps are recorded as uncertified (confidence
+  0); the plans still keep the confidence offsets of ρ as a margin.
+* **Rejoin.** A core built with ``rejoin`` (the plant's state when the process died) starts a
+  fresh filter from the public prior and its own measurement, catches up the missed steps with
+  the shifted plan, and is ``fresh``: at its first exchange it takes the partner's ζ (the partner
+  keeps its own) instead of averaging.
+
+Times are on the transport's clock for this agent (a virtual clock with drift in the simulator,
+the monotonic clock in the Zenoh runtime); the core never reads one.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dpmtl_core import gossip, privacy, seeding
+from dpmtl_core.agent_core import Received, Setup
+from dpmtl_core.controller import Plan, make_controller
+from dpmtl_core.estimation import ConsensusCopy, ConsensusInput, KalmanFilter, PublicModel
+from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.scenario import Scenario
+
+#: Exchange ids per step: ``xid = step · XID_PER_STEP + count``; a step's further wakes are skipped.
+XID_PER_STEP = 8
+#: Why a step's plan was not its own solve (``StepRecord.fallback``).
+DEADLINE, NOT_RUN = "deadline: shifted previous plan", "not running: shifted previous plan"
+#: The counts a free-running agent keeps (its ``end`` event's detail, and ``summary["async"]``).
+FREE_COUNTS = ("published", "gossip", "exchanges", "declined", "aborted", "skipped_wakes", "stale", "rejected",
+               "deadline_misses")
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The robot, which outlives its controller process: at step ``t`` (the first step without a
+    record) it is at ``s``; ``previous`` is the last plan's own inputs (2H × d), which it keeps
+    executing shifted (:meth:`Controller.missed`) until a controller is back."""
+
+    t: int
+    s: tuple[float, ...]
+    previous: tuple[tuple[float, ...], ...] | None
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"t": self.t, "s": list(self.s), "previous": None if self.previous is None else
+                [list(r) for r in self.previous]}
+
+    @classmethod
+    def from_wire(cls, d: dict[str, Any]) -> "Plant":
+        prev = d.get("previous")
+        return cls(int(d["t"]), tuple(float(x) for x in d["s"]),
+                   None if prev is None else tuple(tuple(float(x) for x in r) for r in prev))
+
+
+class FreeEstimator:
+    """Agent i's Kalman filter, consensus input, ζ_i and copy ζ̂^i for free-running steps.
+
+    As :class:`~dpmtl_core.estimation.AgentEstimator` (THEORY §3, §6), except: outputs come with
+    their step stamps and may arrive late or out of order, so the filter is *fixed-lag*: the
+    filter of step ``t − max_age`` is kept, and every step re-runs the steps after it with the
+    outputs held for each (tiny: n rows, d coordinates). ζ_i moves by its own increments at each
+    step, ζ_i[t] = ζ_i[t−1] + z_i[t] − z_i[t−1], and by exchanges whenever they are decided
+    (:meth:`exchange`). ``first``: the first step (0, or the step a rejoined agent starts at).
+    """
+
+    def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, max_age: int, first: int = 0) -> None:
+        n, d = scenario.n, scenario.dim
+        model = PublicModel.from_scenario(scenario)
+        i = agent - 1
+        q = model.q.copy()
+        q[i] = 0.0
+        prior = float(scenario.prior_variance)
+        self._row, self._n, self._d, self.max_age, self._first = i, n, d, max_age, first
+        self._base_filter = KalmanFilter(model.a, model.b, model.c, model.sigma2, q, np.zeros((n, d)), prior)
+        self._base = first - 1                      # the step _base_filter is at
+        self._ys: dict[int, dict[int, np.ndarray]] = {}     # step -> row -> ỹ of that step
+        self._own: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # step -> (s_i, u_i)
+        self._input = ConsensusInput(scenario.consensus_input, model.a[i], model.b[i], model.c[i], model.sigma2[i],
+                                     model.q[i], np.zeros(d), prior)
+        self._V = np.asarray(V, dtype=float)
+        self.t = first - 1
+        self._z = np.zeros(d)
+        self.zeta: np.ndarray | None = None         # ζ_i now
+        self._copy: ConsensusCopy | None = None
+        self.newest: dict[int, int] = {}            # neighbour id -> newest step heard from it
+
+    def hear(self, j: int, k: int, y: np.ndarray) -> bool:
+        """ỹ_j[k] arrived; False when it is too old to be used (its step's filter is fixed)."""
+        if k <= self._base:
+            return False
+        self._ys.setdefault(k, {}).setdefault(j - 1, np.asarray(y, dtype=float))
+        self.newest[j] = max(k, self.newest.get(j, k))
+        return True
+
+    def _advance(self, f: KalmanFilter, k: int) -> None:
+        if k > self._first:
+            u = np.zeros((self._n, self._d))
+            u[self._row] = self._own[k - 1][1]
+            f.predict(u)
+        rows = self._ys.get(k, {})
+        y = np.full((self._n, self._d), np.nan)
+        mask = np.zeros(self._n, dtype=bool)
+        for r, v in rows.items():
+            y[r], mask[r] = v, True
+        f.update(y, mask)
+        f.set_exact(self._row, self._own[k][0])
+
+    def make_step(self, t: int, s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                       np.ndarray]:
+        """Estimate step t (in order): (z_i[t], ζ_i[t], ŝ^i[t], ζ̂^i[t]); then :meth:`applied`."""
+        if t != self.t + 1:
+            raise ValueError(f"t must be {self.t + 1}, got {t}")
+        self._own[t] = (np.asarray(s, dtype=float), np.zeros(self._d))
+        while self._base < t - self.max_age:
+            self._base += 1
+            self._advance(self._base_filter, self._base)
+            self._ys.pop(self._base, None)
+            self._own.pop(self._base - 1, None)
+        f = copy.deepcopy(self._base_filter)
+        for k in range(self._base + 1, t + 1):
+            self._advance(f, k)
+        s_hat = f.mean
+        z = self._input.step(y, true_state=s)
+        if self._copy is None:
+            self.zeta = z.copy()
+            self._copy = ConsensusCopy(self._row, self._V, z, s_hat)
+        else:
+            self.zeta = self.zeta + z - self._z
+            self._copy.advance(self.zeta, s_hat)
+        self.t, self._z = t, z
+        return z, self.zeta.copy(), s_hat, self._copy.zeta
+
+    def applied(self, u: np.ndarray) -> None:
+        """The input u_i applied at the step just estimated."""
+        s, _ = self._own[self.t]
+        self._own[self.t] = (s, np.asarray(u, dtype=float))
+
+    def exchange(self, partner: int, own: np.ndarray, theirs: np.ndarray, weight: float) -> None:
+        """Apply a decided exchange with ``partner`` of the snapshots ``own`` and ``theirs``:
+        ζ_i += weight·(theirs − own) (weight ½: the pairwise average; 1: a fresh agent takes the
+        partner's ζ; 0: its partner is fresh and takes this one's). The partner moves by
+        1 − weight towards ``own``; the copy's partner row becomes that post-exchange value."""
+        own, theirs = np.asarray(own, dtype=float), np.asarray(theirs, dtype=float)
+        self.zeta = self.zeta + weight * (theirs - own)
+        self._copy.set_row(self._row, self.zeta)
+        self._copy.set_row(partner - 1, theirs + (1.0 - weight) * (own - theirs))
+
+
+@dataclass
+class _Open:
+    """The exchange this agent asked for and has not decided."""
+
+    xid: int
+    partner: int
+    zeta: np.ndarray
+    at: float
+
+
+@dataclass
+class _Waiting:
+    """An exchange this agent answered: the asker's decision is awaited (or, once the asker is
+    lost, only remembered, in case it comes back and says it committed)."""
+
+    xid: int
+    asker: int
+    own: np.ndarray
+    theirs: np.ndarray
+    weight: float
+    blocking: bool = True
+
+
+class FreeCore:
+    """Free-running agent ``agent`` of ``scenario`` (see the module docstring for the protocol).
+
+    The transport's loop: wait until :meth:`next_deadline` or a message; give messages to
+    :meth:`receive` and deadlines to :meth:`on_deadline`, sending what they return; when
+    :attr:`solving` is set, call :meth:`solve`, then :meth:`finish_tick` with the time it finished,
+    and record the step records it returns. ``start``: when step 0 is due on this agent's clock;
+    ``rejoin``: the plant of a restarted agent (its first step is ``rejoin.t`` or later).
+    """
+
+    def __init__(self, scenario: Scenario, agent: int, setup: Setup | None = None, *, start: float = 0.0,
+                 noise_rng: np.random.Generator | None = None, strategy: str = "lp-first",
+                 rejoin: Plant | None = None) -> None:
+        self.sc, self.id = scenario, agent
+        self.spec = spec = scenario.agents[agent - 1]
+        setup = setup or Setup.of(scenario)
+        self.design, self.rho = setup.design, setup.rho
+        first = 0 if rejoin is None else rejoin.t
+        index = None if rejoin is None else first    # a rejoined agent draws from streams of its own
+        if noise_rng is None:
+            noise_rng = (seeding.generator(scenario.seed, "privacy_noise", agent, index) if scenario.noise == "seeded"
+                         else seeding.os_entropy_generator())
+        self.noise = privacy.GaussianNoise(privacy.agent_sigma(spec, scenario.mechanism), scenario.dim, noise_rng)
+        self._clock_rng = seeding.generator(scenario.seed, "gossip_clock", agent, index)
+        self.period, self.start = float(scenario.period_s), float(start)
+        self.rate = 1.0 / (scenario.n * self.period)      # Poisson wakes per second
+        self.neighbours = scenario.neighbours(agent)
+        self.live = set(self.neighbours)
+        self.controller = make_controller(scenario, agent, self.design.V, self.rho, strategy)
+        self.estimator = FreeEstimator(scenario, agent, self.design.V, scenario.max_age, first)
+        self.t = first - 1                                 # the last step begun
+        self.s = np.array(spec.initial if rejoin is None else rejoin.s, dtype=float)
+        if rejoin is not None and rejoin.previous is not None:
+            self.controller.previous = np.array(rejoin.previous, dtype=float)
+        self.rejoined = rejoin is not None
+        self.fresh = rejoin is not None                    # takes ζ from its next exchange
+        self.done = first >= scenario.steps
+        self.solving = False
+        self.y: np.ndarray | None = None
+        self._next_wake = self.start + self._clock_rng.exponential(1.0 / self.rate)
+        self._open: _Open | None = None
+        self._waiting: dict[int, _Waiting] = {}            # asker -> its undecided exchange
+        self._decided: dict[int, list[int]] = {}           # neighbour -> [decided xid, committed xid]
+        if rejoin is not None:   # everything asked before the crash counts as decided, none committed
+            self._decided = {j: [first * XID_PER_STEP - 1, -1] for j in self.neighbours}
+        self._xid_count = 0
+        self._partner_since_tick: int | None = None
+        self._records: list[StepRecord] = []
+        self._events: list[Event] = []
+        self._work: tuple | None = None
+        self.counts: Counter[str] = Counter(dict.fromkeys(FREE_COUNTS, 0))
+        self.ages: Counter[int] = Counter()                # data age (periods) -> ticks x neighbours
+
+    # -- time -------------------------------------------------------------------------------
+
+    def due(self, k: int) -> float:
+        """When step ``k`` is due on this agent's clock."""
+        return self.start + k * self.period
+
+    def next_deadline(self) -> float | None:
+        """The earliest time :meth:`on_deadline` has something to do (None: the run is over)."""
+        if self.done:
+            return None
+        due = [self.due(self.t + 1), self._next_wake]
+        if self._open is not None:
+            due.append(self._open.at + self.sc.exchange_timeout)
+        return min(due)
+
+    def on_deadline(self, now: float) -> list[Message]:
+        """Act, in time order, on what is due at ``now``: a reply that timed out, gossip wakes,
+        the tick (after which :attr:`solving` is set and the rest waits for :meth:`finish_tick`)."""
+        out: list[Message] = []
+        while not self.done and not self.solving:
+            due = [(self._next_wake, 1), (self.due(self.t + 1), 2)]
+            if self._open is not None:
+                due.append((self._open.at + self.sc.exchange_timeout, 0))
+            when, what = min(due)
+            if when > now:
+                break
+            if what == 0:
+                self._abort(now, "no reply")
+            elif what == 1:
+                self._next_wake += self._clock_rng.exponential(1.0 / self.rate)
+                out += self._wake(now, float(self._clock_rng.random()))
+            else:
+                out += self._tick(now)
+        return out
+
+    def _wake(self, now: float, draw: float) -> list[Message]:
+        if self.estimator.zeta is None or self._open is not None or self._blocked or not self.live or self._xid_count >= XID_PER_STEP:
+            self.counts["skipped_wakes"] += 1
+            return []
+        row = self.design.P[self.id - 1]
+        live = [j for j in self.neighbours if j in self.live and row[j - 1] > 0]
+        if not live:
+            return []
+        weights = np.array([row[j - 1] for j in live])
+        cdf = np.cumsum(weights / weights.sum())
+        partner = live[min(int(np.searchsorted(cdf, draw, side="right")), len(live) - 1)]
+        xid = self.t * XID_PER_STEP + self._xid_count
+        self._xid_count += 1
+        self._open = _Open(xid, partner, self.estimator.zeta.copy(), now)
+        self.counts["gossip"] += 1
+        return [GossipRequest(self.id, partner, self.t, _tup(self.estimator.zeta), xid, self.fresh)]
+
+    @property
+    def _blocked(self) -> bool:
+        return any(w.blocking for w in self._waiting.values())
+
+    @property
+    def busy(self) -> bool:
+        """True while in an exchange (asking, or answering and not yet told): requests are declined."""
+        return self._open is not None or self._blocked
+
+    # -- the step ---------------------------------------------------------------------------
+
+    def _tick(self, now: float) -> list[Message]:
+        k = self.t + 1
+        while self.due(k + 1) <= now and k + 1 < self.sc.steps:
+            k += 1
+        if self.rejoined and self.counts["published"] == 0:
+            self._events.append(Event("rejoin", self.id, k, {"missed": [self.t + 1, k - 1] if k > self.t + 1 else []}))
+        for m in range(self.t + 1, k):        # steps this agent did not run
+            self._begin(m)
+            self._estimate()
+            self._record(self.controller.missed(m, self.s, self.estimator.zeta, NOT_RUN), missed=True)
+        self._begin(k)
+        self.solving = True
+        self.counts["published"] += 1
+        return [Output(self.id, k, _tup(self.y), None, self._decisions())]
+
+    def _begin(self, k: int) -> None:
+        self.t, self._xid_count = k, 0
+        self.y = self.spec.c * self.s + self.noise.draw()
+
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self.estimator.make_step(self.t, self.s, self.y)
+
+    def solve(self) -> None:
+        """Estimate and solve the step begun at the last tick (the transport times this)."""
+        if not self.solving:
+            raise RuntimeError(f"agent {self.id}: no tick to solve")
+        z, zeta, s_hat, zeta_hat = self._estimate()
+        for j in self.neighbours:
+            if j in self.estimator.newest:
+                self.ages[max(0, self.t - self.estimator.newest[j])] += 1
+        state = self.controller.checkpoint()
+        plan = self.controller.make_step(self.t, self.s, s_hat, zeta_hat)
+        self._work = (z, zeta, state, plan)
+
+    def finish_tick(self, now: float) -> list[StepRecord]:
+        """The step's solve finished at ``now``: apply its plan, or, past the deadline, the
+        shifted previous plan. Returns the records of the steps begun at the last tick."""
+        z, zeta, state, plan = self._work
+        self._work = None
+        self.solving = False
+        late = now > self.due(self.t) + self.sc.deadline * self.period
+        if late:
+            self.controller.restore(state)
+            plan = self.controller.missed(self.t, self.s, zeta, DEADLINE)
+        self._record(plan, missed=late, z=z, zeta=zeta)
+        records, self._records = self._records, []
+        return records
+
+    def _record(self, plan: Plan, missed: bool, z: np.ndarray | None = None, zeta: np.ndarray | None = None) -> None:
+        if z is None:  # a step not run: its estimate was made with the plan
+            z, zeta = self.estimator._z, self.estimator.zeta
+        t = self.t
+        self._records.append(StepRecord(
+            t=t, agent=self.id, s=_tup(self.s), u=_tup(plan.u), y=_tup(self.y), zeta=_tup(zeta), estimate=_tup(z),
+            active=gossip.NO_AGENT, partner=self._partner_since_tick, rho=_tup(self.rho[t]), certified=False,
+            confidence=0.0, robustness=plan.robustness, milp_status=plan.status, fallback=plan.fallback,
+            objective=plan.objective, solve_ms=plan.solve_ms))
+        if missed:
+            self.counts["deadline_misses"] += 1
+        self._partner_since_tick = None
+        self.estimator.applied(plan.u)
+        self.s = self.spec.a * self.s + self.spec.b * plan.u
+        if t + 1 >= self.sc.steps:
+            self.done = True
+
+    def plant(self) -> Plant:
+        """The robot after the last finished step (what a restarted process rejoins with)."""
+        prev = self.controller.previous
+        return Plant(self.t + 1, _tup(self.s), None if prev is None else tuple(map(_tup, prev)))
+
+    # -- messages ---------------------------------------------------------------------------
+
+    def receive(self, msg: Message, now: float) -> Received:
+        """Take a message from a neighbour at ``now``: what to send, why it was refused, and
+        whether a gossip request was declined (the transport tells the asker, as it can)."""
+        if msg.sender not in self.neighbours:
+            return self._refuse(msg, "message from an agent that is not a neighbour")
+        if isinstance(msg, Output):
+            if msg.t >= self.sc.steps:
+                return self._refuse(msg, f"output of step {msg.t} beyond the run")
+            if not self.estimator.hear(msg.sender, msg.t, np.array(msg.y)) and self.estimator.t >= 0:
+                self.counts["stale"] += 1
+            for j, decided, committed in msg.exchanges:
+                if j == self.id:
+                    self._told(msg.sender, decided, committed)
+            return Received([])
+        if isinstance(msg, GossipRequest):
+            if msg.target != self.id or msg.xid is None:
+                return self._refuse(msg, "gossip request without an exchange id, or not for this agent")
+            if self.done or self.estimator.zeta is None or self.solving or self.busy:
+                self.counts["declined"] += 1
+                return Received([], declined=True)
+            own = self.estimator.zeta.copy()
+            weight = 0.0 if msg.fresh and not self.fresh else 1.0 if self.fresh and not msg.fresh else 0.5
+            self._waiting[msg.sender] = _Waiting(msg.xid, msg.sender, own, np.array(msg.zeta), weight)
+            return Received([GossipReply(self.id, msg.sender, msg.t, _tup(own), _tup(self.y), msg.xid, self.fresh)])
+        if isinstance(msg, GossipReply):
+            o = self._open
+            if o is None or msg.sender != o.partner or msg.xid != o.xid:
+                return Received([])     # a reply after its time-out: the exchange is already aborted
+            weight = 0.0 if msg.fresh and not self.fresh else 1.0 if self.fresh and not msg.fresh else 0.5
+            self._apply(o.partner, o.zeta, np.array(msg.zeta), weight)
+            self._decided[o.partner] = [o.xid, o.xid]
+            self._open = None
+            return Received([])
+        raise TypeError(f"not a message: {msg!r}")
+
+    def exchange_failed(self, partner: int, xid: int, now: float, reason: str) -> None:
+        """The transport knows the reply to exchange ``xid`` will not come (declined, no
+        queryable, an error reply): abort it now rather than at its time-out."""
+        if self._open is not None and self._open.xid == xid and self._open.partner == partner:
+            self._abort(now, reason)
+
+    def neighbour_lost(self, j: int, now: float) -> None:
+        """Neighbour ``j`` is gone (its token, or silence for the lease): not asked any more;
+        an exchange open with it is aborted, one it asked for is no longer waited for."""
+        if j not in self.live:
+            return
+        self.live.discard(j)
+        self._events.append(Event("neighbour_lost", self.id, max(self.t, 0), {"neighbour": j}))
+        if self._open is not None and self._open.partner == j:
+            self._abort(now, "partner lost")
+        if j in self._waiting:
+            self._waiting[j].blocking = False
+
+    def neighbour_back(self, j: int, now: float) -> None:
+        """Neighbour ``j`` is back (its token, or its outputs after a silence)."""
+        if j in self.neighbours and j not in self.live:
+            self.live.add(j)
+            self._events.append(Event("neighbour_back", self.id, max(self.t, 0), {"neighbour": j}))
+
+    def reject(self, reason: str, detail: dict | None = None) -> None:
+        """The transport dropped a malformed message: log it as an event (and count it)."""
+        self.counts["rejected"] += 1
+        self._events.append(Event("bad_message", self.id, max(self.t, 0), {"reason": reason, **(detail or {})}))
+
+    def take_events(self) -> list[Event]:
+        events, self._events = self._events, []
+        return events
+
+    def stats(self) -> dict[str, Any]:
+        """The counts and the data-age histogram, for the agent's ``end`` event."""
+        return {**{k: int(v) for k, v in sorted(self.counts.items())},
+                "ages": {str(a): int(c) for a, c in sorted(self.ages.items())}}
+
+    # -- helpers ----------------------------------------------------------------------------
+
+    def _told(self, asker: int, decided: int, committed: int) -> None:
+        w = self._waiting.get(asker)
+        if w is None or decided < w.xid:
+            return
+        del self._waiting[asker]
+        if committed == w.xid:
+            self._apply(asker, w.own, w.theirs, w.weight)
+        else:
+            self.counts["aborted"] += 1
+
+    def _apply(self, partner: int, own: np.ndarray, theirs: np.ndarray, weight: float) -> None:
+        self.estimator.exchange(partner, own, theirs, weight)
+        self.counts["exchanges"] += 1
+        self._partner_since_tick = partner
+        self.fresh = False
+
+    def _abort(self, now: float, reason: str) -> None:
+        o = self._open
+        self._open = None
+        prev = self._decided.get(o.partner, [-1, -1])
+        self._decided[o.partner] = [o.xid, prev[1]]
+        self.counts["aborted"] += 1
+        self._events.append(Event("gossip_failed", self.id, max(self.t, 0), {
+            "partner": o.partner, "reason": reason, "waited_s": round(now - o.at, 3)}))
+
+    def _decisions(self) -> tuple[tuple[int, int, int], ...]:
+        return tuple((j, d, c) for j, (d, c) in sorted(self._decided.items()))
+
+    def _refuse(self, msg: Message, reason: str) -> Received:
+        self.reject(reason, {"sender": msg.sender, "t": msg.t, "kind": type(msg).__name__})
+        return Received([], reason)
+
+
+def _tup(v: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(x) for x in np.ravel(v))
