@@ -131,7 +131,7 @@ def test_with_run_returns_a_validated_copy_and_leaves_the_original():
     assert t.source == s.source
     # only the run changed
     tr = t.resolved()
-    assert tr.pop("run") == {"steps": 200, "seed": 5}
+    assert tr.pop("run") == {"steps": 200, "seed": 5, "period_s": 1.0}
     assert {k: v for k, v in before.items() if k != "run"} == tr
     assert s.with_run(seed=9).steps == 500
     assert s.with_run() == s
