@@ -3,6 +3,7 @@
     python -m agents --id I --scenario S --run-id R --connect ENDPOINT
                      [--steps N] [--seed N] [--config FILE] [--credentials FILE]
                      [--barrier-timeout S] [--lease-ms MS] [--setup served|compute]
+                     [--clock lockstep|wall --start-at T0 --plant FILE [--period S] [--rejoin]]
                      [--log-level LEVEL]
 
 ``--scenario`` is a shipped scenario name (``case_study``, ...) or a ``.toml``/``.json`` file;
@@ -19,6 +20,10 @@ without them: see :mod:`agents.agent`. ``--lease-ms`` (default 2000) is the Zeno
 (computed once by the launcher; the agent computes its own only if none is served in time), or
 ``compute`` them here and stop if they differ from the served ones (see :mod:`agents.agent`).
 
+``--clock wall`` runs the agent free-running on the host's clock (:mod:`agents.free_agent`):
+step k is due at ``T0 + k·period`` (``--start-at T0`` in seconds since the epoch, as
+``time.time()``; ``--period`` overrides the scenario's ``run.period_s``); after every step the
+plant's state is written to ``--plant FILE``, and ``--rejoin`` restarts a killed agent from it.
 Exit status: 0 after the last step; 1 when the run failed (no router, no recorder, an internal
 error); 2 for a bad command line or scenario, reported on one line before Zenoh is opened;
 130 after SIGINT, 143 after SIGTERM.
@@ -95,6 +100,13 @@ def parser() -> argparse.ArgumentParser:
                         "compute: compute them here and stop if they differ from the served ones")
     p.add_argument("--strategy", choices=("lp-first", "baseline"), default="lp-first",  # controller.STRATEGIES
                    help="how the controller solves a step (default lp-first; baseline: a MILP every round, for the bench)")
+    p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep",
+                   help="lockstep (default): wait for the neighbours every step; wall: free-running on "
+                        "the host's clock (needs --start-at and --plant)")
+    p.add_argument("--start-at", type=float, metavar="T0", help="--clock wall: when step 0 is due (time.time())")
+    p.add_argument("--period", type=_seconds, metavar="S", help="--clock wall: the period (overrides run.period_s)")
+    p.add_argument("--plant", type=Path, metavar="FILE", help="--clock wall: where the plant's state is kept")
+    p.add_argument("--rejoin", action="store_true", help="--clock wall: restart from the plant file's state")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr (default INFO)")
     return p
@@ -125,6 +137,17 @@ def main(argv: list[str] | None = None) -> int:
             raise _Usage(f"scenario: {e}") from None
         if args.id > sc.n:
             raise _Usage(f"--id: scenario {sc.name} has agents 1..{sc.n}, got {args.id}")
+        wall_only = [f for f, v in (("--start-at", args.start_at), ("--period", args.period),
+                                    ("--plant", args.plant), ("--rejoin", args.rejoin or None)) if v is not None]
+        if args.clock == "lockstep" and wall_only:
+            raise _Usage(f"{', '.join(wall_only)}: only with --clock wall")
+        if args.clock == "wall":
+            if args.start_at is None or args.plant is None:
+                raise _Usage("--clock wall needs --start-at T0 and --plant FILE")
+            if args.rejoin and not args.plant.is_file():
+                raise _Usage(f"--rejoin: {args.plant}: no such file (the plant of the killed agent)")
+            if args.period is not None:
+                sc = sc.with_values({"run.period_s": args.period})
         from agents import agent, zenoh_io
 
         lease_ms = args.lease_ms or zenoh_io.DEFAULT_LEASE_MS
@@ -143,6 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.barrier_timeout is not None:
         kwargs["barrier_timeout"] = args.barrier_timeout
     try:
+        if args.clock == "wall":
+            from agents.free_agent import run_free_agent
+
+            return run_free_agent(sc, args.id, args.run_id, args.connect, start_at=args.start_at,
+                                  plant_file=args.plant, rejoin=args.rejoin, config=args.config,
+                                  credentials=args.credentials, lease_ms=lease_ms, strategy=args.strategy,
+                                  **({"setup_timeout": args.barrier_timeout} if args.barrier_timeout else {}))
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
                                credentials=args.credentials, lease_ms=lease_ms, setup_mode=args.setup,
                                strategy=args.strategy, **kwargs)

@@ -31,6 +31,7 @@ Ctrl-C and 143 after SIGTERM (what was recorded is kept).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import secrets
@@ -127,6 +128,17 @@ def _parser() -> argparse.ArgumentParser:
                         "run ends), and lets each agent write only its own keys; only the recorder "
                         "reads the truth stream; with --listen tls/HOST:PORT also mutual TLS with "
                         "per-run certificates (needs the cryptography package; agents/security.py)")
+    p.add_argument("--clock", choices=("lockstep", "virtual", "wall"), default="lockstep",
+                   help="lockstep: every agent waits for its neighbours' outputs each step (default; the "
+                        "paper's model, records reproducible bit for bit); virtual: free-running agents in "
+                        "the in-process discrete-event simulator, with the scenario's [network] and "
+                        "[faults] (implies --transport inproc; reproducible); wall: free-running agent "
+                        "processes over Zenoh on the hosts' clocks")
+    p.add_argument("--period", type=float, metavar="S",
+                   help="free-running period in seconds (default: the scenario's run.period_s)")
+    p.add_argument("--start-in", type=float, metavar="S",
+                   help="--clock wall: step 0 is due S seconds after the agents are started "
+                        "(default: 3 + 0.5 per agent started here, their start-up)")
     p.add_argument("--spawn", type=_parse_spawn, default="all", metavar="all|none|1,3",
                    help="which agents to start on this host (default: all); for the others the "
                         "command to run on their hosts is printed, and the run waits for them")
@@ -159,6 +171,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.secure and args.connect:
         parser.error("--secure needs the embedded router (it makes the run's logins and access rules): "
                      "drop --connect")
+    if args.clock == "virtual":
+        args.transport = "inproc"
+    if args.clock == "wall" and args.transport == "inproc":
+        parser.error("--clock wall runs agent processes over Zenoh: drop --transport inproc "
+                     "(--clock virtual is the in-process free-running simulator)")
+    if args.clock == "lockstep" and (args.period is not None or args.start_in is not None):
+        parser.error("--period, --start-in: only with --clock virtual or wall")
+    if args.start_in is not None and args.clock != "wall":
+        parser.error("--start-in: only with --clock wall")
+    if args.period is not None and not (math.isfinite(args.period) and args.period > 0):
+        parser.error(f"--period: must be a positive number of seconds, got {args.period}")
     if args.transport == "inproc":
         given = [o for o, v in (("--listen", args.listen), ("--connect", args.connect),
                                 ("--spawn", args.spawn != "all"), ("--secure", args.secure)) if v]
@@ -170,6 +193,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         sc = scenario_mod.load(args.scenario, steps=args.steps, seed=args.seed)
+        if args.period is not None:
+            sc = sc.with_values({"run.period_s": args.period})
     except ScenarioError as e:
         err(f"error: {e}")
         return EXIT_USAGE
@@ -184,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     signals.install()
     try:
         if args.transport == "inproc":
-            return _run_inproc(sc, run_dir, signals)
+            return _run_inproc(sc, run_dir, signals, args.clock)
         return _run_zenoh(sc, args, run_id, run_dir, signals)
     except Stopped as e:  # after the run was recorded (drawing, printing) or before it began
         err(f"{e}: stopped")
@@ -233,10 +258,10 @@ def _run_setup(sc: Scenario) -> Any:
         return None
 
 
-def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
+def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "lockstep") -> int:
     from agents.protocol import ProtocolContext
     from agents.runlog import RunLogWriter, setup_header, write_summary
-    from dpmtl_core import sim
+    from dpmtl_core import freesim, sim
     from dpmtl_core.metrics import summarize
 
     setup = _run_setup(sc)
@@ -263,7 +288,10 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
     try:
         try:
             with StdoutToStderr():
-                result = sim.simulate(sc, on_step=on_step, setup=setup)
+                if clock == "virtual":
+                    result = freesim.simulate_free(sc, on_step=on_step, setup=setup)
+                else:
+                    result = sim.simulate(sc, on_step=on_step, setup=setup)
             for ev in result.events:
                 writer.append_event(ev)
         except Stopped as e:
@@ -280,7 +308,7 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
         summary = dict(result.summary)
     else:
         # The simulator's message counts and events died with it: the summary of the records.
-        summary = summarize(sc, records, (), None, wall_s=time.perf_counter() - start)
+        summary = summarize(sc, records, (), None, wall_s=time.perf_counter() - start, clock=clock)
         summary["messages"] = {}
     reason = (str(stopped) if stopped else None) or (f"error: {type(failure).__name__}" if failure else None)
     write_summary(run_dir, _extras(summary, sc, run_dir.name, "inproc", reason))
@@ -299,10 +327,15 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals) -> int:
 # ------------------------------------------------------------------------------------ zenoh
 
 def agent_command(agent: int, scenario_arg: str, run_id: str, connect: str, steps: int, seed: int,
-                  python: str = sys.executable, credentials: str | os.PathLike[str] | None = None) -> list[str]:
-    """The command line of one agent process (``credentials``: its credential file, secure profile)."""
+                  python: str = sys.executable, credentials: str | os.PathLike[str] | None = None,
+                  wall: tuple[float, float, str | os.PathLike[str]] | None = None) -> list[str]:
+    """The command line of one agent process (``credentials``: its credential file, secure profile;
+    ``wall``: (T0, period, plant file) of a free-running agent, ``--clock wall``)."""
     cmd = [python, "-m", "agents", "--id", str(agent), "--scenario", scenario_arg, "--run-id", run_id,
            "--connect", connect, "--steps", str(steps), "--seed", str(seed)]
+    if wall is not None:
+        start_at, period, plant = wall
+        cmd += ["--clock", "wall", "--start-at", repr(start_at), "--period", repr(period), "--plant", str(plant)]
     return cmd + (["--credentials", str(credentials)] if credentials is not None else [])
 
 
@@ -340,6 +373,19 @@ class _ZenohRun:
     progress: Progress | None = None
     failures: dict[int, int] = field(default_factory=dict)  # agent -> its non-zero exit status
     started_agents: bool = False
+    start_at: float | None = None   # --clock wall: when step 0 is due (time.time())
+
+    def wall(self, agent: int, here: bool = True) -> tuple[float, float, str] | None:
+        """The free-running flags of ``agent`` (None in a lock-step run); a remote agent keeps its
+        plant file in its own working directory."""
+        if self.args.clock != "wall":
+            return None
+        if self.start_at is None:
+            n_here = self.sc.n if self.args.spawn == "all" else 0 if self.args.spawn == "none" else len(self.args.spawn)
+            start_in = self.args.start_in if self.args.start_in is not None else 3.0 + 0.5 * n_here
+            self.start_at = round(time.time() + start_in, 3)
+        plant = self.run_dir / f"plant-{agent}.json" if here else f"plant-{self.run_id}-{agent}.json"
+        return self.start_at, self.sc.period_s, str(plant)
 
     def __post_init__(self) -> None:
         self.children = Children(self.signals)
@@ -386,7 +432,7 @@ class _ZenohRun:
                 self.rec = Recorder(self.sc, self.run_id, local, self.run_dir,
                                     on_step=lambda t, records: progress.update(t + 1),
                                     credentials=self.secure.recorder if self.secure else None,
-                                    setup=setup).start()
+                                    setup=setup, clock=self.args.clock).start()
         except (zenoh.ZError, ValueError) as e:
             shutil.rmtree(self.run_dir, ignore_errors=True)  # nothing was recorded
             raise _Failed(f"the recorder cannot connect to the router at {local}: {e}") from None
@@ -404,7 +450,7 @@ class _ZenohRun:
         for i in remote:
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, self.args.scenario, self.run_id, reach, self.sc.steps, self.sc.seed,
-                                python="python", credentials=cred)
+                                python="python", credentials=cred, wall=self.wall(i, here=False))
             err(f"  agent {i}: {_quote(cmd)}")
             if cred is not None:
                 files = [cred] + ([secure.ca_certificate, *secure.certificate(f"agent{i}")] if secure.tls else [])
@@ -422,7 +468,8 @@ class _ZenohRun:
         """Start this host's agent processes."""
         for i in spawn:
             cmd = agent_command(i, scenario_arg, self.run_id, local, self.sc.steps, self.sc.seed,
-                                credentials=self.secure.agent_credentials(i) if self.secure else None)
+                                credentials=self.secure.agent_credentials(i) if self.secure else None,
+                                wall=self.wall(i))
             with self.signals.held():  # a started process is always in `children`, to be stopped
                 self.children.start(i, cmd, self.run_dir / f"agent-{i}.log")
             self.started_agents = True

@@ -69,7 +69,9 @@ class Recorder:
     of ``broker_config/agent.json5``. ``credentials``: the recorder's credential file in the secure
     profile (:mod:`agents.security`). ``fsync``: force every frame to disk. ``setup``: the
     run's setup to serve (and to describe in the run log's header); :meth:`Setup.of` the
-    scenario when not given.
+    scenario when not given. ``clock``: the run's (``"wall"``: free-running agents, whose summary
+    has the ``async`` section; an agent that is gone and comes back, restarted with ``--rejoin``,
+    is recorded again).
     """
 
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
@@ -77,8 +79,10 @@ class Recorder:
                  on_event: Callable[[Event], None] | None = None,
                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, config: str | os.PathLike[str] | None = None,
                  credentials: str | os.PathLike[str] | None = None,
-                 grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None) -> None:
+                 grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None,
+                 clock: str = "lockstep") -> None:
         self.scenario = scenario
+        self.clock = clock
         self.setup = setup
         self.run_id = P.validate_run_id(run_id)
         self.out_dir = Path(out_dir)
@@ -225,7 +229,7 @@ class Recorder:
             extra = {"agents_finished": sorted(self._ends), "agents_gone": sorted(self._gone - set(self._ends)),
                      "agents_missing": sorted(set(self.agents) - set(self._ends) - self._gone),
                      "bad_truth_messages": self._bad_truth}
-        out = summarize(self.scenario, records, events, counts, wall_s=wall_s)
+        out = summarize(self.scenario, records, events, counts, wall_s=wall_s, clock=self.clock)
         out["recorder"] = extra
         return out
 
@@ -329,6 +333,8 @@ class Recorder:
                 self._gone_due.pop(agent, None)
                 if agent in self._gone:
                     log.info("recorder of run %s: agent %d is back", self.run_id, agent)
+                    if self.clock == "wall":   # restarted (--rejoin): its records come again
+                        self._gone.discard(agent)
             else:
                 self._alive.discard(agent)
                 if agent not in self._ends:

@@ -213,10 +213,34 @@ def report_text(run_dir: Path) -> tuple[str, list[str]]:
         ("wall time", f"{wall:.1f} s" if isinstance(wall, (int, float)) else "n/a"),
         ("run directory", f"{run_dir}{os.sep}"),
     ]
+    free = stored.get("async")
+    if isinstance(free, dict):
+        facts[1:2] = async_facts(free)
     width = max(len(k) for k, _ in facts)
     lines += [f"{k.ljust(width)}  {v}" for k, v in facts]
     lines += [""] + privacy_lines(s["privacy"])
     return "\n".join(lines), notes
+
+
+def async_facts(section: dict[str, Any]) -> list[tuple[str, str]]:
+    """The lines of a free-running run's ``summary["async"]`` (in place of the certificate's)."""
+    def per_agent(d: dict[str, int]) -> str:
+        return ", ".join(f"{i}: {v}" for i, v in d.items())
+
+    age = section["data_age_periods"]
+    rejoined = ", ".join(f"{x['agent']} at t = {x['t']}" for x in section["rejoined"]) or "none"
+    back = ", ".join(f"{x['agent']} (seen by {x['seen_by']} at t = {x['t']})" for x in section["back"]) or "none"
+    return [
+        ("certificate", "none claimed: free-running steps are uncertified (the bound assumes lock-step)"),
+        (f"free-running ({section['clock']} clock)", f"period {section['period_s']:g} s"),
+        ("deadline misses", per_agent(section["deadline_misses"])
+         + (f" (not run: {per_agent(section['not_run'])})" if any(section["not_run"].values()) else "")),
+        ("data age (periods)", f"median {_fmt(age['median'], 1)}, p95 {_fmt(age['p95'], 1)}, max {_fmt(age['max'], 0)}"),
+        ("exchanges applied", per_agent(section["exchanges"])
+         + f"; declined {sum(section['declined'].values())}, aborted {sum(section['aborted'].values())}"),
+        ("neighbours back", back),
+        ("rejoined", rejoined),
+    ]
 
 
 def privacy_lines(section: dict[str, Any]) -> list[str]:

@@ -1,0 +1,245 @@
+"""The free-running agent process: a :class:`~dpmtl_core.freerun.FreeCore` over Zenoh on the wall clock.
+
+``python -m agents ... --clock wall --start-at T0`` calls :func:`run_free_agent` (``launch.py
+--clock wall`` passes the flags). Keys, declarations, the setup and the wire protocol are the
+lock-step agent's (:mod:`agents.agent`); what differs:
+
+* **Clock.** The core's clock is ``time.time()``, the host's wall clock (NTP keeps hosts
+  together; network namespaces share one). Step k is due at ``T0 + k·T``, ``T0`` chosen by the
+  launcher, so every agent, and a restarted one, agrees on when a step is. No start barrier: the
+  agent waits for the recorder (the setup, and someone to record), then ticks whether its
+  neighbours are there or not.
+* **A tick.** The output goes out first; then the solve, timed on the same clock, and
+  ``finish_tick`` decides whether it met its deadline. The step's records (with those of steps
+  the agent did not run) go on the truth key, and the plant (:class:`~dpmtl_core.freerun.Plant`)
+  is written to ``plant_file``: the robot's state, which outlives the process.
+* **Gossip.** A request is a ``get`` on the partner's gossip key with the exchange time-out; a
+  get that ends without a reply the core took is ``core.exchange_failed`` (the core ignores it
+  when the exchange is already decided). An incoming query is answered at once: the reply, or an
+  error reply ``declined`` (in an exchange) or with the reason it was refused.
+* **Liveliness.** A neighbour's token gone for :data:`~agents.agent.LOSS_GRACE_S` is
+  ``core.neighbour_lost``; its token back is ``core.neighbour_back``: a lost neighbour is used
+  again when it is back, nobody is dropped for being slow.
+* **Rejoin.** With ``rejoin=True`` the agent reads ``plant_file`` and builds its core from it
+  (fresh filter, the missed steps caught up with the plant's shifted plan).
+
+The ``end`` event's detail is the core's :meth:`~dpmtl_core.freerun.FreeCore.stats`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from agents import protocol as P
+from agents import zenoh_io
+from agents.agent import EXIT_FAILED, EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, _drop, _Runtime, obtain_setup
+from agents.protocol import KeyKind, ProtocolError
+from agents.runlog import atomic
+from dpmtl_core.freerun import FreeCore, Plant
+from dpmtl_core.messages import Event, GossipRequest, Message, Output
+from dpmtl_core.scenario import Scenario
+
+log = logging.getLogger("dpmtl.agent")
+
+
+def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *, start_at: float,
+                   plant_file: str | os.PathLike[str], rejoin: bool = False,
+                   config: str | os.PathLike[str] | None = None,
+                   credentials: str | os.PathLike[str] | None = None,
+                   lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, setup_timeout: float = 30.0,
+                   strategy: str = "lp-first") -> int:
+    """Run agent ``agent_id`` free-running, step 0 due at ``start_at`` (``time.time()``), until
+    its last step; return the exit status (0: done). See the module docstring."""
+    if not 1 <= agent_id <= scenario.n:
+        raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
+    P.validate_run_id(run_id)
+    plant = None
+    if rejoin:
+        try:
+            plant = Plant.from_wire(json.loads(Path(plant_file).read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.error("agent %d: --rejoin: cannot read the plant file %s: %s", agent_id, plant_file, e)
+            return EXIT_FAILED
+    zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
+    try:
+        session = zenoh.open(zconfig)
+    except zenoh.ZError as e:
+        log.error("agent %d: cannot connect to the router at %s: %s", agent_id, connect, e)
+        return EXIT_FAILED
+    runtime = None
+    try:
+        got = obtain_setup(session, scenario, agent_id, run_id, setup_timeout)
+        if got is None:
+            log.error("agent %d: the recorder of run %s is not alive after %.1f s; giving up",
+                      agent_id, run_id, setup_timeout)
+            return EXIT_FAILED
+        setup, source, rejected = got
+        core = FreeCore(scenario, agent_id, setup, start=start_at, strategy=strategy, rejoin=plant)
+        for reason in rejected:
+            core.reject(reason[:300], {"kind": "setup", "key": P.setup_key(run_id)})
+        info = {"setup": source, "setup_digest": setup.digest(), "clock": "wall", "start_at": start_at,
+                "rejoin": rejoin}
+        runtime = _FreeRuntime(session, core, run_id, Path(plant_file), info)
+        return runtime.run()
+    finally:
+        if runtime is not None:
+            runtime.shutdown()
+        else:
+            session.close()
+
+
+class _FreeRuntime(_Runtime):
+    """The loop of one free-running agent process (see the module docstring)."""
+
+    def __init__(self, session: zenoh.Session, core: FreeCore, run: str, plant_file: Path,
+                 setup_info: dict[str, Any]) -> None:
+        super().__init__(session, core, run, barrier_timeout=0.0, gossip_timeout=core.sc.exchange_timeout,
+                         setup_info=setup_info)
+        self.core: FreeCore = core
+        self.plant_file = plant_file
+
+    def run(self) -> int:
+        self.declare()
+        heavy = [m for m in HEAVY_MODULES if m in sys.modules]
+        self.started = True
+        self.publish_event(Event("start", self.me, max(self.core.t, 0), {
+            "neighbours": sorted(self.neighbours), "pid": os.getpid(), "noise": self.sc.noise,
+            **self.setup_info, "heavy_imports": heavy}))
+        log.info("agent %d: free-running on run %s, period %.3g s, step 0 at %.3f (in %.2f s)", self.me,
+                 self.run_id, self.core.period, self.core.start, self.core.start - time.time())
+        core = self.core
+        while not core.done:
+            now = time.time()
+            due = min([core.next_deadline(), *self.loss_due.values()])
+            if due <= now:
+                self.expire_losses(now)
+                self.send(core.on_deadline(now))
+                if core.solving:
+                    core.solve()
+                    for record in core.finish_tick(time.time()):
+                        self.publish(record)
+                    with atomic(self.plant_file) as tmp:
+                        tmp.write_text(json.dumps(core.plant().to_wire()), encoding="utf-8")
+                self.flush_events()
+                continue
+            try:
+                item = self.inbox.get(timeout=due - now)
+            except queue.Empty:
+                continue
+            self.handle(item)
+            self.flush_events()
+        self.publish_event(Event("end", self.me, core.t, core.stats()))
+        log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
+                 ", ".join(f"{k} {v}" for k, v in core.stats().items() if k != "ages"))
+        return EXIT_OK
+
+    def expire_losses(self, now: float) -> None:
+        for j, due in sorted(self.loss_due.items()):
+            if now >= due:
+                del self.loss_due[j]
+                if j not in self.alive:
+                    log.warning("agent %d: neighbour %d is gone (liveliness lost) at step %d", self.me, j, self.core.t)
+                    self.core.neighbour_lost(j, now)
+
+    # -- incoming -------------------------------------------------------------------------------
+
+    def on_output(self, key: str, payload: bytes) -> None:
+        try:
+            kind, sender = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.OUTPUT or sender not in self.neighbours:
+                raise ProtocolError(f"output on {key!r}, which is not a neighbour's output key")
+            msg = P.decode_output(sender, payload, self.ctx)
+        except ProtocolError as e:
+            self.reject(e.reason, "output", key)
+            return
+        self.core.receive(msg, time.time())
+
+    def on_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            kind, target = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.GOSSIP or target != self.me:
+                raise ProtocolError(f"query on {key!r}, which is not this agent's gossip key")
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            msg = P.decode_gossip_request(self.me, payload, self.ctx)
+        except ProtocolError as e:
+            self.reject(e.reason, "gossip_request", key)
+            self.refuse(query, e.reason)
+            return
+        got = self.core.receive(msg, time.time())
+        if got.messages:
+            try:
+                query.reply(P.gossip_key(self.run_id, self.me), P.encode(got.messages[0], self.ctx))
+            finally:
+                _drop(query)
+        else:
+            self.refuse(query, "declined: in an exchange" if got.declined else got.refusal or "not taken")
+
+    def on_reply(self, t: int, target: int, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            return      # declined or refused: the get's end aborts the exchange
+        sample = reply.ok
+        key = str(sample.key_expr)
+        try:
+            kind, sender = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.GOSSIP or sender != target:
+                raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
+            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
+            if msg.target != self.me:
+                raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
+        except ProtocolError as e:
+            self.reject(e.reason, "gossip_reply", key)
+            return
+        self.core.receive(msg, time.time())
+
+    def on_get_done(self, xid: int, target: int) -> None:
+        self.core.exchange_failed(target, xid, time.time(), "no reply")
+
+    def on_alive(self, key: str, kind: zenoh.SampleKind) -> None:
+        try:
+            what, agent = P.parse_key(self.run_id, key)
+        except ProtocolError as e:
+            log.info("agent %d: ignoring liveliness of %r: %s", self.me, key, e.reason)
+            return
+        if what is KeyKind.RECORDER_ALIVE:
+            self.recorder_alive = kind == zenoh.SampleKind.PUT
+            return
+        if agent not in self.neighbours:
+            return
+        if kind == zenoh.SampleKind.PUT:
+            self.alive.add(agent)
+            self.loss_due.pop(agent, None)
+            if agent not in self.core.live:
+                log.info("agent %d: neighbour %d is back", self.me, agent)
+                self.core.neighbour_back(agent, time.time())
+        else:
+            self.alive.discard(agent)
+            self.loss_due.setdefault(agent, time.time() + LOSS_GRACE_S)
+
+    # -- outgoing -------------------------------------------------------------------------------
+
+    def send(self, msgs: list[Message]) -> None:
+        for m in msgs:
+            if isinstance(m, Output):
+                self.y_pub.put(P.encode(m, self.ctx))
+            elif isinstance(m, GossipRequest):
+                self.request(m)
+            else:  # pragma: no cover - replies are sent in on_query
+                raise TypeError(f"not a message to send here: {m!r}")
+
+    def request(self, m: GossipRequest) -> None:
+        put = self.inbox.put
+        handler = zenoh.handlers.Callback(lambda reply: put(("reply", m.t, m.target, reply)),
+                                          lambda: put(("get_done", m.xid, m.target)))
+        self.session.get(P.gossip_key(self.run_id, m.target), handler, payload=P.encode(m, self.ctx),
+                         timeout=self.sc.exchange_timeout, consolidation=zenoh.ConsolidationMode.NONE)
+
