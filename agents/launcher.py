@@ -31,6 +31,7 @@ Ctrl-C and 143 after SIGTERM (what was recorded is kept).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import re
@@ -48,7 +49,7 @@ from agents.report import Progress, finish
 from agents.supervise import (EXIT_FAILED, EXIT_USAGE, GRACE_S, PROG, Children, Signals, StdoutToStderr,
                               Stopped, err)
 from dpmtl_core import __version__
-from dpmtl_core.scenario import Scenario, ScenarioError
+from dpmtl_core.scenario import Scenario
 
 
 # ---------------------------------------------------------------------------------- run ids
@@ -134,6 +135,9 @@ def _parser() -> argparse.ArgumentParser:
                         "the in-process discrete-event simulator, with the scenario's [network] and "
                         "[faults] (implies --transport inproc; reproducible); wall: free-running agent "
                         "processes over Zenoh on the hosts' clocks")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="changes",
+                   help="set a dotted scenario key for this run, the value in TOML (repeatable), e.g. "
+                        "network.loss=0.05 or 'faults.stalls=[{agent = 2, at = 30, periods = 20}]'")
     p.add_argument("--period", type=float, metavar="S",
                    help="free-running period in seconds (default: the scenario's run.period_s)")
     p.add_argument("--start-in", type=float, metavar="S",
@@ -193,9 +197,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         sc = scenario_mod.load(args.scenario, steps=args.steps, seed=args.seed)
+        changes = dict(_setting(text) for text in args.changes)
         if args.period is not None:
-            sc = sc.with_values({"run.period_s": args.period})
-    except ScenarioError as e:
+            changes["run.period_s"] = args.period
+        if changes:
+            sc = sc.with_values(changes)
+    except ValueError as e:   # a ScenarioError, or a --set the scenario has no key for
         err(f"error: {e}")
         return EXIT_USAGE
     if isinstance(args.spawn, frozenset):
@@ -216,6 +223,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return e.status
     finally:
         signals.restore()
+
+
+def _setting(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--set``, the value read as TOML (a bare word is a string)."""
+    import tomllib
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip() or not value.strip():
+        raise ValueError(f"--set {text!r}: expected KEY=VALUE")
+    try:
+        return key.strip(), tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key.strip(), value.strip()
 
 
 LATEST = "latest"
@@ -556,6 +576,14 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
     scenario_arg = args.scenario
     if Path(scenario_arg).is_file():
         scenario_arg = str(Path(scenario_arg).resolve())
+    if args.changes:   # the agents load the scenario with the --set values from this file
+        from agents.runlog import atomic
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path = (run_dir / "scenario-set.json").resolve()
+        with atomic(path) as tmp:
+            tmp.write_text(json.dumps(sc.resolved()), encoding="utf-8")
+        scenario_arg = str(path)
 
     run = _ZenohRun(sc, args, run_id, run_dir, signals)
     stopped: Stopped | None = None

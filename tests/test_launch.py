@@ -331,3 +331,24 @@ def test_audit_prints_the_table_and_writes_json_and_plot(tmp_path):
     assert "HiGHS" not in proc.stdout
     bad = launch("audit", "--agent", "9", "--out", str(out))
     assert bad.returncode == 2 and "--agent 9: the scenario's agents are 1..4" in bad.stderr
+
+
+# -- free-running runs ---------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_launch_runs_the_virtual_clock_with_set_values_and_reports_them(tmp_path):
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run(
+        [sys.executable, "launch.py", "--clock", "virtual", "--steps", "20", "--out", str(tmp_path),
+         "--set", "network.latency_s=0.1", "--set", "faults.stalls=[{agent = 2, at = 5, periods = 4}]"],
+        cwd=root, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    (run_dir,) = [d for d in tmp_path.iterdir() if not d.is_symlink()]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["transport"] == "inproc" and summary["async"]["clock"] == "virtual"
+    assert summary["async"]["deadline_misses"] == {"1": 0, "2": 4, "3": 0, "4": 0}
+    assert "deadline misses                   1: 0, 2: 4, 3: 0, 4: 0" in proc.stdout
+    assert "none claimed: free-running steps are uncertified" in proc.stdout
+    bad = subprocess.run([sys.executable, "launch.py", "--clock", "virtual", "--set", "network.los=0.1"],
+                         cwd=root, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert bad.returncode == 2 and "network.los: section [network] has no key 'los'" in bad.stderr
