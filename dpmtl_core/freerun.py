@@ -1,4 +1,4 @@
-"""The free-running agent: a sans-IO core that ticks on its own clock and never waits (DESIGN D12).
+"""The free-running agent: a sans-IO core that ticks on its own clock and never waits (README: "Free-running agents").
 
 The lock-step core (:mod:`dpmtl_core.agent_core`) starts step t + 1 only when every neighbour's
 output of step t is in, and every agent derives one gossip schedule from the seed. Here each

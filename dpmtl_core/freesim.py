@@ -1,4 +1,4 @@
-"""The discrete-event simulator of free-running agents, on virtual time (DESIGN D12).
+"""The discrete-event simulator of free-running agents, on virtual time (README: "Free-running agents").
 
 It drives :class:`~dpmtl_core.freerun.FreeCore`, the core the Zenoh runtime drives with
 ``--clock wall``, through a virtual network drawn from the scenario's seed (``[network]``):

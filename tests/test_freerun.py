@@ -1,4 +1,4 @@
-"""Free-running agents in the discrete-event simulator (DESIGN D12): the protocol on virtual time.
+"""Free-running agents in the discrete-event simulator (README: "Free-running agents"): the protocol on virtual time.
 
 Everything here is pure (no Zenoh): the cores of :mod:`dpmtl_core.freerun` driven by
 :mod:`dpmtl_core.freesim`, or by hand where a test needs one message at a time.
