@@ -199,10 +199,10 @@ class _FreeRuntime(_Runtime):
         except ProtocolError as e:
             self.reject(e.reason, "gossip_reply", key)
             return
-        self.core.receive(msg, time.time())
+        self.send(self.core.receive(msg, time.time()).messages)   # the decision, repeated at once
 
     def on_get_done(self, xid: int, target: int) -> None:
-        self.core.exchange_failed(target, xid, time.time(), "no reply")
+        self.send(self.core.exchange_failed(target, xid, time.time(), "no reply"))
 
     def on_alive(self, key: str, kind: zenoh.SampleKind) -> None:
         try:

@@ -24,9 +24,9 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   in an exchange is skipped.
 * **Atomic exchanges.** The partner answers with its own ζ snapshot and waits. The asking agent
   commits when the reply arrives within ``exchange_timeout``, and aborts otherwise. Its decision
-  goes out in every later output: ``exchanges`` lists, per neighbour, the id of the last
-  exchange decided and of the last committed, so the partner learns it from any output that
-  arrives, and applies iff the committed id is its own (a later one cannot have been committed
+  goes out at once, in a repeat of its current output (the same ỹ), and in every later output:
+  ``exchanges`` lists, per neighbour, the id of the last exchange decided and of the last
+  committed, so the partner learns it from any output that arrives, and applies iff the committed id is its own (a later one cannot have been committed
   while it waited). Both then apply the same pairwise W of the snapshots in delta form,
   ζ ← ζ + (ζ_other − ζ_own)/2, so Σ ζ is preserved whatever happened to ζ in between. A
   partner whose asker is lost stops waiting but keeps the snapshots: if the asker comes back
@@ -64,8 +64,8 @@ XID_PER_STEP = 8
 #: Why a step's plan was not its own solve (``StepRecord.fallback``).
 DEADLINE, NOT_RUN = "deadline: shifted previous plan", "not running: shifted previous plan"
 #: The counts a free-running agent keeps (its ``end`` event's detail, and ``summary["async"]``).
-FREE_COUNTS = ("published", "gossip", "exchanges", "declined", "aborted", "skipped_wakes", "stale", "rejected",
-               "deadline_misses")
+FREE_COUNTS = ("published", "repeated", "gossip", "exchanges", "declined", "aborted", "skipped_wakes", "stale",
+               "rejected", "deadline_misses")
 
 
 @dataclass(frozen=True)
@@ -286,7 +286,7 @@ class FreeCore:
             if when > now:
                 break
             if what == 0:
-                self._abort(now, "no reply")
+                out += self._abort(now, "no reply")
             elif what == 1:
                 self._next_wake += self._clock_rng.exponential(1.0 / self.rate)
                 out += self._wake(now, float(self._clock_rng.random()))
@@ -426,14 +426,15 @@ class FreeCore:
             self._apply(o.partner, o.zeta, np.array(msg.zeta), weight)
             self._decided[o.partner] = [o.xid, o.xid]
             self._open = None
-            return Received([])
+            return Received(self._repeat())
         raise TypeError(f"not a message: {msg!r}")
 
-    def exchange_failed(self, partner: int, xid: int, now: float, reason: str) -> None:
+    def exchange_failed(self, partner: int, xid: int, now: float, reason: str) -> list[Message]:
         """The transport knows the reply to exchange ``xid`` will not come (declined, no
-        queryable, an error reply): abort it now rather than at its time-out."""
+        queryable, an error reply): abort it now rather than at its time-out; what to send."""
         if self._open is not None and self._open.xid == xid and self._open.partner == partner:
-            self._abort(now, reason)
+            return self._abort(now, reason)
+        return []
 
     def neighbour_lost(self, j: int, now: float) -> None:
         """Neighbour ``j`` is gone (its token, or silence for the lease): not asked any more;
@@ -485,7 +486,7 @@ class FreeCore:
         self._partner_since_tick = partner
         self.fresh = False
 
-    def _abort(self, now: float, reason: str) -> None:
+    def _abort(self, now: float, reason: str) -> list[Message]:
         o = self._open
         self._open = None
         prev = self._decided.get(o.partner, [-1, -1])
@@ -493,6 +494,13 @@ class FreeCore:
         self.counts["aborted"] += 1
         self._events.append(Event("gossip_failed", self.id, max(self.t, 0), {
             "partner": o.partner, "reason": reason, "waited_s": round(now - o.at, 3)}))
+        return self._repeat()
+
+    def _repeat(self) -> list[Message]:
+        """The current output again, with the decision just taken: the partner learns it one
+        latency later instead of at the next tick (the same ỹ: nothing new is disclosed)."""
+        self.counts["repeated"] += 1
+        return [Output(self.id, self.t, _tup(self.y), None, self._decisions())]
 
     def _decisions(self) -> tuple[tuple[int, int, int], ...]:
         return tuple((j, d, c) for j, (d, c) in sorted(self._decided.items()))

@@ -165,7 +165,7 @@ class _Network:
         core = self.cores[i]
         if core is None or i in self.frozen:
             return
-        core.exchange_failed(partner, xid, self.local(i, tau), "declined")
+        self.send(i, tau, core.exchange_failed(partner, xid, self.local(i, tau), "declined"))
         self.collect(i)
         self.schedule(i)
 
