@@ -484,3 +484,72 @@ def draw_sweep(per_point: list[dict[str, Any]], varied: list[str], path: Path) -
         if others:
             ax.legend(fontsize=6)
     return _save(fig, path)
+
+
+#: What ``async.png`` draws (:func:`draw_async`): the sweep metric and its panel title.
+ASYNC_PLOTTED = (("est_error", "estimation error |ζ − η| (mean)"),
+                 ("rho_coverage", "ρ coverage: |ζ − η| ≤ ρ at (t ≥ 1, i)"),
+                 ("rho_max_ratio", "worst |ζ − η| / ρ"))
+
+
+def _sweep_tables(out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(points.csv, results.csv) of the sweep directory ``out``, numbers as floats."""
+    import csv
+
+    def read(name: str) -> list[dict[str, Any]]:
+        with open(Path(out) / name, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+        for r in rows:
+            for k, v in r.items():
+                with_number = v.replace(".", "", 1).replace("-", "", 1).replace("e", "", 1).isdigit()
+                r[k] = float(v) if with_number else (math.nan if v == "" else v)
+        return rows
+
+    return read("points.csv"), read("results.csv")
+
+
+def draw_async(loss_dir: Path, jitter_dir: Path, lockstep_dir: Path, path: Path, period_s: float = 1.0) -> Path:
+    """``docs/async.png``: free-running runs (``sweep --clock virtual``) against message loss
+    (the sweep in ``loss_dir``, varying ``network.loss``) and against jitter (``jitter_dir``,
+    varying ``network.jitter_s``, drawn in periods of ``period_s``), one row each, with the
+    metrics of :data:`ASYNC_PLOTTED`: the mean over seeds with its 95 % interval as a band, each
+    seed's run as a dot, and the lock-step sweep in ``lockstep_dir`` (one point, no ``--vary``)
+    as a dashed line with its interval as a grey band. Bands are clipped to the metric's range."""
+    lock_points, _ = _sweep_tables(lockstep_dir)
+    (lock,) = lock_points
+    rows = [(loss_dir, "network.loss", "message loss (probability per message)", 1.0),
+            (jitter_dir, "network.jitter_s", "jitter (periods; latency 0)", period_s)]
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(len(rows), len(ASYNC_PLOTTED), figsize=(3.4 * len(ASYNC_PLOTTED), 2.7 * len(rows)),
+                                 squeeze=False)
+        for ax_row, (out, key, label, unit) in zip(axes, rows):
+            points, results = _sweep_tables(out)
+            points = sorted(points, key=lambda r: r[key])
+            x = np.array([r[key] for r in points]) / unit
+            seeds = sorted({r["seed"] for r in results})
+            for ax, (metric, title) in zip(ax_row, ASYNC_PLOTTED):
+                floor, ceiling = (0.0, 1.0) if metric == "rho_coverage" else (0.0, math.inf)
+
+                def clip(v: Any) -> np.ndarray:
+                    return np.clip(np.array(v, dtype=float), floor, ceiling)
+
+                ax.axhspan(*clip([lock[f"{metric}_lo"], lock[f"{metric}_hi"]]), color="0.5", alpha=0.15, lw=0)
+                ax.axhline(lock[metric], color="0.3", ls="--", lw=1, label=f"lock-step ({len(seeds)} seeds)")
+                y = np.array([r[metric] for r in points])
+                line, = ax.plot(x, y, marker="o", ms=3, lw=1.5, label="free-running, mean")
+                ax.fill_between(x, clip([r[f"{metric}_lo"] for r in points]), clip([r[f"{metric}_hi"] for r in points]),
+                                color=line.get_color(), alpha=0.12, lw=0, label="95 % interval")
+                for k, seed in enumerate(seeds):
+                    mine = sorted((r[key] / unit, r[metric]) for r in results if r["seed"] == seed)
+                    ax.plot(*zip(*mine), color=line.get_color(), lw=0.6, alpha=0.5,
+                            label="one seed" if k == 0 else None)
+                ax.set(xlabel=label, title=title)
+                if metric == "rho_coverage":
+                    ax.set_ylim(-0.05, 1.05)
+                else:
+                    ax.set_ylim(bottom=0)
+            ax_row[0].legend(fontsize=6, loc="upper right")
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+    return path

@@ -3,11 +3,13 @@ cluster) and write the results with confidence intervals (:mod:`dpmtl_core.sweep
 
 Files in the output directory:
 
-* ``runs/<key>.json``: one finished run (its point, seed and metrics), written atomically. The
-  key hashes the resolved scenario and the seed, so a sweep run again with the same directory
-  does only the runs that have no file yet, and a killed sweep loses only the runs in flight.
+* ``runs/<key>.json``: one finished run (its point, clock, seed and metrics), written atomically.
+  The key hashes the resolved scenario, the seed and the clock (``--clock``), so a sweep run again
+  with the same directory does only the runs that have no file yet, and a killed sweep loses only
+  the runs in flight. ``--clock virtual`` runs the points free-running on virtual time
+  (:func:`dpmtl_core.freesim.simulate_free`) instead of lock-step.
 * ``results.csv`` (and ``results.parquet`` where pyarrow is installed): one row per (point, seed)
-  of the current grid.
+  of the current grid, with its ``clock``.
 * ``points.csv``: per point, the mean and the 95 % interval over the seeds of every metric.
 * ``sweep.png``: the main metrics against the first varied key, with the intervals as bands.
 """
@@ -44,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2",
                    help="a dotted scenario key and its values (repeatable: the grid of all); "
                         "agents.*.KEY for every agent, agents.ID.KEY for one; KEY*=F1,F2 scales")
+    p.add_argument("--clock", choices=("lockstep", "virtual"), default="lockstep",
+                   help="lockstep: the lock-step simulator (default); virtual: free-running agents on "
+                        "virtual time ([network], [faults]; never certified)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
                    help="worker processes (default: the number of cores)")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -64,8 +69,10 @@ def _executor(args: argparse.Namespace):
     return cf.ProcessPoolExecutor(max_workers=max(1, args.jobs))
 
 
-def tables(points: list[Any], done: dict[str, dict[str, Any]], seeds: list[int]) -> tuple[list[dict], list[dict], list[str], list[str]]:
-    """(results rows, point rows, their columns) of the current grid from the finished runs."""
+def tables(points: list[Any], done: dict[str, dict[str, Any]], seeds: list[int],
+           clock: str = "lockstep") -> tuple[list[dict], list[dict], list[str], list[str]]:
+    """(results rows, point rows, their columns) of the current grid on ``clock`` from the
+    finished runs."""
     from dpmtl_core import sweep
 
     varied = list(points[0].values) if points else []
@@ -74,19 +81,19 @@ def tables(points: list[Any], done: dict[str, dict[str, Any]], seeds: list[int])
     for k, point in enumerate(points):
         rows = []
         for seed in seeds:
-            run = done.get(sweep.run_key(point.scenario, seed))
+            run = done.get(sweep.run_key(point.scenario, seed, clock))
             if run is not None:
-                rows.append({"point": k, **point.values, "seed": seed, **run["metrics"]})
+                rows.append({"point": k, **point.values, "clock": clock, "seed": seed, **run["metrics"]})
         results += rows
         for row in rows:
             metric_cols += [c for c in row if c.startswith("est_error_") and c not in metric_cols]
-        summary: dict[str, Any] = {"point": k, **point.values, "runs": len(rows)}
+        summary: dict[str, Any] = {"point": k, **point.values, "clock": clock, "runs": len(rows)}
         for m in metric_cols:
             mean, lo, hi = sweep.interval(float(r[m]) for r in rows if m in r)
             summary.update({m: mean, f"{m}_lo": lo, f"{m}_hi": hi})
         per_point.append(summary)
-    result_cols = ["point"] + varied + ["seed"] + metric_cols
-    point_cols = ["point"] + varied + ["runs"] + [c for m in metric_cols for c in (m, f"{m}_lo", f"{m}_hi")]
+    result_cols = ["point"] + varied + ["clock", "seed"] + metric_cols
+    point_cols = ["point"] + varied + ["clock", "runs"] + [c for m in metric_cols for c in (m, f"{m}_lo", f"{m}_hi")]
     return results, per_point, result_cols, point_cols
 
 
@@ -112,9 +119,9 @@ def main(argv: Sequence[str]) -> int:
     runs_dir.mkdir(parents=True, exist_ok=True)
     done = {p.stem: json.loads(p.read_text(encoding="utf-8")) for p in runs_dir.glob("*.json")}
     todo = [(k, point, seed) for k, point in enumerate(points) for seed in seeds
-            if sweep.run_key(point.scenario, seed) not in done]
+            if sweep.run_key(point.scenario, seed, args.clock) not in done]
     total = len(points) * len(seeds)
-    err(f"sweep of {base.name}: {len(points)} points x {len(seeds)} seeds = {total} runs, "
+    err(f"sweep of {base.name} ({args.clock} clock): {len(points)} points x {len(seeds)} seeds = {total} runs, "
         f"{total - len(todo)} already done, {len(todo)} to run"
         + (f" on {args.scheduler}" if args.scheduler else f" in {min(args.jobs, max(len(todo), 1))} processes"))
     start = time.perf_counter()
@@ -123,7 +130,7 @@ def main(argv: Sequence[str]) -> int:
     progress.begin()
     if todo:
         with StdoutToStderr(), _executor(args) as pool:
-            futures = {pool.submit(sweep.run_metrics, point.scenario.resolved(), seed): (k, point, seed)
+            futures = {pool.submit(sweep.run_metrics, point.scenario.resolved(), seed, args.clock): (k, point, seed)
                        for k, point, seed in todo}
             for n, fut in enumerate(cf.as_completed(futures), 1):
                 k, point, seed = futures[fut]
@@ -133,13 +140,13 @@ def main(argv: Sequence[str]) -> int:
                     failed += 1
                     err(f"run of point {k} ({point.values}), seed {seed} failed: {type(e).__name__}: {e}")
                     continue
-                key = sweep.run_key(point.scenario, seed)
-                done[key] = {"point": point.values, "seed": seed, "metrics": metrics}
+                key = sweep.run_key(point.scenario, seed, args.clock)
+                done[key] = {"point": point.values, "clock": args.clock, "seed": seed, "metrics": metrics}
                 with atomic(runs_dir / f"{key}.json") as tmp:
                     tmp.write_text(json.dumps(done[key]) + "\n", encoding="utf-8")
                 progress.update(n)
     progress.close()
-    results, per_point, result_cols, point_cols = tables(points, done, seeds)
+    results, per_point, result_cols, point_cols = tables(points, done, seeds, args.clock)
     write_csv(args.out / "results.csv", results, result_cols)
     write_csv(args.out / "points.csv", per_point, point_cols)
     with contextlib.suppress(ImportError):      # parquet where pyarrow is installed

@@ -21,8 +21,8 @@ PAPER_ESTIMATION_ERROR = {1: 12.3, 2: 12.6, 3: 0.8, 4: 1.1}
 
 
 def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]:
-    """Arrays indexed [t, agent-1, d] of s, u, ζ and the own estimate, η[t, d] = mean_i s_i[t],
-    and ``certified[t, agent-1]``.
+    """Arrays indexed [t, agent-1, d] of s, u, ζ, the own estimate and the bound ρ, η[t, d] =
+    mean_i s_i[t], and ``certified[t, agent-1]``.
 
     Only the steps for which every agent has a record are kept (a run cut short, or an agent lost,
     ends the arrays at the last complete step).
@@ -43,8 +43,42 @@ def trajectories(records: Iterable[StepRecord], n: int) -> dict[str, np.ndarray]
     s = stack("s") if rows else np.zeros((0, n, 0))
     certified = np.array([[r.certified for r in row] for row in rows], dtype=bool).reshape(len(rows), n)
     return {"t": np.array(steps), "s": s, "u": stack("u") if rows else s, "zeta": stack("zeta") if rows else s,
-            "estimate": stack("estimate") if rows else s, "eta": s.mean(axis=1) if rows else s[:, 0],
-            "certified": certified}
+            "estimate": stack("estimate") if rows else s, "rho": stack("rho") if rows else s,
+            "eta": s.mean(axis=1) if rows else s[:, 0], "certified": certified}
+
+
+def _rho_pairs(records: Iterable[StepRecord], n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(|ζ_i,d[t] − η_d[t]|, ρ_d[t]) indexed [t, agent-1, d] over the steps t ≥ 1 that
+    :func:`trajectories` keeps; None when there is none."""
+    tr = trajectories(records, n)
+    keep = tr["t"] >= 1
+    if not keep.any():
+        return None
+    return np.abs(tr["zeta"][keep] - tr["eta"][keep][:, None, :]), tr["rho"][keep]
+
+
+def rho_coverage(records: Iterable[StepRecord], n: int) -> float | None:
+    """The fraction of the (t ≥ 1, agent i) pairs at which |ζ_i,d[t] − η_d[t]| ≤ ρ_d[t] for every
+    coordinate d: how often the premise of the lock-step certificate (THEORY §5) held, measured
+    against the true centroid η = (1/n) Σ_i s_i. Over the steps :func:`trajectories` keeps (the
+    estimation error's); None when there is no step t ≥ 1. A free-running run is never certified,
+    and this says how often the lock-step bound ρ in its records would still have held."""
+    pairs = _rho_pairs(records, n)
+    if pairs is None:
+        return None
+    err, rho = pairs
+    return float(np.mean(np.all(err <= rho, axis=2)))
+
+
+def rho_max_ratio(records: Iterable[StepRecord], n: int) -> float | None:
+    """The largest |ζ_i,d[t] − η_d[t]| / ρ_d[t] over t ≥ 1, agents and coordinates: how much of
+    the bound the worst estimate used (above 1 where :func:`rho_coverage` is below 1); None when
+    there is no step t ≥ 1."""
+    pairs = _rho_pairs(records, n)
+    if pairs is None:
+        return None
+    err, rho = pairs
+    return float(np.max(err / rho))
 
 
 def percentile(values: Iterable[float], q: float) -> float | None:
@@ -119,7 +153,7 @@ NO_CERTIFICATE = ("none: the bound rho of THEORY section 5 assumes lock-step ste
 
 def async_summary(scenario: Scenario, records: Iterable[StepRecord], events: Iterable[Event],
                   clock: str) -> dict[str, Any]:
-    """What a free-running run adds to the summary (DESIGN D12), per agent id where it says so.
+    """What a free-running run adds to the summary (README: "Free-running agents"), per agent id where it says so.
 
     ``deadline_misses``: steps whose own solve was not applied (``milp_status == "missed"``: a
     solve past the deadline, or a step the agent did not run, counted also as ``not_run``);

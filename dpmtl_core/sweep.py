@@ -27,10 +27,18 @@ import numpy as np
 from dpmtl_core import scenario as scenario_mod
 from dpmtl_core.scenario import Scenario
 
-#: The per-run metrics, in the order of the CSV columns after the varied keys and the seed
-#: (``est_error_<i>`` per agent come after ``est_error``).
-METRICS = ("est_error", "certified_from_step", "certified_steps", "fallbacks", "agent_specs_met",
-           "system_spec_met", "min_robustness", "energy", "solve_ms_median", "wall_s")
+#: The per-run metrics, in the order of the CSV columns after the varied keys, the clock and the
+#: seed (``est_error_<i>`` per agent come after ``wall_s``). ``rho_coverage`` and ``rho_max_ratio``
+#: are :func:`dpmtl_core.metrics.rho_coverage` and :func:`~dpmtl_core.metrics.rho_max_ratio`;
+#: ``deadline_misses`` (summed over the agents) and ``data_age_p95`` (periods) are from
+#: ``summary["async"]``, NaN for lock-step runs.
+METRICS = ("est_error", "rho_coverage", "rho_max_ratio", "certified_from_step", "certified_steps", "fallbacks",
+           "agent_specs_met", "system_spec_met", "min_robustness", "energy", "solve_ms_median", "deadline_misses",
+           "data_age_p95", "wall_s")
+
+#: How a sweep's runs are simulated: ``lockstep`` by :func:`dpmtl_core.sim.simulate`,
+#: ``virtual`` free-running on virtual time by :func:`dpmtl_core.freesim.simulate_free`.
+CLOCKS = ("lockstep", "virtual")
 
 #: What ``sweep.png`` plots against the first varied key.
 PLOTTED = ("est_error", "certified_from_step", "min_robustness", "energy")
@@ -99,24 +107,46 @@ def grid(base: Scenario, varies: Sequence[Vary], steps: int | None = None) -> li
     return out
 
 
-def run_key(sc: Scenario, seed: int) -> str:
-    """The identity of one run: a hash of the resolved scenario and the seed (the resume key)."""
+def _clock(clock: str) -> str:
+    if clock not in CLOCKS:
+        raise ValueError(f"clock {clock!r}: must be one of {', '.join(CLOCKS)}")
+    return clock
+
+
+def run_key(sc: Scenario, seed: int, clock: str = "lockstep") -> str:
+    """The identity of one run: a hash of the resolved scenario, the seed and the clock (the
+    resume key). A lock-step run's key hashes no clock, so it is the key it had before the
+    clock was an option (a sweep directory of lock-step runs still resumes)."""
     raw = copy.deepcopy(sc.resolved())
     raw["run"]["seed"] = seed
+    if _clock(clock) != "lockstep":
+        raw["run"]["clock"] = clock
     return hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def run_metrics(raw: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    """Simulate the scenario ``raw`` (a resolved mapping) in process with ``seed`` and return its
-    metrics (:data:`METRICS`, plus ``est_error_<i>``). A plain function of plain data, so a
-    worker process or a Dask worker can run it with the package alone."""
-    from dpmtl_core import sim
+def _nan(x: Any) -> float:
+    return math.nan if x is None else float(x)
+
+
+def run_metrics(raw: Mapping[str, Any], seed: int, clock: str = "lockstep") -> dict[str, Any]:
+    """Simulate the scenario ``raw`` (a resolved mapping) in process with ``seed`` on ``clock``
+    (:data:`CLOCKS`) and return its metrics (:data:`METRICS`, plus ``est_error_<i>``). A plain
+    function of plain data, so a worker process or a Dask worker can run it with the package alone."""
+    from dpmtl_core import metrics
 
     sc = scenario_mod.from_mapping(raw, "sweep point", short_run_ok=True).with_run(seed=seed)
     start = time.perf_counter()
-    result = sim.simulate(sc)
+    if _clock(clock) == "virtual":
+        from dpmtl_core import freesim
+
+        result = freesim.simulate_free(sc)
+    else:
+        from dpmtl_core import sim
+
+        result = sim.simulate(sc)
     wall = time.perf_counter() - start
     s = result.summary
+    free = s.get("async")
     per_agent = {f"est_error_{i}": float(np.mean(e)) for i, e in s["estimation_error"].items()}
     specs = [v.get("min_robustness") for v in s["agent_spec"].values()]
     return {
@@ -129,6 +159,10 @@ def run_metrics(raw: Mapping[str, Any], seed: int) -> dict[str, Any]:
         "min_robustness": float(min(specs)) if all(r is not None for r in specs) and specs else math.nan,
         "energy": float(sum(float(np.dot(r.u, r.u)) for r in result.records)),
         "solve_ms_median": s["solve_ms"]["median"],
+        "rho_coverage": _nan(metrics.rho_coverage(result.records, sc.n)),
+        "rho_max_ratio": _nan(metrics.rho_max_ratio(result.records, sc.n)),
+        "deadline_misses": sum(free["deadline_misses"].values()) if free else math.nan,
+        "data_age_p95": _nan(free["data_age_periods"]["p95"]) if free else math.nan,
         "wall_s": wall,
         **per_agent,
     }

@@ -98,6 +98,52 @@ def test_run_metrics_are_the_runs_summary():
     assert m["energy"] == pytest.approx(sum(float(np.dot(r.u, r.u)) for r in result.records))
 
 
+@pytest.mark.core
+def test_rho_coverage_counts_pairs_from_step_1_with_every_coordinate_inside():
+    """Two agents, s_1 = (0, 0), s_2 = (2, 2), so η = (1, 1) at every step. Step 0 is outside and
+    must not count; at step 1 agent 1 is on the bound (inside: ≤) and agent 2 outside in one
+    coordinate of two; at step 2 agent 1 inside and agent 2 outside in the other: 2 of 4. Counting
+    step 0 gives 2/6, a strict < gives 1/4, one coordinate inside being enough gives 4/4."""
+    from dpmtl_core.messages import StepRecord
+    from dpmtl_core.metrics import rho_coverage, rho_max_ratio
+
+    def rec(t, agent, s, zeta, rho):
+        return StepRecord(t=t, agent=agent, s=s, u=(0.0, 0.0), y=s, zeta=zeta, estimate=zeta, active=0,
+                          partner=None, rho=rho, certified=False, confidence=0.0, robustness=0.0,
+                          milp_status="optimal", fallback=None, objective=0.0)
+
+    s1, s2 = (0.0, 0.0), (2.0, 2.0)
+    records = [
+        rec(0, 1, s1, (10.0, 10.0), (1.0, 1.0)), rec(0, 2, s2, (10.0, 10.0), (1.0, 1.0)),
+        rec(1, 1, s1, (1.5, 1.0), (0.5, 0.5)), rec(1, 2, s2, (1.0, 3.0), (1.0, 1.0)),
+        rec(2, 1, s1, (1.0, 1.0), (0.1, 0.1)), rec(2, 2, s2, (0.0, 1.0), (0.5, 5.0)),
+    ]
+    assert rho_coverage(records, 2) == 0.5
+    assert rho_coverage(records[::-1], 2) == 0.5                 # the order of the records is not read
+    assert rho_coverage(records[:2], 2) is None                  # no step t >= 1
+    assert rho_coverage(records[:4], 2) == 0.5                   # step 1 alone: agent 1 of 2
+    # the worst ratio |ζ − η| / ρ is agent 2's at steps 1 and 2 (2 / 1, 1 / 0.5), not step 0's 9
+    assert rho_max_ratio(records, 2) == 2.0 and rho_max_ratio(records[:2], 2) is None
+
+
+@pytest.mark.core
+def test_virtual_clock_runs_have_their_own_keys_and_async_metrics():
+    base = scenario.load("case_study", steps=12).with_values({"network.loss": 0.1})
+    lock, free = sweep.run_key(base, 3), sweep.run_key(base, 3, "virtual")
+    assert lock != free and free == sweep.run_key(base, 3, "virtual") != sweep.run_key(base, 4, "virtual")
+    assert lock == sweep.run_key(base, 3, "lockstep")
+    with pytest.raises(ValueError, match="clock 'wall': must be one of lockstep, virtual"):
+        sweep.run_key(base, 3, "wall")
+    m = sweep.run_metrics(base.resolved(), 3, "virtual")
+    assert set(sweep.METRICS) <= set(m)
+    assert 0.0 <= m["rho_coverage"] <= 1.0 and m["certified_steps"] == 0
+    assert (m["rho_coverage"] == 1.0) == (m["rho_max_ratio"] <= 1.0)
+    assert m["deadline_misses"] >= 0 and m["data_age_p95"] >= 0.0
+    lockstep = sweep.run_metrics(base.resolved(), 3)
+    assert 0.0 <= lockstep["rho_coverage"] <= 1.0
+    assert math.isnan(lockstep["deadline_misses"]) and math.isnan(lockstep["data_age_p95"])
+
+
 # --- the command ----------------------------------------------------------------------------------
 
 
@@ -170,6 +216,31 @@ def test_a_dask_cluster_gives_the_local_pools_results(tmp_path):
     assert remote.returncode == 0, remote.stderr
     assert f"on {cluster.scheduler_address}" in remote.stderr
     assert _comparable(_read(tmp_path / "dask" / "results.csv")) == _comparable(_read(tmp_path / "local" / "results.csv"))
+
+
+@pytest.mark.slow
+def test_a_virtual_clock_sweep_writes_the_clock_and_rho_coverage(tmp_path):
+    """2 points × 1 seed of 12 free-running steps, then the same grid lock-step into the same
+    directory: the runs do not collide, and each table has only its own clock's rows."""
+    out = tmp_path / "free"
+    grid = ["--steps", "12", "--seeds", "1", "--vary", "network.loss=0,0.2", "--jobs", "1", "--out", str(out)]
+    free = launch("sweep", "--clock", "virtual", *grid)
+    assert free.returncode == 0, free.stderr
+    assert "virtual clock" in free.stderr
+    rows = _read(out / "results.csv")
+    assert [(r["point"], r["clock"], r["seed"]) for r in rows] == [("0", "virtual", "2210"), ("1", "virtual", "2210")]
+    for r in rows:
+        assert 0.0 <= float(r["rho_coverage"]) <= 1.0 and r["certified_steps"] == "0"
+        assert int(r["deadline_misses"]) >= 0 and float(r["data_age_p95"]) >= 0.0
+    assert {p["clock"] for p in _read(out / "points.csv")} == {"virtual"}
+    free_keys = {p.stem for p in (out / "runs").glob("*.json")}
+    assert len(free_keys) == 2
+    lock = launch("sweep", *grid)
+    assert lock.returncode == 0 and "0 already done, 2 to run" in lock.stderr
+    lock_keys = {p.stem for p in (out / "runs").glob("*.json")} - free_keys
+    assert len(lock_keys) == 2
+    assert {r["clock"] for r in _read(out / "results.csv")} == {"lockstep"}
+    assert all(r["deadline_misses"] == "" for r in _read(out / "results.csv"))
 
 
 def test_a_bad_vary_is_refused_before_anything_runs(tmp_path):
