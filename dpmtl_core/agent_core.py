@@ -25,6 +25,11 @@ calls ``core.on_deadline(now)`` when it has passed, sending what it returns. The
   ``max(own output of step t, last message heard from j) + barrier_s + slack_s``
   (:meth:`barrier_due`): a ``barrier_timeout`` event (phase ``"step"``) names the neighbours
   timed out together, and each is dropped as if lost (a ``neighbour_lost`` event).
+* **heartbeat**: while it waits, the agent repeats its output of step t every ``barrier_s / 2``
+  (the same message: nothing new is disclosed). A neighbour that already finished step t only
+  takes it as a sign of life, so an agent waiting out a hung neighbour is never timed out by
+  the agents waiting for it: one hung agent costs its neighbours one time-out, and nobody
+  further away (no barrier cascade). Repeats are not counted as ``published``.
 
 Without time-outs (the lock-step simulator, which delivers everything) there are no deadlines
 and ``now`` may be left at 0.
@@ -307,6 +312,8 @@ class AgentCore:
         self.done = False
         self.timeouts = timeouts
         self._published_at: float | None = None    # when this step's own output went out
+        self._output: Output | None = None          # this step's own output (repeated while waiting)
+        self._sent_at: float | None = None          # when it last went out
         self._requested_at: float | None = None    # when this step's gossip request went out
         self._last_heard: dict[int, float] = {}    # neighbour -> its last message or sign of life
         self._counts = dict.fromkeys(MESSAGE_COUNTS, 0)
@@ -405,6 +412,8 @@ class AgentCore:
         if not self._published:
             return None if self._requested_at is None else self._requested_at + self.timeouts.gossip_s
         due = [d for d in map(self.barrier_due, sorted(self.waiting_for)) if d is not None]
+        if due:
+            due.append(self._sent_at + self.timeouts.barrier_s / 2)
         return min(due) if due else None
 
     def on_deadline(self, now: float) -> list[Message]:
@@ -417,6 +426,9 @@ class AgentCore:
                 and now >= self._requested_at + self.timeouts.gossip_s:
             out += self.gossip_failed(now, "time-out")
         if self._published_at is not None:
+            if self.waiting_for and now >= self._sent_at + self.timeouts.barrier_s / 2:
+                self._sent_at = now
+                out.append(self._output)
             missing = sorted(j for j in self.waiting_for if now >= self.barrier_due(j))  # type: ignore[operator]
             if missing:
                 self._events.append(Event("barrier_timeout", self.id, self.t, {
@@ -499,10 +511,11 @@ class AgentCore:
 
     def _publish(self, now: float, committed: int | None = None) -> Output:
         self._published = True
-        self._published_at = now
+        self._published_at = self._sent_at = now
         self._counts["published"] += 1
         self.committed = committed
-        return Output(self.id, self.t, _tup(self.y), committed)
+        self._output = Output(self.id, self.t, _tup(self.y), committed)
+        return self._output
 
     def _answer(self, request: GossipRequest) -> GossipReply:
         return GossipReply(self.id, request.sender, request.t, self.estimator.zeta_tuple(), _tup(self.y))

@@ -243,10 +243,11 @@ def test_a_silent_neighbour_is_dropped_exactly_at_its_barrier_deadline():
         assert core.waiting_for == {silent}
         last = 0.0  # its last message: its output of step 0, heard at time 0
         due = max(1.0 if gossip is None else gossip, last) + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
-        assert core.barrier_due(silent) == core.next_deadline() == due
-        assert core.on_deadline(due - EPS) == [] and core.take_events() == []
+        assert core.barrier_due(silent) == due
+        beats = _heartbeats(core, until=due - EPS)
+        assert beats and all(m == beats[0] and m.sender == i and m.t == 1 for m in beats)  # the output, again
         assert core.waiting_for == {silent} and not core.ready
-        assert core.on_deadline(due) == []   # it had published: nothing more to send
+        assert all(isinstance(m, Output) for m in core.on_deadline(due))   # at most one more heartbeat
         events = core.take_events()
         assert [e.kind for e in events] == ["barrier_timeout", "neighbour_lost"]
         assert events[0].detail["missing"] == [silent] and events[0].detail["phase"] == "step"
@@ -268,8 +269,51 @@ def test_a_late_message_moves_the_barrier_deadline():
     assert first == 1.0 + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
     core.heard(j, 1.003)
     assert core.barrier_due(j) == 1.003 + TIMEOUTS.barrier_s + TIMEOUTS.slack_s
+    _heartbeats(core, until=first - EPS)
     assert core.on_deadline(first) == [] and j in core.waiting_for
 
+
+def _heartbeats(core, until: float) -> list:
+    """Act on every deadline of ``core`` up to ``until``: the heartbeats it sends meanwhile
+    (each ``barrier_s / 2`` after the last), and no other message or event."""
+    beats, last = [], None
+    while (due := core.next_deadline()) is not None and due <= until:
+        msgs = core.on_deadline(due)
+        assert len(msgs) == 1 and isinstance(msgs[0], Output) and core.take_events() == []
+        if last is not None:
+            assert due == last + TIMEOUTS.barrier_s / 2
+        beats, last = beats + msgs, due
+    return beats
+
+
+def test_a_waiting_agent_repeats_its_output_and_a_neighbour_takes_it_as_a_sign_of_life():
+    """The heartbeat that ends the barrier cascade: while agent i waits for a silent neighbour, it
+    repeats its output every barrier_s / 2; neighbour k, done with that step and waiting for i's
+    next output, counts its barrier deadline for i from the repeat."""
+    def waiting_pair():
+        for i, silent in ((i, j) for i in range(1, 5) for j in range(1, 5) if i != j):
+            sc, setup, cores = _cores_after_step_0()
+            if silent not in sc.neighbours(i):
+                continue
+            others = {a: c for a, c in cores.items() if a != silent}
+            msgs = [m for c in others.values() for m in c.start_step(1.0)]
+            _deliver_except(others, msgs, 1.0, lambda m: False)
+            for k in sc.neighbours(i):
+                if k != silent and cores[k].ready and cores[i].published:
+                    cores[k].finish_step()
+                    _deliver_except(others, cores[k].start_step(1.001), 1.001, lambda m: False)
+                    if cores[k].published and i in cores[k].waiting_for:
+                        out = next(m for m in msgs if isinstance(m, Output) and m.sender == i)
+                        return cores[i], cores[k], out
+        raise AssertionError("no agent of the case study waits at step 1 while a neighbour is at step 2")
+
+    waiting, other, out = waiting_pair()
+    published = waiting.counts["published"]
+    (beat,) = waiting.on_deadline(1.0 + TIMEOUTS.barrier_s / 2)
+    assert beat == out and waiting.counts["published"] == published
+    before = other.barrier_due(waiting.id)
+    other.receive(beat, 1.0025)                      # of step 1, which k is done with: a sign of life
+    assert other.barrier_due(waiting.id) == 1.0025 + TIMEOUTS.barrier_s + TIMEOUTS.slack_s > before
 
 def test_the_gossip_reply_time_out_publishes_uncommitted_and_says_why():
     sc, setup, cores = _cores_after_step_0()

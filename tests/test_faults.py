@@ -18,7 +18,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -314,15 +313,9 @@ def test_a_hung_agent_with_a_long_lease_is_dropped_at_the_barrier_time_out(route
     timeouts = {(e.agent, tuple(e.detail["missing"])) for e in log.events if e.kind == "barrier_timeout"}
     lost = {(e.agent, e.detail["neighbour"]) for e in log.events if e.kind == "neighbour_lost"}
     assert {(1, (2,)), (3, (2,))} <= timeouts and {(1, 2), (3, 2)} <= lost
-    cascade = sorted(x for x in timeouts if x[0] not in (1, 3))
-    if cascade:
-        # Agent 4 (two hops from the hung agent) waits for 1 and 3 while they wait out agent 2;
-        # its deadline for them counts from their last output plus the same time-out, so when
-        # their next solve is slower than its own, it drops them too. A defect of the barrier
-        # rule, not of this test: reported here without failing the run's other checks.
-        warnings.warn(f"barrier time-out cascaded to healthy neighbours: {cascade}")
-    else:
-        assert timeouts == {(1, (2,)), (3, (2,))} and lost == {(1, 2), (3, 2)}
+    # No cascade: agent 4, two hops away, waits for 1 and 3 while they wait out agent 2, but
+    # their heartbeats (their output repeated every barrier / 2) keep its deadline off.
+    assert timeouts == {(1, (2,)), (3, (2,))} and lost == {(1, 2), (3, 2)}
     assert {a: max(r.t for r in log.records if r.agent == a) for a in (1, 3, 4)} == {1: STEPS - 1, 3: STEPS - 1,
                                                                                     4: STEPS - 1}
     # It ended by itself (the wait above is bounded), and says why: its neighbours and the
