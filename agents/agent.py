@@ -75,8 +75,10 @@ their step.
   and (b) the last sign of life from j (a valid message, or its token appearing), where
   ``slack`` = the controller's solve time limit + the gossip time-out: j may legitimately be one
   solve and one exchange behind, or itself waiting out a barrier time-out of its own for one of
-  its neighbours, so counting from j's last message keeps one missing agent from cascading
-  through the graph. The agent then publishes a ``barrier_timeout`` event naming the timed-out
+  its neighbours. While it waits, an agent repeats its output every ``barrier_timeout / 2`` (a
+  heartbeat, the same message), and a neighbour done with that step takes it as a sign of
+  life: so one missing agent is timed out by its neighbours only, never by the agents waiting
+  for them (no cascade through the graph). The agent then publishes a ``barrier_timeout`` event naming the timed-out
   neighbours (``detail = {"missing": [...], "waited_s": ..., "phase": "step"}``) and treats them
   as lost for the rest of the run, exactly as if their tokens had gone: the run goes on without
   them, even if they come back later. This deadline is the core's (``core.next_deadline()``,
