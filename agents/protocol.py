@@ -24,6 +24,11 @@ own kind travels as ``event``). Never pickle. The id that the key vouches for is
 target's key and the reply comes back on it), ``GossipReply.sender``, ``StepRecord.agent`` and
 ``Event.agent``.
 
+Free-running runs (``dpmtl_core.freerun``) add optional fields, left out of a payload when at
+their default, so a lock-step payload is unchanged: ``exchanges`` on an output (a list of
+``[neighbour, decided xid, committed xid]``, −1 for none) and ``xid`` (the exchange id, an int
+≥ 0) and ``fresh`` (a bool) on a gossip request and reply.
+
 The setup (:class:`dpmtl_core.agent_core.Setup`: the gossip design and ρ, computed once by the
 launcher) travels as ``{"kind": "setup", <Setup.to_wire() fields, "v" among them>}``; it is bigger than
 the other payloads (ρ has a row per step), so its size limit follows from the scenario
