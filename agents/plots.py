@@ -514,7 +514,8 @@ def draw_async(loss_dir: Path, jitter_dir: Path, lockstep_dir: Path, path: Path,
     varying ``network.jitter_s``, drawn in periods of ``period_s``), one row each, with the
     metrics of :data:`ASYNC_PLOTTED`: the mean over seeds with its 95 % interval as a band, each
     seed's run as a dot, and the lock-step sweep in ``lockstep_dir`` (one point, no ``--vary``)
-    as a dashed line with its interval as a grey band. Bands are clipped to the metric's range."""
+    as a dashed line with its interval as a grey band. Bands are clipped to the metric's range; the
+    coverage axis is zoomed to [0.98, 1] when every run is above 0.98."""
     lock_points, _ = _sweep_tables(lockstep_dir)
     (lock,) = lock_points
     rows = [(loss_dir, "network.loss", "message loss (probability per message)", 1.0),
@@ -544,12 +545,16 @@ def draw_async(loss_dir: Path, jitter_dir: Path, lockstep_dir: Path, path: Path,
                     ax.plot(*zip(*mine), color=line.get_color(), lw=0.6, alpha=0.5,
                             label="one seed" if k == 0 else None)
                 ax.set(xlabel=label, title=title)
-                if metric == "rho_coverage":
-                    ax.set_ylim(-0.05, 1.05)
+                if metric == "rho_coverage":       # zoomed in where every run is near 1
+                    low = min([lock[metric], *(r[metric] for r in results)])
+                    ax.set_ylim(*((0.98, 1.002) if low >= 0.98 else (-0.05, 1.05)))
                 else:
                     ax.set_ylim(bottom=0)
+                if metric == "rho_max_ratio":
+                    ax.axhline(1.0, color="C3", ls=":", lw=1, label="the bound ρ")
+                    ax.legend(fontsize=6, loc="upper right", handles=ax.get_lines()[-1:])
             ax_row[0].legend(fontsize=6, loc="upper right")
         fig.tight_layout()
-        fig.savefig(path, dpi=100)
+        fig.savefig(path, dpi=92)
         plt.close(fig)
     return path
