@@ -479,28 +479,54 @@ class _Runtime:
         else:  # pragma: no cover - only this module puts items
             raise AssertionError(f"unknown inbox item {kind!r}")
 
-    def on_output(self, key: str, payload: bytes) -> None:
+    def decoded_output(self, key: str, payload: bytes) -> Output | None:
+        """The neighbour's output on ``key``, or None after rejecting it (logged and counted)."""
         try:
             kind, sender = P.parse_key(self.run_id, key)
             if kind is not KeyKind.OUTPUT or sender not in self.neighbours:
                 raise ProtocolError(f"output on {key!r}, which is not a neighbour's output key")
-            msg = P.decode_output(sender, payload, self.ctx)
+            return P.decode_output(sender, payload, self.ctx)
         except ProtocolError as e:
             self.reject(e.reason, "output", key)
-            return
-        self.send(self.core.receive(msg, time.monotonic()).messages)
+            return None
 
-    def on_query(self, query: zenoh.Query) -> None:
+    def decoded_request(self, query: zenoh.Query) -> GossipRequest | None:
+        """The gossip request a query carries, or None after rejecting it and refusing the query."""
         key = str(query.key_expr)
         try:
             kind, target = P.parse_key(self.run_id, key)
             if kind is not KeyKind.GOSSIP or target != self.me:
                 raise ProtocolError(f"query on {key!r}, which is not this agent's gossip key")
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            msg = P.decode_gossip_request(self.me, payload, self.ctx)
+            return P.decode_gossip_request(self.me, payload, self.ctx)
         except ProtocolError as e:
             self.reject(e.reason, "gossip_request", key)
             self.refuse(query, e.reason)
+            return None
+
+    def decoded_reply(self, target: int, sample: zenoh.Sample) -> GossipReply | None:
+        """The gossip reply of ``target`` in ``sample``, or None after rejecting it."""
+        key = str(sample.key_expr)
+        try:
+            kind, sender = P.parse_key(self.run_id, key)
+            if kind is not KeyKind.GOSSIP or sender != target:
+                raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
+            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
+            if msg.target != self.me:
+                raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
+            return msg
+        except ProtocolError as e:
+            self.reject(e.reason, "gossip_reply", key)
+            return None
+
+    def on_output(self, key: str, payload: bytes) -> None:
+        msg = self.decoded_output(key, payload)
+        if msg is not None:
+            self.send(self.core.receive(msg, time.monotonic()).messages)
+
+    def on_query(self, query: zenoh.Query) -> None:
+        msg = self.decoded_request(query)
+        if msg is None:
             return
         slot = (msg.t, msg.sender)
         if slot in self.held:
@@ -522,17 +548,8 @@ class _Runtime:
             why = err.payload.to_bytes().decode("utf-8", "replace")[:_MAX_REASON] if err is not None else "?"
             log.info("agent %d: step %d: gossip with %d failed: %s", self.me, t, target, why)
             return
-        sample = reply.ok
-        key = str(sample.key_expr)
-        try:
-            kind, sender = P.parse_key(self.run_id, key)
-            if kind is not KeyKind.GOSSIP or sender != target:
-                raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
-            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
-            if msg.target != self.me:
-                raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
-        except ProtocolError as e:
-            self.reject(e.reason, "gossip_reply", key)
+        msg = self.decoded_reply(target, reply.ok)
+        if msg is None:
             return
         got = self.core.receive(msg, time.monotonic())
         if got.refusal is None and got.messages and (t, target) in self.gets:

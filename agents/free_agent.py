@@ -153,27 +153,13 @@ class _FreeRuntime(_Runtime):
     # -- incoming -------------------------------------------------------------------------------
 
     def on_output(self, key: str, payload: bytes) -> None:
-        try:
-            kind, sender = P.parse_key(self.run_id, key)
-            if kind is not KeyKind.OUTPUT or sender not in self.neighbours:
-                raise ProtocolError(f"output on {key!r}, which is not a neighbour's output key")
-            msg = P.decode_output(sender, payload, self.ctx)
-        except ProtocolError as e:
-            self.reject(e.reason, "output", key)
-            return
-        self.core.receive(msg, time.time())
+        msg = self.decoded_output(key, payload)
+        if msg is not None:
+            self.core.receive(msg, time.time())
 
     def on_query(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
-        try:
-            kind, target = P.parse_key(self.run_id, key)
-            if kind is not KeyKind.GOSSIP or target != self.me:
-                raise ProtocolError(f"query on {key!r}, which is not this agent's gossip key")
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            msg = P.decode_gossip_request(self.me, payload, self.ctx)
-        except ProtocolError as e:
-            self.reject(e.reason, "gossip_request", key)
-            self.refuse(query, e.reason)
+        msg = self.decoded_request(query)
+        if msg is None:
             return
         got = self.core.receive(msg, time.time())
         if got.messages:
@@ -187,19 +173,9 @@ class _FreeRuntime(_Runtime):
     def on_reply(self, t: int, target: int, reply: zenoh.Reply) -> None:
         if reply.ok is None:
             return      # declined or refused: the get's end aborts the exchange
-        sample = reply.ok
-        key = str(sample.key_expr)
-        try:
-            kind, sender = P.parse_key(self.run_id, key)
-            if kind is not KeyKind.GOSSIP or sender != target:
-                raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
-            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
-            if msg.target != self.me:
-                raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
-        except ProtocolError as e:
-            self.reject(e.reason, "gossip_reply", key)
-            return
-        self.send(self.core.receive(msg, time.time()).messages)   # the decision, repeated at once
+        msg = self.decoded_reply(target, reply.ok)
+        if msg is not None:
+            self.send(self.core.receive(msg, time.time()).messages)   # the decision, repeated at once
 
     def on_get_done(self, xid: int, target: int) -> None:
         self.send(self.core.exchange_failed(target, xid, time.time(), "no reply"))

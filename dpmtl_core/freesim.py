@@ -33,7 +33,7 @@ import numpy as np
 
 from dpmtl_core import seeding
 from dpmtl_core.agent_core import Setup
-from dpmtl_core.freerun import FREE_COUNTS, FreeCore, Plant
+from dpmtl_core.freerun import FreeCore, Plant
 from dpmtl_core.messages import Event, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
@@ -249,4 +249,4 @@ def simulate_free(scenario: Scenario, steps: int | None = None, seed: int | None
     return RunResult(scenario, records, net.events, summary, counts)
 
 
-__all__ = ["simulate_free", "FREE_COUNTS"]
+__all__ = ["simulate_free"]
