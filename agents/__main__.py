@@ -146,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
                 raise _Usage("--clock wall needs --start-at T0 and --plant FILE")
             if args.rejoin and not args.plant.is_file():
                 raise _Usage(f"--rejoin: {args.plant}: no such file (the plant of the killed agent)")
+            if args.rejoin:
+                import json
+
+                from dpmtl_core.freerun import Plant
+                try:
+                    rejoin = Plant.from_wire(json.loads(args.plant.read_text(encoding="utf-8")), sc)
+                except (OSError, UnicodeDecodeError, ValueError) as e:   # JSONDecodeError is a ValueError
+                    raise _Usage(f"--rejoin: {args.plant}: {e}") from None
             if args.period is not None:
                 sc = sc.with_values({"run.period_s": args.period})
         from agents import agent, zenoh_io
@@ -170,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
             from agents.free_agent import run_free_agent
 
             return run_free_agent(sc, args.id, args.run_id, args.connect, start_at=args.start_at,
-                                  plant_file=args.plant, rejoin=args.rejoin, config=args.config,
+                                  plant_file=args.plant, rejoin=rejoin if args.rejoin else None,
+                                  config=args.config,
                                   credentials=args.credentials, lease_ms=lease_ms, strategy=args.strategy,
                                   **({"setup_timeout": args.barrier_timeout} if args.barrier_timeout else {}))
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,

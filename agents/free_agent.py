@@ -20,8 +20,9 @@ lock-step agent's (:mod:`agents.agent`); what differs:
 * **Liveliness.** A neighbour's token gone for :data:`~agents.agent.LOSS_GRACE_S` is
   ``core.neighbour_lost``; its token back is ``core.neighbour_back``: a lost neighbour is used
   again when it is back, nobody is dropped for being slow.
-* **Rejoin.** With ``rejoin=True`` the agent reads ``plant_file`` and builds its core from it
-  (fresh filter, the missed steps caught up with the plant's shifted plan).
+* **Rejoin.** With ``rejoin`` (the plant read from ``plant_file`` by ``python -m agents
+  --rejoin``) the agent builds its core from it (fresh filter, the missed steps caught up with
+  the plant's shifted plan).
 
 The ``end`` event's detail is the core's :meth:`~dpmtl_core.freerun.FreeCore.stats`.
 """
@@ -52,23 +53,17 @@ log = logging.getLogger("dpmtl.agent")
 
 
 def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *, start_at: float,
-                   plant_file: str | os.PathLike[str], rejoin: bool = False,
+                   plant_file: str | os.PathLike[str], rejoin: Plant | None = None,
                    config: str | os.PathLike[str] | None = None,
                    credentials: str | os.PathLike[str] | None = None,
                    lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, setup_timeout: float = 30.0,
                    strategy: str = "lp-first") -> int:
     """Run agent ``agent_id`` free-running, step 0 due at ``start_at`` (``time.time()``), until
-    its last step; return the exit status (0: done). See the module docstring."""
+    its last step (``rejoin``: the plant of the killed process, to restart from); return the exit
+    status (0: done). See the module docstring."""
     if not 1 <= agent_id <= scenario.n:
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
     P.validate_run_id(run_id)
-    plant = None
-    if rejoin:
-        try:
-            plant = Plant.from_wire(json.loads(Path(plant_file).read_text(encoding="utf-8")))
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            log.error("agent %d: --rejoin: cannot read the plant file %s: %s", agent_id, plant_file, e)
-            return EXIT_FAILED
     zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
     try:
         session = zenoh.open(zconfig)
@@ -83,11 +78,11 @@ def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str,
                       agent_id, run_id, setup_timeout)
             return EXIT_FAILED
         setup, source, rejected = got
-        core = FreeCore(scenario, agent_id, setup, start=start_at, strategy=strategy, rejoin=plant)
+        core = FreeCore(scenario, agent_id, setup, start=start_at, strategy=strategy, rejoin=rejoin)
         for reason in rejected:
             core.reject(reason[:300], {"kind": "setup", "key": P.setup_key(run_id)})
         info = {"setup": source, "setup_digest": setup.digest(), "clock": "wall", "start_at": start_at,
-                "rejoin": rejoin}
+                "rejoin": rejoin is not None}
         runtime = _FreeRuntime(session, core, run_id, Path(plant_file), info)
         return runtime.run()
     finally:

@@ -465,8 +465,13 @@ class _ZenohRun:
         from agents.agent import DEFAULT_BARRIER_TIMEOUT_S
 
         reach, secure = zenoh_io.reachable_endpoint(endpoint), self.secure
-        err(f"start these agents on their hosts, within {DEFAULT_BARRIER_TIMEOUT_S:g} s of each other "
-            f"(an agent waits that long for its neighbours); this run waits for them:")
+        if self.args.clock == "wall":
+            start_at = self.wall(remote[0], here=False)[0]
+            err(f"start these agents on their hosts before step 0 is due, in {start_at - time.time():.0f} s "
+                f"(--start-in; steps before an agent is up count as missed); this run waits for them:")
+        else:
+            err(f"start these agents on their hosts, within {DEFAULT_BARRIER_TIMEOUT_S:g} s of each other "
+                f"(an agent waits that long for its neighbours); this run waits for them:")
         for i in remote:
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, self.args.scenario, self.run_id, reach, self.sc.steps, self.sc.seed,

@@ -26,8 +26,9 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   commits when the reply arrives within ``exchange_timeout``, and aborts otherwise. Its decision
   goes out at once, in a repeat of its current output (the same ỹ), and in every later output:
   ``exchanges`` lists, per neighbour, the id of the last exchange decided and of the last
-  committed, so the partner learns it from any output that arrives, and applies iff the committed id is its own (a later one cannot have been committed
-  while it waited). Both then apply the same pairwise W of the snapshots in delta form,
+  committed, so the partner learns it from any output that arrives, and applies iff the
+  committed id is its own (a later one cannot have been committed while it waited). Both then
+  apply the same pairwise W of the snapshots in delta form,
   ζ ← ζ + (ζ_other − ζ_own)/2, so Σ ζ is preserved whatever happened to ζ in between. A
   partner whose asker is lost stops waiting but keeps the snapshots: if the asker comes back
   and says it committed, the exchange is applied late; so both apply it or neither.
@@ -40,12 +41,13 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   keeps its own) instead of averaging.
 
 Times are on the transport's clock for this agent (a virtual clock with drift in the simulator,
-the monotonic clock in the Zenoh runtime); the core never reads one.
+the host's wall clock, ``time.time()``, in the Zenoh runtime); the core never reads one.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -83,10 +85,23 @@ class Plant:
                 [list(r) for r in self.previous]}
 
     @classmethod
-    def from_wire(cls, d: dict[str, Any]) -> "Plant":
-        prev = d.get("previous")
-        return cls(int(d["t"]), tuple(float(x) for x in d["s"]),
-                   None if prev is None else tuple(tuple(float(x) for x in r) for r in prev))
+    def from_wire(cls, d: object, scenario: Scenario) -> "Plant":
+        """The plant :meth:`to_wire` wrote for ``scenario``; ValueError naming the field otherwise."""
+        def numbers(field: str, v: object, n: int) -> tuple[float, ...]:
+            if type(v) is not list or len(v) != n or not all(type(x) in (int, float) and math.isfinite(x) for x in v):
+                raise ValueError(f"{field}: expected {n} finite numbers, got {v!r}")
+            return tuple(float(x) for x in v)
+
+        if type(d) is not dict or set(d) != {"t", "s", "previous"}:
+            raise ValueError(f"expected a map with exactly t, s and previous, got {d!r:.80}")
+        t = d["t"]
+        if type(t) is not int or not 0 <= t <= scenario.steps:
+            raise ValueError(f"t: expected a step in 0..{scenario.steps}, got {t!r}")
+        prev = d["previous"]
+        if prev is not None and (type(prev) is not list or len(prev) != 2 * scenario.horizon):
+            raise ValueError(f"previous: expected {2 * scenario.horizon} planned inputs or null")
+        return cls(t, numbers("s", d["s"], scenario.dim), None if prev is None else tuple(
+            numbers(f"previous[{k}]", r, scenario.dim) for k, r in enumerate(prev)))
 
 
 class FreeEstimator:
@@ -295,7 +310,8 @@ class FreeCore:
         return out
 
     def _wake(self, now: float, draw: float) -> list[Message]:
-        if self.estimator.zeta is None or self._open is not None or self._blocked or not self.live or self._xid_count >= XID_PER_STEP:
+        if (self.estimator.zeta is None or self._open is not None or self._blocked or not self.live
+                or self._xid_count >= XID_PER_STEP):
             self.counts["skipped_wakes"] += 1
             return []
         row = self.design.P[self.id - 1]

@@ -153,14 +153,16 @@ NO_CERTIFICATE = ("none: the bound rho of THEORY section 5 assumes lock-step ste
 
 def async_summary(scenario: Scenario, records: Iterable[StepRecord], events: Iterable[Event],
                   clock: str) -> dict[str, Any]:
-    """What a free-running run adds to the summary (README: "Free-running agents"), per agent id where it says so.
+    """What a free-running run adds to the summary (README: "Free-running agents"), per agent id
+    where it says so.
 
     ``deadline_misses``: steps whose own solve was not applied (``milp_status == "missed"``: a
     solve past the deadline, or a step the agent did not run, counted also as ``not_run``);
     ``data_age_periods``: median, p95 and max over ticks × neighbours of how many steps old the
     newest output held from the neighbour was; ``exchanges`` applied, requests ``declined``,
     exchanges ``aborted``, ``stale`` outputs (too late to use), from the agents' ``end`` events
-    (summed over a rejoined agent's processes); ``lost`` and ``back``: neighbour_lost and
+    (summed over a rejoined agent's processes; a killed process sends none, so its counts until
+    the kill are lost with it, except in the simulator); ``lost`` and ``back``: neighbour_lost and
     neighbour_back events; ``rejoined``: rejoin events, with the first step run and the steps missed.
     """
     from dpmtl_core.freerun import NOT_RUN

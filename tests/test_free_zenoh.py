@@ -1,4 +1,4 @@
-"""Free-running agents over Zenoh on the wall clock (DESIGN D12), with real processes.
+"""Free-running agents over Zenoh on the wall clock (README: "Free-running agents"), with real processes.
 
 The recorder lives in the test process (as in ``tests/test_runtime.py``), every agent is its own
 ``python -m agents ... --clock wall`` process. Step k is due at ``T0 + k·period`` on the wall
@@ -200,6 +200,12 @@ def test_wall_clock_command_lines_without_what_they_need_exit_2(tmp_path):
     assert len(no_plant.stderr.splitlines()) == 1, no_plant.stderr
     assert "--rejoin" in no_plant.stderr and str(missing) in no_plant.stderr, no_plant.stderr
     assert not missing.exists()
+
+    bad = tmp_path / "bad-plant.json"
+    bad.write_text('{"t": 3, "s": [1.0], "previous": null}')
+    bad_plant = _run(*base, "--start-at", repr(time.time() + 5), "--plant", str(bad), "--rejoin")
+    assert bad_plant.returncode == 2 and len(bad_plant.stderr.splitlines()) == 1, bad_plant.stderr
+    assert f"--rejoin: {bad}: s: expected 2 finite numbers" in bad_plant.stderr, bad_plant.stderr
 
     inproc = _run("launch.py", "--clock", "wall", "--transport", "inproc", "--out", str(tmp_path / "runs"))
     assert inproc.returncode == 2, inproc.stderr

@@ -11,7 +11,7 @@ import pytest
 
 from dpmtl_core import scenario
 from dpmtl_core.agent_core import Setup
-from dpmtl_core.freerun import DEADLINE, NOT_RUN, FreeCore, FreeEstimator
+from dpmtl_core.freerun import DEADLINE, NOT_RUN, FreeCore, FreeEstimator, Plant
 from dpmtl_core.freesim import simulate_free
 from dpmtl_core.messages import GossipReply, GossipRequest, Output
 
@@ -244,3 +244,26 @@ def test_a_fault_past_the_end_of_the_run_is_rejected(tmp_path):
     with pytest.raises(scenario.ScenarioError, match=r"late.toml: faults.stalls\[0\]: steps 495..504 go past the run"):
         scenario.load(path)
 
+
+
+def test_the_plant_survives_its_file_and_a_bad_one_names_its_field(case):
+    sc = free(case, 20)
+    core = FreeCore(sc, 1, Setup.of(sc))
+    for k in range(3):
+        core.on_deadline(float(k))
+        core.solve()
+        core.finish_tick(float(k))
+    plant = core.plant()
+    assert plant.t == 3 and Plant.from_wire(plant.to_wire(), sc) == plant
+    rejoined = FreeCore(sc, 1, Setup.of(sc), rejoin=plant)
+    rejoined.on_deadline(5.0)                                     # due at 3, 4 and 5: two not run
+    rejoined.solve()
+    records = rejoined.finish_tick(5.0)
+    assert [(r.t, r.milp_status) for r in records][:2] == [(3, "missed"), (4, "missed")] and records[2].t == 5
+    assert records[0].s == plant.s and records[0].u == plant.previous[1]    # the plant's plan, shifted
+    for wire, reason in (({**plant.to_wire(), "t": -1}, "t: expected a step"),
+                         ({**plant.to_wire(), "s": [0.0, "x"]}, "s: expected 2 finite numbers"),
+                         ({**plant.to_wire(), "previous": [[0.0, 0.0]]}, "previous: expected 30 planned inputs"),
+                         ({"t": 3}, "exactly t, s and previous")):
+        with pytest.raises(ValueError, match=reason):
+            Plant.from_wire(wire, sc)
