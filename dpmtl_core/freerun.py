@@ -8,7 +8,8 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   noise and publishes ỹ_i[k] at once (:meth:`FreeCore.on_deadline`), then estimates and solves
   (:meth:`FreeCore.solve`) and applies (:meth:`FreeCore.finish_tick`). The MILP's deadline is
   ``deadline·T`` after the tick was due: a plan that is later is discarded and the previous plan
-  shifted by one step is applied (``milp_status = "missed"``). Steps the agent did not run at all
+  shifted by one step is applied (``milp_status = "missed"``). HiGHS keeps the scenario's
+  ``controller.time_limit_s``: a lower one slows its solves (see the README). Steps the agent did not run at all
   (it was frozen, or its process was dead) are caught up at the next tick with the shifted plan
   too; each such step is a deadline miss.
 * **Outputs with their step stamps.** ỹ_j[k] heard from a neighbour is kept by (k, j) and used in
@@ -427,7 +428,8 @@ class FreeCore:
         if isinstance(msg, GossipRequest):
             if msg.target != self.id or msg.xid is None:
                 return self._refuse(msg, "gossip request without an exchange id, or not for this agent")
-            if self.done or self.estimator.zeta is None or self.solving or self.busy:
+            # busy, or still holding an undecided exchange of this asker (it was lost and is back)
+            if self.done or self.estimator.zeta is None or self.solving or self.busy or msg.sender in self._waiting:
                 self.counts["declined"] += 1
                 return Received([], declined=True)
             own = self.estimator.zeta.copy()
