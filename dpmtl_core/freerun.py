@@ -9,7 +9,8 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   (:meth:`FreeCore.solve`) and applies (:meth:`FreeCore.finish_tick`). The MILP's deadline is
   ``deadline·T`` after the tick was due: a plan that is later is discarded and the previous plan
   shifted by one step is applied (``milp_status = "missed"``). HiGHS keeps the scenario's
-  ``controller.time_limit_s``: a lower one slows its solves (see the README). Steps the agent did not run at all
+  ``controller.time_limit_s``: cutting it to the deadline made the solves slower, not faster
+  (README, "Free-running agents"). Steps the agent did not run at all
   (it was frozen, or its process was dead) are caught up at the next tick with the shifted plan
   too; each such step is a deadline miss.
 * **Outputs with their step stamps.** ỹ_j[k] heard from a neighbour is kept by (k, j) and used in
