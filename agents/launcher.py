@@ -142,7 +142,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="free-running period in seconds (default: the scenario's run.period_s)")
     p.add_argument("--start-in", type=float, metavar="S",
                    help="--clock wall: step 0 is due S seconds after the agents are started "
-                        "(default: 3 + 0.5 per agent started here, their start-up)")
+                        "(default: 3 + 0.5 per agent when all start here; 30 when some run elsewhere)")
     p.add_argument("--spawn", type=_parse_spawn, default="all", metavar="all|none|1,3",
                    help="which agents to start on this host (default: all); for the others the "
                         "command to run on their hosts is printed, and the run waits for them")
@@ -239,6 +239,10 @@ def _setting(text: str) -> tuple[str, Any]:
 
 
 LATEST = "latest"
+#: ``--clock wall``: how long after the commands are printed step 0 is due when agents run on other hosts.
+DEFAULT_REMOTE_START_IN_S = 30.0
+#: The scenario with the ``--set`` values, written into the run directory for the agent processes.
+SET_SCENARIO = "scenario-set.json"
 
 
 def _link_latest(run_dir: Path) -> None:
@@ -402,7 +406,8 @@ class _ZenohRun:
             return None
         if self.start_at is None:
             n_here = self.sc.n if self.args.spawn == "all" else 0 if self.args.spawn == "none" else len(self.args.spawn)
-            start_in = self.args.start_in if self.args.start_in is not None else 3.0 + 0.5 * n_here
+            default = 3.0 + 0.5 * n_here if n_here == self.sc.n else DEFAULT_REMOTE_START_IN_S  # someone types
+            start_in = self.args.start_in if self.args.start_in is not None else default
             self.start_at = round(time.time() + start_in, 3)
         plant = self.run_dir / f"plant-{agent}.json" if here else f"plant-{self.run_id}-{agent}.json"
         return self.start_at, self.sc.period_s, str(plant)
@@ -472,11 +477,15 @@ class _ZenohRun:
         else:
             err(f"start these agents on their hosts, within {DEFAULT_BARRIER_TIMEOUT_S:g} s of each other "
                 f"(an agent waits that long for its neighbours); this run waits for them:")
+        # with --set, the scenario the agents must load is the run's scenario-set.json
+        scenario_arg = SET_SCENARIO if self.args.changes else self.args.scenario
         for i in remote:
             cred = secure.agent_credentials(i) if secure else None
-            cmd = agent_command(i, self.args.scenario, self.run_id, reach, self.sc.steps, self.sc.seed,
+            cmd = agent_command(i, scenario_arg, self.run_id, reach, self.sc.steps, self.sc.seed,
                                 python="python", credentials=cred, wall=self.wall(i, here=False))
             err(f"  agent {i}: {_quote(cmd)}")
+            if self.args.changes:
+                err(f"    (copy {self.run_dir / SET_SCENARIO} to that host first, into its working directory)")
             if cred is not None:
                 files = [cred] + ([secure.ca_certificate, *secure.certificate(f"agent{i}")] if secure.tls else [])
                 err(f"    (copy {', '.join(map(str, files))} to that host first, into one directory, "
@@ -585,7 +594,7 @@ def _run_zenoh(sc: Scenario, args: argparse.Namespace, run_id: str, run_dir: Pat
         from agents.runlog import atomic
 
         run_dir.mkdir(parents=True, exist_ok=True)
-        path = (run_dir / "scenario-set.json").resolve()
+        path = (run_dir / SET_SCENARIO).resolve()
         with atomic(path) as tmp:
             tmp.write_text(json.dumps(sc.resolved()), encoding="utf-8")
         scenario_arg = str(path)

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 STEPS = 15
 #: The free-running run: steps, period (generous: a healthy agent meets the 0.8-period deadline
 #: on a loaded 2-core machine) and how long after printing the agents' commands step 0 is due.
-FREE_STEPS, FREE_PERIOD_S, FREE_START_IN_S = 20, 1.0, 15.0
+FREE_STEPS, FREE_PERIOD_S, FREE_START_IN_S = 16, 1.0, 10.0
 #: Hosts of the agents and the router's address as seen from each.
 PLACES = ((1, "A", "192.0.2.1"), (2, "A", "192.0.2.1"), (3, "B", "198.51.100.1"), (4, "B", "198.51.100.1"))
 
