@@ -51,7 +51,7 @@ from __future__ import annotations
 import copy
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -262,7 +262,7 @@ class FreeCore:
         self.done = first >= scenario.steps
         self.solving = False
         self.y: np.ndarray | None = None
-        self._next_wake = self.start + self._clock_rng.exponential(1.0 / self.rate)
+        self._next_wake = self.due(first) + self._clock_rng.exponential(1.0 / self.rate)
         self._open: _Open | None = None
         self._waiting: dict[int, _Waiting] = {}            # asker -> its undecided exchange
         self._decided: dict[int, list[int]] = {}           # neighbour -> [decided xid, committed xid]
@@ -381,9 +381,9 @@ class FreeCore:
         self._work = None
         self.solving = False
         late = now > self.due(self.t) + self.sc.deadline * self.period
-        if late:
+        if late:   # thrown away; the record keeps how long the solve took
             self.controller.restore(state)
-            plan = self.controller.missed(self.t, self.s, zeta, DEADLINE)
+            plan = replace(self.controller.missed(self.t, self.s, zeta, DEADLINE), solve_ms=plan.solve_ms)
         self._record(plan, missed=late, z=z, zeta=zeta)
         records, self._records = self._records, []
         return records

@@ -114,6 +114,7 @@ def test_a_solve_past_the_deadline_applies_the_shifted_plan(case):
     assert a["deadline_misses"] == {"1": 3, "2": 0, "3": 0, "4": 0} and a["not_run"]["1"] == 0
     late = [r for r in run.records if r.agent == 1 and r.milp_status == "missed"]
     assert [r.t for r in late] == [5, 6, 7] and {r.fallback for r in late} == {DEADLINE}
+    assert all(r.solve_ms > 0 for r in late)      # the solve that came too late, as long as it took
 
 
 # -- the protocol, one message at a time --------------------------------------------------------
