@@ -174,6 +174,22 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         raise ValueError(f"setup_mode must be one of {', '.join(SETUP_MODES)}, got {setup_mode!r}")
     zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
     own = Setup.of(scenario) if setup_mode == "compute" else None
+
+    def make_runtime(session: zenoh.Session, setup: Setup, info: dict[str, Any]) -> "_Runtime":
+        # The core before the token (the controller takes a moment): the agent shows up alive
+        # only when it can compute.
+        timeouts = runtime_timeouts(scenario, barrier_timeout, gossip_timeout)
+        core = AgentCore(scenario, agent_id, setup, timeouts=timeouts, strategy=strategy)
+        return _Runtime(session, core, run_id, barrier_timeout, gossip_timeout, info)
+
+    return serve(zconfig, connect, scenario, agent_id, run_id, barrier_timeout, make_runtime, own)
+
+
+def serve(zconfig: zenoh.Config, connect: str, scenario: Scenario, agent_id: int, run_id: str,
+          setup_timeout: float, make_runtime: Any, own: Setup | None = None) -> int:
+    """Open the session to the router at ``connect``, obtain the run's setup (:func:`obtain_setup`),
+    build the runtime with ``make_runtime(session, setup, info)``, run it and close the session on
+    every path; the exit status. Shared by the lock-step and the free-running agent."""
     try:
         session = zenoh.open(zconfig)
     except zenoh.ZError as e:
@@ -182,23 +198,18 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
     runtime = None
     try:
         try:
-            got = obtain_setup(session, scenario, agent_id, run_id, barrier_timeout, own)
+            got = obtain_setup(session, scenario, agent_id, run_id, setup_timeout, own)
         except SetupConflict as e:
             log.error("agent %d: %s", agent_id, e)
             return EXIT_FAILED
         if got is None:
             log.error("agent %d: the recorder of run %s is not alive after %.1f s; giving up",
-                      agent_id, run_id, barrier_timeout)
+                      agent_id, run_id, setup_timeout)
             return EXIT_FAILED
         setup, source, rejected = got
-        # The core before the token (the controller takes a moment): the agent shows up alive
-        # only when it can compute.
-        timeouts = runtime_timeouts(scenario, barrier_timeout, gossip_timeout)
-        core = AgentCore(scenario, agent_id, setup, timeouts=timeouts, strategy=strategy)
+        runtime = make_runtime(session, setup, {"setup": source, "setup_digest": setup.digest()})
         for reason in rejected:
-            core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
-        info = {"setup": source, "setup_digest": setup.digest()}
-        runtime = _Runtime(session, core, run_id, barrier_timeout, gossip_timeout, info)
+            runtime.core.reject(reason[:_MAX_REASON], {"kind": "setup", "key": P.setup_key(run_id)})
         return runtime.run()
     finally:
         if runtime is not None:

@@ -42,9 +42,10 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.agent import EXIT_FAILED, EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, _drop, _Runtime, obtain_setup
+from agents.agent import EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, _drop, _Runtime, serve
 from agents.protocol import KeyKind, ProtocolError
 from agents.runlog import atomic
+from dpmtl_core.agent_core import Setup
 from dpmtl_core.freerun import FreeCore, Plant
 from dpmtl_core.messages import Event, GossipRequest, Message, Output
 from dpmtl_core.scenario import Scenario
@@ -65,31 +66,13 @@ def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str,
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
     P.validate_run_id(run_id)
     zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
-    try:
-        session = zenoh.open(zconfig)
-    except zenoh.ZError as e:
-        log.error("agent %d: cannot connect to the router at %s: %s", agent_id, connect, e)
-        return EXIT_FAILED
-    runtime = None
-    try:
-        got = obtain_setup(session, scenario, agent_id, run_id, setup_timeout)
-        if got is None:
-            log.error("agent %d: the recorder of run %s is not alive after %.1f s; giving up",
-                      agent_id, run_id, setup_timeout)
-            return EXIT_FAILED
-        setup, source, rejected = got
+
+    def make_runtime(session: zenoh.Session, setup: Setup, info: dict[str, Any]) -> _FreeRuntime:
         core = FreeCore(scenario, agent_id, setup, start=start_at, strategy=strategy, rejoin=rejoin)
-        for reason in rejected:
-            core.reject(reason[:300], {"kind": "setup", "key": P.setup_key(run_id)})
-        info = {"setup": source, "setup_digest": setup.digest(), "clock": "wall", "start_at": start_at,
-                "rejoin": rejoin is not None}
-        runtime = _FreeRuntime(session, core, run_id, Path(plant_file), info)
-        return runtime.run()
-    finally:
-        if runtime is not None:
-            runtime.shutdown()
-        else:
-            session.close()
+        info = {**info, "clock": "wall", "start_at": start_at, "rejoin": rejoin is not None}
+        return _FreeRuntime(session, core, run_id, Path(plant_file), info)
+
+    return serve(zconfig, connect, scenario, agent_id, run_id, setup_timeout, make_runtime)
 
 
 class _FreeRuntime(_Runtime):
