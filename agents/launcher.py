@@ -227,15 +227,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _setting(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` of ``--set``, the value read as TOML (a bare word is a string)."""
-    import tomllib
+    from dpmtl_core.sweep import toml_value
 
     key, sep, value = text.partition("=")
     if not sep or not key.strip() or not value.strip():
         raise ValueError(f"--set {text!r}: expected KEY=VALUE")
-    try:
-        return key.strip(), tomllib.loads(f"v = {value}")["v"]
-    except tomllib.TOMLDecodeError:
-        return key.strip(), value.strip()
+    return key.strip(), toml_value(value.strip())
 
 
 LATEST = "latest"

@@ -58,7 +58,9 @@ class Vary:
         return self.key + ("*" if self.scale else "")
 
 
-def _value(text: str) -> Any:
+def toml_value(text: str) -> Any:
+    """``text`` read as a TOML value (``0.05``, ``true``, ``[{agent = 2, at = 3}]``); a bare word
+    that is no TOML value is the string itself."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -72,7 +74,7 @@ def parse_vary(text: str) -> Vary:
         raise ValueError(f"--vary {text!r}: expected KEY=V1,V2,... or KEY*=F1,F2,...")
     scale = key.endswith("*")
     key = key.rstrip("*")
-    parsed = tuple(_value(v.strip()) for v in values.split(","))
+    parsed = tuple(toml_value(v.strip()) for v in values.split(","))
     if scale and not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in parsed):
         raise ValueError(f"--vary {text!r}: the factors of {key}* must be numbers")
     if len(set(map(repr, parsed))) != len(parsed):
