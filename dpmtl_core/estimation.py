@@ -506,6 +506,22 @@ class EstimateStep:
     zeta_hat: FloatArray
 
 
+def own_filters(scenario: Any, agent: int) -> tuple[KalmanFilter, ConsensusInput]:
+    """Agent ``agent``'s (id 1 … n) Kalman filter of all n agents, at the public prior (mean 0,
+    Σ0 = ``prior_variance``; unknown inputs as noise, its own input known), and its consensus
+    input z_i at the same prior: where an estimator starts (at step 0, or at a rejoin)."""
+    n, d = int(scenario.n), int(scenario.dim)
+    model = PublicModel.from_scenario(scenario)
+    i = agent - 1
+    q = model.q.copy()
+    q[i] = 0.0  # agent i knows its own input
+    prior_var = float(scenario.prior_variance)
+    kalman = KalmanFilter(model.a, model.b, model.c, model.sigma2, q, np.zeros((n, d)), prior_var)
+    own = ConsensusInput(scenario.consensus_input, model.a[i], model.b[i], model.c[i], model.sigma2[i],
+                         model.q[i], np.zeros(d), prior_var)
+    return kalman, own
+
+
 class AgentEstimator:
     """Agent ``agent``'s (id 1 … n) Kalman filter, consensus input, ζ_i and copy ζ̂^i, step by step.
 
@@ -521,15 +537,8 @@ class AgentEstimator:
         n, d = int(scenario.n), int(scenario.dim)
         if not 1 <= agent <= n:
             raise ValueError(f"agent must be an id in 1..{n}, got {agent}")
-        model = PublicModel.from_scenario(scenario)
-        i = agent - 1
-        q = model.q.copy()
-        q[i] = 0.0  # agent i knows its own input
-        prior_var = float(scenario.prior_variance)
-        self._row, self._n, self._d = i, n, d
-        self._filter = KalmanFilter(model.a, model.b, model.c, model.sigma2, q, np.zeros((n, d)), prior_var)
-        self._input = ConsensusInput(scenario.consensus_input, model.a[i], model.b[i], model.c[i], model.sigma2[i],
-                                     model.q[i], np.zeros(d), prior_var)
+        self._row, self._n, self._d = agent - 1, n, d
+        self._filter, self._input = own_filters(scenario, agent)
         self._V = np.asarray(V, dtype=float)
         self._t = -1
         self._u = np.zeros(d)

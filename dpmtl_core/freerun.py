@@ -59,14 +59,12 @@ import numpy as np
 from dpmtl_core import gossip, privacy, seeding
 from dpmtl_core.agent_core import Received, Setup
 from dpmtl_core.controller import Plan, make_controller
-from dpmtl_core.estimation import ConsensusCopy, ConsensusInput, KalmanFilter, PublicModel
-from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.estimation import ConsensusCopy, KalmanFilter, own_filters
+from dpmtl_core.messages import DEADLINE, NOT_RUN, Event, GossipReply, GossipRequest, Message, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 
 #: Exchange ids per step: ``xid = step · XID_PER_STEP + count``; a step's further wakes are skipped.
 XID_PER_STEP = 8
-#: Why a step's plan was not its own solve (``StepRecord.fallback``).
-DEADLINE, NOT_RUN = "deadline: shifted previous plan", "not running: shifted previous plan"
 #: The counts a free-running agent keeps (its ``end`` event's detail, and ``summary["async"]``).
 FREE_COUNTS = ("published", "repeated", "gossip", "exchanges", "declined", "aborted", "skipped_wakes", "stale",
                "rejected", "deadline_misses")
@@ -119,21 +117,14 @@ class FreeEstimator:
 
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, max_age: int, first: int = 0) -> None:
         n, d = scenario.n, scenario.dim
-        model = PublicModel.from_scenario(scenario)
-        i = agent - 1
-        q = model.q.copy()
-        q[i] = 0.0
-        prior = float(scenario.prior_variance)
-        self._row, self._n, self._d, self.max_age, self._first = i, n, d, max_age, first
-        self._base_filter = KalmanFilter(model.a, model.b, model.c, model.sigma2, q, np.zeros((n, d)), prior)
+        self._row, self._n, self._d, self.max_age, self._first = agent - 1, n, d, max_age, first
+        self._base_filter, self._input = own_filters(scenario, agent)
         self._base = first - 1                      # the step _base_filter is at
         self._ys: dict[int, dict[int, np.ndarray]] = {}     # step -> row -> ỹ of that step
         self._own: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # step -> (s_i, u_i)
-        self._input = ConsensusInput(scenario.consensus_input, model.a[i], model.b[i], model.c[i], model.sigma2[i],
-                                     model.q[i], np.zeros(d), prior)
         self._V = np.asarray(V, dtype=float)
         self.t = first - 1
-        self._z = np.zeros(d)
+        self.z = np.zeros(d)                        # z_i of the last step estimated
         self.zeta: np.ndarray | None = None         # ζ_i now
         self._copy: ConsensusCopy | None = None
         self.newest: dict[int, int] = {}            # neighbour id -> newest step heard from it
@@ -179,9 +170,9 @@ class FreeEstimator:
             self.zeta = z.copy()
             self._copy = ConsensusCopy(self._row, self._V, z, s_hat)
         else:
-            self.zeta = self.zeta + z - self._z
+            self.zeta = self.zeta + z - self.z
             self._copy.advance(self.zeta, s_hat)
-        self.t, self._z = t, z
+        self.t, self.z = t, z
         return z, self.zeta.copy(), s_hat, self._copy.zeta
 
     def applied(self, u: np.ndarray) -> None:
@@ -348,8 +339,8 @@ class FreeCore:
             self._events.append(Event("rejoin", self.id, k, {"missed": [self.t + 1, k - 1] if k > self.t + 1 else []}))
         for m in range(self.t + 1, k):        # steps this agent did not run
             self._begin(m)
-            self._estimate()
-            self._record(self.controller.missed(m, self.s, self.estimator.zeta, NOT_RUN), missed=True)
+            z, zeta, _, _ = self._estimate()
+            self._record(self.controller.missed(m, self.s, zeta, NOT_RUN), True, z, zeta)
         self._begin(k)
         self.solving = True
         self.counts["published"] += 1
@@ -384,13 +375,11 @@ class FreeCore:
         if late:   # thrown away; the record keeps how long the solve took
             self.controller.restore(state)
             plan = replace(self.controller.missed(self.t, self.s, zeta, DEADLINE), solve_ms=plan.solve_ms)
-        self._record(plan, missed=late, z=z, zeta=zeta)
+        self._record(plan, late, z, zeta)
         records, self._records = self._records, []
         return records
 
-    def _record(self, plan: Plan, missed: bool, z: np.ndarray | None = None, zeta: np.ndarray | None = None) -> None:
-        if z is None:  # a step not run: its estimate was made with the plan
-            z, zeta = self.estimator._z, self.estimator.zeta
+    def _record(self, plan: Plan, missed: bool, z: np.ndarray, zeta: np.ndarray) -> None:
         t = self.t
         self._records.append(StepRecord(
             t=t, agent=self.id, s=_tup(self.s), u=_tup(plan.u), y=_tup(self.y), zeta=_tup(zeta), estimate=_tup(z),
@@ -434,15 +423,14 @@ class FreeCore:
                 self.counts["declined"] += 1
                 return Received([], declined=True)
             own = self.estimator.zeta.copy()
-            weight = 0.0 if msg.fresh and not self.fresh else 1.0 if self.fresh and not msg.fresh else 0.5
+            weight = self._weight(msg.fresh)
             self._waiting[msg.sender] = _Waiting(msg.xid, msg.sender, own, np.array(msg.zeta), weight)
             return Received([GossipReply(self.id, msg.sender, msg.t, _tup(own), _tup(self.y), msg.xid, self.fresh)])
         if isinstance(msg, GossipReply):
             o = self._open
             if o is None or msg.sender != o.partner or msg.xid != o.xid:
                 return Received([])     # a reply after its time-out: the exchange is already aborted
-            weight = 0.0 if msg.fresh and not self.fresh else 1.0 if self.fresh and not msg.fresh else 0.5
-            self._apply(o.partner, o.zeta, np.array(msg.zeta), weight)
+            self._apply(o.partner, o.zeta, np.array(msg.zeta), self._weight(msg.fresh))
             self._decided[o.partner] = [o.xid, o.xid]
             self._open = None
             return Received(self._repeat())
@@ -488,6 +476,11 @@ class FreeCore:
                 "ages": {str(a): int(c) for a, c in sorted(self.ages.items())}}
 
     # -- helpers ----------------------------------------------------------------------------
+
+    def _weight(self, other_fresh: bool) -> float:
+        """How far this agent moves to the other's ζ: ½ (the pairwise average), or 1 / 0 when only
+        this one / only the other has rejoined and not yet exchanged (it takes the other's ζ)."""
+        return 0.5 if self.fresh == other_fresh else 1.0 if self.fresh else 0.0
 
     def _told(self, asker: int, decided: int, committed: int) -> None:
         w = self._waiting.get(asker)

@@ -171,8 +171,8 @@ class _Network:
 
     def on_freeze(self, tau: float, a: int) -> None:
         self.frozen[a] = []
-        self.push(tau + self.sc.lease_s, _FAULT, "expire", a, self.version[a] + 1)
-        self.version[a] += 1
+        self.version[a] += 1      # its scheduled deadline waits for the thaw
+        self.push(tau + self.sc.lease_s, _FAULT, "expire", a, self.version[a])
 
     def on_thaw(self, tau: float, a: int) -> None:
         waiting = self.frozen.pop(a)

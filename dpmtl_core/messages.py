@@ -117,6 +117,10 @@ class StepRecord:
         return d
 
 
+#: Why a free-running step's plan was not its own solve (``StepRecord.fallback``): the solve
+#: came after the deadline, or the agent did not run the step (frozen, or its process dead).
+DEADLINE, NOT_RUN = "deadline: shifted previous plan", "not running: shifted previous plan"
+
 #: Kinds of :class:`Event`. ``gossip_failed``: an exchange was given up (no reply in time, the
 #: partner lost) and the output went out without a partner; its detail names the ``partner``
 #: and the ``reason``. Free-running runs add ``neighbour_back`` (a lost neighbour's token or

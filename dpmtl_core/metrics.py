@@ -13,7 +13,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from dpmtl_core import privacy
-from dpmtl_core.messages import Event, StepRecord
+from dpmtl_core.messages import NOT_RUN, Event, StepRecord
 from dpmtl_core.scenario import Scenario
 
 #: The paper's reported estimation errors (§VI, both coordinates), for side-by-side tables.
@@ -165,8 +165,6 @@ def async_summary(scenario: Scenario, records: Iterable[StepRecord], events: Ite
     the kill are lost with it, except in the simulator); ``lost`` and ``back``: neighbour_lost and
     neighbour_back events; ``rejoined``: rejoin events, with the first step run and the steps missed.
     """
-    from dpmtl_core.freerun import NOT_RUN
-
     ids = [str(a.id) for a in scenario.agents]
     misses, not_run = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0)
     for r in records:

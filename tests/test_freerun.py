@@ -176,11 +176,11 @@ def test_an_exchange_is_applied_by_both_when_the_decision_comes_in_a_later_outpu
     assert cores[2].busy                                         # still waiting for the decision
     declined = cores[2].receive(GossipRequest(1, 2, 0, (0.0, 0.0), 99), 0.4)
     assert declined.declined and not declined.messages
-    z_before = cores[1].estimator._z.copy()
+    z_before = cores[1].estimator.z.copy()
     (lost_output,) = cores[1].on_deadline(1.0)                   # this output is lost...
     cores[1].solve()
     cores[1].finish_tick(1.0)
-    increment = cores[1].estimator._z - z_before                 # agent 1's own step moved its ζ
+    increment = cores[1].estimator.z - z_before                 # agent 1's own step moved its ζ
     (out,) = cores[1].on_deadline(2.0)                           # ...the next one arrives
     assert (2, req.xid, req.xid) in out.exchanges
     cores[2].receive(out, 2.1)
