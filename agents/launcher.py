@@ -212,6 +212,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--remote-timeout", type=_seconds(positive=True), metavar="S",
                    help="with --spawn: how long to wait for the agents started on other hosts to connect "
                         f"before giving up with exit status 1 (default {DEFAULT_REMOTE_TIMEOUT_S:g})")
+    p.add_argument("--hosts", type=Path, metavar="FILE",
+                   help="a router mesh: FILE's [[hosts]] entries (name, listen, agents) say which host runs "
+                        "which agents and where its router listens; this host starts its router (connected "
+                        "to every other host's) and its agents, and prints the command for each other host "
+                        "(agents/hosts.py)")
+    p.add_argument("--host", metavar="NAME",
+                   help="with --hosts: which entry this host is (default: the first whose listen address "
+                        "belongs to this machine)")
+    p.add_argument("--join", metavar="RUN_ID",
+                   help="with --hosts: run this host's router and agents in the run RUN_ID recorded elsewhere "
+                        "(the command the recording host prints)")
+    p.add_argument("--barrier-timeout", type=_seconds(positive=True), metavar="S",
+                   help="how long every agent waits for the recorder and its neighbours (passed to each agent "
+                        "process, here and in the commands printed for other hosts; default: the agents' 30)")
     return p
 
 
@@ -250,8 +264,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--period, --start-in: only with --clock virtual or wall")
     if args.start_in is not None and args.clock != "wall":
         parser.error("--start-in: only with --clock wall")
-    if args.remote_timeout is not None and args.spawn == "all":
-        parser.error("--remote-timeout: only with --spawn (agents on other hosts)")
+    if args.remote_timeout is not None and args.spawn == "all" and args.hosts is None:
+        parser.error("--remote-timeout: only with --spawn or --hosts (agents on other hosts)")
+    if args.hosts is None and (args.host or args.join):
+        parser.error(f"{'--host' if args.host else '--join'}: only with --hosts FILE")
+    if args.hosts is not None:
+        given = [o for o, v in (("--listen", args.listen), ("--connect", args.connect), ("--spawn", args.spawn != "all"),
+                                ("--secure", args.secure), ("--transport inproc", args.transport != "zenoh"),
+                                (f"--clock {args.clock}", args.clock != "lockstep")) if v]
+        if given:
+            parser.error(f"{', '.join(given)}: not with --hosts (a lock-step run over the hosts' routers)")
+    if args.join is not None:
+        from agents.protocol import validate_run_id
+
+        try:
+            validate_run_id(args.join)
+        except ValueError as e:
+            parser.error(f"--join: {e}")
     for flag, value in (("--listen", args.listen), ("--connect", args.connect)):
         if value is not None and args.transport == "zenoh":
             from agents.zenoh_io import check_endpoint
@@ -283,10 +312,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         unknown = sorted(args.spawn - {a.id for a in sc.agents})
         if unknown:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
+    mesh = None
+    if args.hosts is not None:
+        from agents import hosts
+
+        try:
+            plan = hosts.load(args.hosts, sc.n)
+            mesh = (plan, plan.here(args.host), _forwarded(args))
+        except hosts.HostsError as e:
+            err(f"error: {e}")
+            return EXIT_USAGE
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
-                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes))
+                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
+                      mesh=mesh, join=args.join, barrier_timeout=args.barrier_timeout)
     return execute(sc, opts)[0]
+
+
+def _forwarded(args: argparse.Namespace) -> list[str]:
+    """The flags every host of a mesh runs with (:func:`agents.hosts.member_command`)."""
+    out = ["--scenario", args.scenario, "--hosts", str(args.hosts)]
+    out += ["--steps", str(args.steps)] if args.steps is not None else []
+    out += ["--seed", str(args.seed)] if args.seed is not None else []
+    for text in args.changes:
+        out += ["--set", text]
+    return out + (["--barrier-timeout", repr(args.barrier_timeout)] if args.barrier_timeout is not None else [])
 
 
 @dataclass(frozen=True)
@@ -309,6 +359,10 @@ class RunOptions:
     start_in: float | None = None
     remote_timeout: float | None = None
     changes: bool = False
+    #: ``--hosts``: (the :class:`agents.hosts.Mesh`, this host's entry, the flags every host runs with)
+    mesh: tuple[Any, Any, list[str]] | None = None
+    join: str | None = None
+    barrier_timeout: float | None = None
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -318,7 +372,7 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
     # Tasks the initial states already rule out: a warning, not a refusal (README, "Infeasible tasks, explained").
     for warning in initial_warnings(sc):
         err(f"warning: {warning}")
-    run_id = make_run_id(sc.name)
+    run_id = opts.join or make_run_id(sc.name)
     run_dir = Path(opts.out) / run_id
     signals = Signals()
     main_thread = threading.current_thread() is threading.main_thread()
@@ -543,9 +597,14 @@ class _ZenohRun:
         args = self.args
         if args.connect:
             return args.connect, args.connect
+        listen = args.mesh[1].listen if args.mesh else args.listen
         try:
             with self.signals.held():
-                if args.secure:
+                if args.mesh:   # this host's router of the mesh: connected to every other host's
+                    peers = args.mesh[0].peers(args.mesh[1])
+                    self.router, endpoint = zenoh_io.open_router(
+                        listen, config=lambda at: zenoh_io.router_config(at, peers=peers))
+                elif args.secure:
                     from agents import security
 
                     tls = args.listen is not None and args.listen.startswith("tls/")
@@ -559,8 +618,8 @@ class _ZenohRun:
         except (zenoh.ZError, ValueError, OSError) as e:
             if self.secure is not None:
                 shutil.rmtree(self.run_dir, ignore_errors=True)  # only the logins were written
-            log.debug("opening the router on %s: %s", args.listen, e)
-            raise _Failed(f"error: cannot listen on {args.listen or 'a loopback port'}: "
+            log.debug("opening the router on %s: %s", listen, e)
+            raise _Failed(f"error: cannot listen on {listen or 'a loopback port'}: "
                           f"{zenoh_io.error_reason(e)}") from None
         err(f"router: listening on {endpoint}")
         return endpoint, zenoh_io.local_endpoint(endpoint)
@@ -593,19 +652,29 @@ class _ZenohRun:
         from agents.agent import DEFAULT_BARRIER_TIMEOUT_S
 
         reach, secure = zenoh_io.reachable_endpoint(endpoint), self.secure
-        if self.args.clock == "wall":
+        waits = self.args.barrier_timeout or DEFAULT_BARRIER_TIMEOUT_S
+        if self.args.mesh:   # one command per host: its router and its agents
+            from agents.hosts import member_command
+
+            mesh, here, forward = self.args.mesh
+            err(f"host {here.name}: this host; run these on the other hosts, within {waits:g} s of each other "
+                f"(an agent waits that long for its neighbours); this run waits for their agents:")
+            for host in mesh.hosts:
+                if host is not here:
+                    err(f"  host {host.name}: {_quote(member_command(host, self.run_id, forward))}")
+        elif self.args.clock == "wall":
             start_at = self.wall(remote[0], here=False)[0]
             err(f"start these agents on their hosts before step 0 is due, in {start_at - time.time():.0f} s "
                 f"(--start-in; steps before an agent is up count as missed); this run waits for them:")
         else:
-            err(f"start these agents on their hosts, within {DEFAULT_BARRIER_TIMEOUT_S:g} s of each other "
+            err(f"start these agents on their hosts, within {waits:g} s of each other "
                 f"(an agent waits that long for its neighbours); this run waits for them:")
         # with --set, the scenario the agents must load is the run's scenario-set.json
         scenario_arg = SET_SCENARIO if self.args.changes else self.args.scenario
-        for i in remote:
+        for i in remote if not self.args.mesh else ():
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, scenario_arg, self.run_id, reach, self.sc.steps, self.sc.seed,
-                                python="python", credentials=cred, wall=self.wall(i, here=False))
+                                python="python", credentials=cred, wall=self.wall(i, here=False)) + self.extra()
             err(f"  agent {i}: {_quote(cmd)}")
             if self.args.changes:
                 err(f"    (copy {self.run_dir / SET_SCENARIO} to that host first, into its working directory)")
@@ -622,8 +691,11 @@ class _ZenohRun:
                               f"{timeout:g} s (--remote-timeout); nothing was run")
             self.rec.wait(0.2)
             up = waiting & self.rec.alive
-            for i in sorted(up):
+            for i in sorted(up) if not self.args.mesh else ():
                 err(f"agent {i}: connected")
+            for host in self.args.mesh[0].hosts if self.args.mesh else ():
+                if up & set(host.agents) and not (waiting - up) & set(host.agents):
+                    err(f"host {host.name}: its {len(host.agents)} agents are connected")
             waiting -= up
 
     def start_local(self, spawn: list[int], scenario_arg: str, local: str) -> None:
@@ -631,10 +703,47 @@ class _ZenohRun:
         for i in spawn:
             cmd = agent_command(i, scenario_arg, self.run_id, local, self.sc.steps, self.sc.seed,
                                 credentials=self.secure.agent_credentials(i) if self.secure else None,
-                                wall=self.wall(i))
+                                wall=self.wall(i)) + self.extra()
             with self.signals.held():  # a started process is always in `children`, to be stopped
                 self.children.start(i, cmd, self.run_dir / f"agent-{i}.log")
             self.started_agents = True
+
+    def extra(self) -> list[str]:
+        """The agents' flags besides :func:`agent_command`'s: ``--barrier-timeout``."""
+        bt = self.args.barrier_timeout
+        return ["--barrier-timeout", repr(bt)] if bt is not None else []
+
+    def member(self) -> int:
+        """``--join``: this host's part of a mesh run (its router is open): start its agents, wait
+        until they have exited and the run's recorder (on another host) has closed, so the router
+        routes for the mesh to the end; the exit status (1 if an agent failed)."""
+        import zenoh
+
+        from agents import protocol
+
+        host = self.args.mesh[1].name
+        gone = threading.Event()   # the recorder's token went away (its DELETE)
+        recorder = protocol.recorder_alive_key(self.run_id)
+        with self.signals.held():
+            watch = self.router.liveliness().declare_subscriber(
+                recorder, lambda s: gone.set() if s.kind == zenoh.SampleKind.DELETE else None)
+        try:
+            while not self.children.wait(0.2):
+                pass
+            self._note_exits(tell_recorder=False)
+            # declared before this query: a token found now is seen going
+            if any(True for _ in self.router.liveliness().get(recorder, timeout=2.0)):
+                err(f"host {host}: its agents have exited; waiting for the run's recorder to close")
+                while not gone.wait(0.5):
+                    pass
+        finally:
+            watch.undeclare()
+        for i, code in sorted(self.failures.items()):
+            err(f"agent {i} exited with status {code}; the end of {self.children.logs[i]}:")
+            print(_tail(self.children.logs[i]), file=sys.stderr)
+        err(f"host {host}: done ({len(self.children.procs) - len(self.failures)} of {len(self.children.procs)} "
+            "agents exited with status 0)")
+        return EXIT_FAILED if self.failures else 0
 
     def supervise(self) -> None:
         """Wait for the run's end, telling the recorder about agent processes that exit."""
@@ -682,7 +791,9 @@ class _ZenohRun:
         reason = (str(stopped) if stopped else None) or (f"error: {failure}" if failure else None) \
             or (f"agent {', '.join(map(str, sorted(self.failures)))} failed" if self.failures else None)
         write_summary(run_dir, {**_extras(summary, sc, self.run_id, "zenoh", reason),
-                                "profile": "secure" if self.secure is not None else "default"})
+                                "profile": "secure" if self.secure is not None else "default",
+                                **({"hosts": {h.name: list(h.agents) for h in self.args.mesh[0].hosts}}
+                                   if self.args.mesh else {})})
         status = finish(run_dir)
         for i, code in sorted(self.failures.items()):
             err(f"agent {i} exited with status {code}; the end of {self.children.logs[i]}:")
@@ -711,6 +822,8 @@ def _run_zenoh(sc: Scenario, args: RunOptions, run_id: str, run_dir: Path,
         return EXIT_FAILED
     ids = [a.id for a in sc.agents]
     spawn = ids if args.spawn == "all" else [] if args.spawn == "none" else sorted(args.spawn)
+    if args.mesh:
+        spawn = sorted(args.mesh[1].agents)
     remote = [i for i in ids if i not in spawn]
     scenario_arg = args.scenario
     if Path(scenario_arg).is_file():
@@ -730,6 +843,11 @@ def _run_zenoh(sc: Scenario, args: RunOptions, run_id: str, run_dir: Path,
     try:
         try:
             endpoint, local = run.open_router()  # first: a port in use is said before the SDP runs
+            if args.join:   # a mesh host without the recorder: its router and agents
+                run_dir.mkdir(parents=True, exist_ok=True)
+                err(f"run {run_id}: host {args.mesh[1].name}: the agents' logs go into {run_dir}{os.sep}")
+                run.start_local(spawn, scenario_arg, local)
+                return run.member()
             setup = _run_setup(sc)  # once, for every agent on every host: the recorder serves it
             if setup is None:
                 return EXIT_FAILED

@@ -21,7 +21,7 @@ import os
 import re
 import socket
 import stat
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -171,11 +171,13 @@ def _lease(lease_ms: int) -> int:
     return lease_ms
 
 
-def router_config(listen: str, lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
-    """Config of a router listening on ``listen`` (e.g. ``tcp/127.0.0.1:7447``)."""
+def router_config(listen: str, lease_ms: int = DEFAULT_LEASE_MS, peers: Sequence[str] = ()) -> zenoh.Config:
+    """Config of a router listening on ``listen`` (e.g. ``tcp/127.0.0.1:7447``) and connecting to
+    the routers at ``peers`` (a mesh: :mod:`agents.hosts`; Zenoh keeps retrying one that is not up)."""
     return load_config(ROUTER_CONFIG, {
         "listen/endpoints": [listen],
         LEASE_KEY: _lease(lease_ms),
+        **({"connect/endpoints": list(peers)} if peers else {}),
     })
 
 

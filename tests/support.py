@@ -3,14 +3,20 @@ take, the launcher as a subprocess (:class:`Launched`) and a run's records in co
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import queue
 import re
+import shutil
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+
+import pytest
 
 from agents.runlog import read_run
 
@@ -28,8 +34,9 @@ SMOKE_STEPS = 4
 class Launched:
     """``launch.py`` run as a subprocess, its stderr read line by line on a thread."""
 
-    def __init__(self, *args: str, out: Path, env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen([sys.executable, "launch.py", *args, "--out", str(out)], cwd=ROOT,
+    def __init__(self, *args: str, out: Path, env: dict[str, str] | None = None, netns: str | None = None) -> None:
+        inside = ["ip", "netns", "exec", netns] if netns else []   # in a network namespace (a host)
+        self.proc = subprocess.Popen([*inside, sys.executable, "launch.py", *args, "--out", str(out)], cwd=ROOT,
                                      text=True, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, env=env)
         self.lines: queue.Queue[str | None] = queue.Queue()
@@ -89,3 +96,31 @@ def comparable(run_dir: Path) -> list[str]:
     """The records of the run in ``run_dir``, by (t, agent), as JSON text (NaN compares equal)."""
     records = sorted(read_run(run_dir).records, key=lambda r: (r.t, r.agent))
     return [json.dumps(r.comparable(), sort_keys=True) for r in records]
+
+
+def ip(*args: str) -> None:
+    """``ip ARGS`` (iproute2), failing on an error."""
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+
+
+@contextlib.contextmanager
+def namespaces(hosts: Iterable[str]) -> Iterator[tuple[dict[str, str], str]]:
+    """A network namespace per host, removed at the end: ({host: namespace}, the tag that makes
+    this process's names unique, for its links). Skips the test, with the reason, where namespaces
+    cannot be made (not root, no iproute2)."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("network namespaces need root and iproute2 (`ip`)")
+    tag = str(os.getpid())[-6:]
+    names = {h: f"dpmtl{h}{tag}" for h in hosts}
+    made = []
+    try:
+        try:
+            for n in names.values():
+                ip("netns", "add", n)
+                made.append(n)
+        except subprocess.CalledProcessError as exc:
+            pytest.skip(f"cannot create network namespaces here: {exc.stderr.strip()}")
+        yield names, tag
+    finally:
+        for n in made:
+            subprocess.run(["ip", "netns", "del", n], capture_output=True)

@@ -10,11 +10,9 @@ commands the launcher prints for them, and meet their specifications and their d
 from __future__ import annotations
 
 import json
-import os
 import queue
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 import threading
@@ -26,6 +24,7 @@ from agents import runlog
 from agents.launcher import agent_command
 from dpmtl_core import scenario, sim
 from dpmtl_core.freerun import DEADLINE
+from tests.support import ip, namespaces
 
 ROOT = Path(__file__).resolve().parent.parent
 STEPS = 15
@@ -36,42 +35,22 @@ FREE_STEPS, FREE_PERIOD_S, FREE_START_IN_S = 16, 1.0, 10.0
 PLACES = ((1, "A", "192.0.2.1"), (2, "A", "192.0.2.1"), (3, "B", "198.51.100.1"), (4, "B", "198.51.100.1"))
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
-
-
 @pytest.fixture
 def hosts():
     """Three namespaces: R (192.0.2.1 towards A, 198.51.100.1 towards B), A and B."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("network namespaces need root and iproute2 (`ip`)")
-    tag = str(os.getpid())[-6:]
-    names = {h: f"dpmtl{h}{tag}" for h in "RAB"}
-    made = []
-    try:
-        for n in names.values():
-            _ip("netns", "add", n)
-            made.append(n)
-    except subprocess.CalledProcessError as exc:
-        for n in made:
-            subprocess.run(["ip", "netns", "del", n], capture_output=True)
-        pytest.skip(f"cannot create network namespaces here: {exc.stderr.strip()}")
-    try:
+    with namespaces("RAB") as (names, tag):
         r, a, b = names["R"], names["A"], names["B"]
-        _ip("link", "add", f"vRA{tag}", "netns", r, "type", "veth", "peer", "name", f"vA{tag}", "netns", a)
-        _ip("link", "add", f"vRB{tag}", "netns", r, "type", "veth", "peer", "name", f"vB{tag}", "netns", b)
-        _ip("-n", r, "addr", "add", "192.0.2.1/24", "dev", f"vRA{tag}")
-        _ip("-n", a, "addr", "add", "192.0.2.2/24", "dev", f"vA{tag}")
-        _ip("-n", r, "addr", "add", "198.51.100.1/24", "dev", f"vRB{tag}")
-        _ip("-n", b, "addr", "add", "198.51.100.2/24", "dev", f"vB{tag}")
+        ip("link", "add", f"vRA{tag}", "netns", r, "type", "veth", "peer", "name", f"vA{tag}", "netns", a)
+        ip("link", "add", f"vRB{tag}", "netns", r, "type", "veth", "peer", "name", f"vB{tag}", "netns", b)
+        ip("-n", r, "addr", "add", "192.0.2.1/24", "dev", f"vRA{tag}")
+        ip("-n", a, "addr", "add", "192.0.2.2/24", "dev", f"vA{tag}")
+        ip("-n", r, "addr", "add", "198.51.100.1/24", "dev", f"vRB{tag}")
+        ip("-n", b, "addr", "add", "198.51.100.2/24", "dev", f"vB{tag}")
         for ns, dev in ((r, f"vRA{tag}"), (r, f"vRB{tag}"), (a, f"vA{tag}"), (b, f"vB{tag}")):
-            _ip("-n", ns, "link", "set", dev, "up")
+            ip("-n", ns, "link", "set", dev, "up")
         for ns in names.values():
-            _ip("-n", ns, "link", "set", "lo", "up")
+            ip("-n", ns, "link", "set", "lo", "up")
         yield names
-    finally:
-        for n in made:
-            subprocess.run(["ip", "netns", "del", n], capture_output=True)
 
 
 def _lines(stream, out: queue.Queue) -> None:
