@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Any, NoReturn, Sequence
 
 from agents import report
-from agents.exits import EPILOG, EXIT_FAILED, EXIT_USAGE
+from agents.exits import EPILOG, EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from agents.report import Progress, finish
 from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, err
 from dpmtl_core.feasibility import initial_warnings
@@ -210,7 +210,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="which agents to start on this host (default: all); for the others the "
                         "command to run on their hosts is printed, and the run waits for them")
     p.add_argument("--remote-timeout", type=_seconds(positive=True), metavar="S",
-                   help="with --spawn: how long to wait for the agents started on other hosts to connect "
+                   help="with --spawn or --hosts: how long to wait for the agents started on other hosts to connect "
                         f"before giving up with exit status 1 (default {DEFAULT_REMOTE_TIMEOUT_S:g})")
     p.add_argument("--hosts", type=Path, metavar="FILE",
                    help="a router mesh: FILE's [[hosts]] entries (name, listen, agents) say which host runs "
@@ -290,7 +290,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 parser.error(f"{flag}: {problem}")
     if args.transport == "inproc":
         given = [o for o, v in (("--listen", args.listen), ("--connect", args.connect),
-                                ("--spawn", args.spawn != "all"), ("--secure", args.secure)) if v]
+                                ("--spawn", args.spawn != "all"), ("--secure", args.secure),
+                                ("--barrier-timeout", args.barrier_timeout is not None)) if v]
         if given:
             parser.error(f"{', '.join(given)}: only with --transport zenoh")
 
@@ -743,7 +744,7 @@ class _ZenohRun:
             print(_tail(self.children.logs[i]), file=sys.stderr)
         err(f"host {host}: done ({len(self.children.procs) - len(self.failures)} of {len(self.children.procs)} "
             "agents exited with status 0)")
-        return EXIT_FAILED if self.failures else 0
+        return EXIT_FAILED if self.failures else EXIT_OK
 
     def supervise(self) -> None:
         """Wait for the run's end, telling the recorder about agent processes that exit."""

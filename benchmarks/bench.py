@@ -73,6 +73,13 @@ Sections (the JSON keys):
     0 where the error is exactly 0); ``coverage`` (the mean over the runs of
     :func:`dpmtl_core.metrics.rho_coverage`) and ``wall_s``.
 
+``mesh``
+    ``swarm(n)`` (one gossip round a step; 48 agents, 6 steps in the full run) over one embedded
+    router and over a mesh of 3 routers on loopback ports, each connected to every other (what
+    ``launch.py --hosts`` builds), agents dealt round-robin: wall per step after the first step and
+    start-up of each, their ratios (mesh / one router) and ``records_identical``. Also
+    ``python -m benchmarks.bench_mesh [--n N] [--routers K] [--steps S]``.
+
 Messages per step: ``outputs`` published (one per agent), ``deliveries`` of outputs to
 subscribed neighbours (2|E|), ``gossip`` exchanges (a query and its reply), ``truth`` records
 to the recorder (one per agent), and ``total`` = outputs + deliveries + 2·gossip + truth.
@@ -135,13 +142,16 @@ class Sizes:
     # the cost of gossip rounds over Zenoh: the case study's steps at each R (matching rounds)
     rounds: tuple[int, ...] = (1, 4, 16)
     rounds_steps: int = 3
+    # a swarm over a router mesh against one router: (agents, routers, steps)
+    mesh: tuple[int, int, int] = (48, 3, 6)
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).
 QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), sweep_timeout_s=90.0,
               scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
               scale_steps=3, run_timeout_s=180.0, launch_steps=3, startup_repeats=1, gossip_grid=(3, 3),
-              gossip_repeats=1, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)))
+              gossip_repeats=1, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)),
+              mesh=(8, 2, 3))
 FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
              sweep_timeout_s=600.0,
              scale=(("ring", 4, None), ("ring", 8, None), ("ring", 16, None), ("ring", 32, None),
@@ -449,16 +459,22 @@ class _MemorySampler(threading.Thread):
 
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
-                   strategy: str = "lp-first") -> dict[str, Any]:
+                   strategy: str = "lp-first", routers: int = 1) -> dict[str, Any]:
     """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
     (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
-    memory and exit statuses."""
+    memory and exit statuses. ``routers`` > 1: a mesh of that many routers on loopback ports, each
+    connected to every other (as ``launch.py --hosts`` makes them), agent i a client of router
+    (i − 1) mod ``routers``, the recorder of the first."""
     from agents import zenoh_io
     from agents.recorder import Recorder
 
     run_id = f"bench-{secrets.token_hex(4)}"
     ends: dict[int, float] = {}
-    router, endpoint = zenoh_io.open_router()
+    mesh = [f"tcp/127.0.0.1:{zenoh_io.free_port()}" for _ in range(routers)] if routers > 1 else [None]
+    opened = [zenoh_io.open_router(at, config=(lambda e: zenoh_io.router_config(e, peers=[x for x in mesh if x != e]))
+                                   if at else None) for at in mesh]
+    endpoints = [endpoint for _, endpoint in opened]
+    endpoint = endpoints[0]
     children = Children(Signals())
     rec = sampler = None
     finished = False
@@ -467,7 +483,8 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
                        on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
         start = time.perf_counter()
         for a in sc.agents:
-            cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed) + ["--strategy", strategy]
+            cmd = agent_command(a.id, scenario_arg, run_id, endpoints[(a.id - 1) % len(endpoints)], sc.steps,
+                                sc.seed) + ["--strategy", strategy]
             cmd += ["--barrier-timeout", str(BARRIER_TIMEOUT_S), "--log-level", "WARNING"]
             children.start(a.id, cmd, workdir / f"{run_id}-agent{a.id}.log")
         sampler = _MemorySampler({i: p.pid for i, p in children.procs.items()})
@@ -488,7 +505,8 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
             try:
                 summary = rec.close() if rec is not None else None
             finally:
-                router.close()
+                for router, _ in opened:
+                    router.close()
     steps = sorted(ends)
     return {"finished": finished and len(steps) == sc.steps, "wall_s": done - start,
             "first_step_s": (ends[steps[0]] - start) if steps else done - start,
@@ -611,6 +629,43 @@ def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path,
         "agent_specs_met": int(sum(bool(v.get("satisfied")) for v in (net["summary"] or {}).get("agent_spec", {}).values())),
         "system_spec_met": bool(((net["summary"] or {}).get("system_spec") or {}).get("satisfied")),
     }
+
+
+def mesh_section(n: int, routers: int, steps: int, workdir: Path, timeout_s: float = 1800.0) -> dict[str, Any]:
+    """Section ``mesh``: ``swarm(n)`` (one gossip round a step) over one router, then over
+    ``routers`` meshed routers on loopback ports (agents dealt round-robin): wall per step after
+    the first step, start-up, their ratios, and whether both runs gave the same records."""
+    full = swarm(n, rounds=1)
+    path = workdir / f"{full.name}-mesh.json"
+    path.write_text(json.dumps(full.resolved()), encoding="utf-8")
+    sc = full.with_run(steps=steps)
+    out: dict[str, Any] = {"n": n, "routers": routers, "steps": steps}
+    records = {}
+    for label, k in (("one_router", 1), ("mesh", routers)):
+        _log(f"mesh: {sc.name}, {steps} steps over {k} router{'s' if k > 1 else ''}")
+        net = run_over_zenoh(sc, str(path), workdir, timeout_s, routers=k)
+        if not net["finished"]:
+            raise RuntimeError(f"{label}: the run over {k} routers did not finish: exit statuses {net['codes']}")
+        records[label] = [json.dumps(r.comparable(), sort_keys=True) for r in net["records"]]
+        out[label] = {"wall_per_step_ms": _per_step_s(net["step_ends"]) * 1e3, "startup_s": net["first_step_s"],
+                      "wall_s": net["wall_s"]}
+    one, mesh = out["one_router"], out["mesh"]
+    out["per_step_ratio"] = mesh["wall_per_step_ms"] / one["wall_per_step_ms"] if one["wall_per_step_ms"] else 0.0
+    out["startup_ratio"] = mesh["startup_s"] / one["startup_s"] if one["startup_s"] else 0.0
+    out["records_identical"] = records["one_router"] == records["mesh"]
+    return out
+
+
+def mesh_lines(res: dict[str, Any]) -> list[str]:
+    """The comparison as a small table."""
+    rows = [f"swarm({res['n']}) ring, {res['steps']} steps: one router against {res['routers']} meshed routers",
+            f"{'':12s} {'wall/step ms':>12s} {'start-up s':>10s}"]
+    for label in ("one_router", "mesh"):
+        r = res[label]
+        rows.append(f"{label.replace('_', ' '):12s} {r['wall_per_step_ms']:12.1f} {r['startup_s']:10.1f}")
+    rows.append(f"mesh / one router: wall per step {res['per_step_ratio']:.2f}, start-up {res['startup_ratio']:.2f}; "
+                f"records identical: {res['records_identical']}")
+    return rows
 
 
 # ------------------------------------------------------------------------ certificate tightness
@@ -810,6 +865,8 @@ def table(res: dict[str, Any]) -> list[str]:
                        [[r["rounds"], r["steps"], r["exchanges_per_step"], r["messages_per_step"],
                          r["zenoh_ms_per_step"], r["records_identical"], r.get("certified_from_step", "never")]
                         for r in res["rounds"]])
+    if res.get("mesh"):
+        lines += ["", "7. A router mesh: " + mesh_lines(res["mesh"])[0]] + mesh_lines(res["mesh"])[1:]
     return lines
 
 
@@ -888,6 +945,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     with StdoutToStderr():
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
+    mesh = mesh_section(*sizes.mesh, workdir)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -895,7 +953,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
                     "platform": platform.platform(), "versions": _versions()},
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
-        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds,
+        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "mesh": mesh,
         "wall_s": time.perf_counter() - start,
     }
 

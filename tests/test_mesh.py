@@ -123,10 +123,13 @@ def test_the_launcher_refuses_a_bad_hosts_file_before_anything_starts(tmp_path, 
 
 @pytest.mark.core
 def test_every_host_runs_with_the_same_flags():
-    cmd = hosts.member_command(hosts.parse(GOOD, "h.toml", 4).hosts[1], "run-1",
-                               ["--scenario", "s.json", "--hosts", "h.toml", "--steps", "3"])
-    assert cmd == ["python", "launch.py", "--scenario", "s.json", "--hosts", "h.toml", "--steps", "3",
-                   "--host", "b", "--join", "run-1"]
+    args = launcher._parser().parse_args(["--scenario", "s.json", "--hosts", "h.toml", "--steps", "3", "--seed", "7",
+                                          "--set", "controller.r_min=0.2", "--barrier-timeout", "90", "--out", "x"])
+    forward = launcher._forwarded(args)
+    assert forward == ["--scenario", "s.json", "--hosts", "h.toml", "--steps", "3", "--seed", "7",
+                       "--set", "controller.r_min=0.2", "--barrier-timeout", "90.0"]
+    cmd = hosts.member_command(hosts.parse(GOOD, "h.toml", 4).hosts[1], "run-1", forward)
+    assert cmd == ["python", "launch.py", *forward, "--host", "b", "--join", "run-1"]
 
 
 # --------------------------------------------------------------------- two routers on loopback
