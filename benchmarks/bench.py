@@ -151,7 +151,7 @@ QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), swe
               scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
               scale_steps=3, run_timeout_s=180.0, launch_steps=3, startup_repeats=1, gossip_grid=(3, 3),
               gossip_repeats=1, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)),
-              mesh=(8, 2, 3))
+              mesh=(4, 2, 2))
 FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
              sweep_timeout_s=600.0,
              scale=(("ring", 4, None), ("ring", 8, None), ("ring", 16, None), ("ring", 32, None),

@@ -113,8 +113,11 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
     for heading in ("1. Diff-MILP", "1b. The solve strategies", "2. Against the cvxpy baseline",
                     "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh", "5. Certificate tightness",
-                    "6. Gossip rounds over Zenoh"):
+                    "6. Gossip rounds over Zenoh", "7. A router mesh"):
         assert heading in stdout
+    mesh = res["mesh"]   # the same swarm over one router and over meshed routers
+    assert (mesh["n"], mesh["routers"], mesh["steps"]) == bench.QUICK.mesh and mesh["records_identical"]
+    assert mesh["one_router"]["wall_per_step_ms"] > 0 and mesh["mesh"]["wall_per_step_ms"] > 0
 
 
 @pytest.mark.core
