@@ -98,6 +98,17 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _jump(text: str) -> tuple[int, float]:
+    step, sep, by = text.partition(":")
+    try:
+        k, s = int(step), float(by)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected STEP:SECONDS, got {text!r}") from None
+    if not sep or k < 0 or not math.isfinite(s):
+        raise argparse.ArgumentTypeError(f"expected STEP:SECONDS with STEP >= 0 and finite SECONDS, got {text!r}")
+    return k, s
+
+
 #: The clocks of an agent process (``--clock``): lock-step (:mod:`agents.agent`) and the host's wall
 #: clock (:mod:`agents.free_agent`); the first is the default. (Kept here, where nothing heavy is
 #: imported: the launcher's ``--clock`` is built from it.)
@@ -141,6 +152,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--period", type=_seconds, metavar="S", help="--clock wall: the period (overrides run.period_s)")
     p.add_argument("--plant", type=Path, metavar="FILE", help="--clock wall: where the plant's state is kept")
     p.add_argument("--rejoin", action="store_true", help="--clock wall: restart from the plant file's state")
+    p.add_argument("--test-clock-jump", type=_jump, metavar="K:S",
+                   help="--clock wall, for tests and the fault bench only: from when step K is due, this "
+                        "agent's clock reads S seconds later (earlier if S < 0), a simulated wall-clock jump")
     p.add_argument("--log-level", default="INFO", choices=LOG_LEVELS,
                    help="logging level on stderr (default INFO)")
     return p
@@ -177,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.id > sc.n:
             raise _Usage(f"--id: scenario {sc.name} has agents 1..{sc.n}, got {args.id}")
         wall_only = [f for f, v in (("--start-at", args.start_at), ("--period", args.period),
-                                    ("--plant", args.plant), ("--rejoin", args.rejoin or None)) if v is not None]
+                                    ("--plant", args.plant), ("--rejoin", args.rejoin or None),
+                                    ("--test-clock-jump", args.test_clock_jump)) if v is not None]
         if args.clock == "lockstep" and wall_only:
             raise _Usage(f"{', '.join(wall_only)}: only with --clock wall")
         if args.clock == "wall" and args.setup != "served":
@@ -215,13 +230,17 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _sigterm)
     try:
         if args.clock == "wall":
-            from agents.free_agent import run_free_agent
+            import time
 
+            from agents.free_agent import jumped_clock, run_free_agent
+
+            jump = args.test_clock_jump
+            clock = time.time if jump is None else jumped_clock(args.start_at + jump[0] * sc.period_s, jump[1])
             return run_free_agent(sc, args.id, args.run_id, args.connect, start_at=args.start_at,
                                   plant_file=args.plant, rejoin=rejoin if args.rejoin else None,
                                   config=args.config,
                                   credentials=args.credentials, lease_ms=lease_ms, strategy=args.strategy,
-                                  setup_timeout=barrier_timeout)
+                                  setup_timeout=barrier_timeout, clock=clock)
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
                                credentials=args.credentials, lease_ms=lease_ms, setup_mode=args.setup,
                                strategy=args.strategy, barrier_timeout=barrier_timeout)

@@ -95,7 +95,8 @@ their step.
   guard, ``gossip_timeout + barrier_timeout`` after the request).
 * The recorder must be alive to start (otherwise the agent gives up after ``barrier_timeout``
   with exit status 1). If the recorder's token goes away during the run and does not come back
-  within ``barrier_timeout``, nobody records the run any more and the agent stops (exit 1).
+  within ``barrier_timeout``, nobody records the run any more and the agent stops (exit 1); an
+  agent that reaches its last step first, with the recorder still gone, exits 1 as well.
 
 **Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
 counts (``core.counts``: ``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming
@@ -263,6 +264,9 @@ class LockstepDriver:
         self.io.publish_event(Event("end", self.me, self.core.t, counts))
         log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
                  ", ".join(f"{k} {v}" for k, v in counts.items()))
+        if self.recorder_gone_at is not None:   # the last steps went unrecorded: not a success
+            log.error("agent %d: the recorder went away before the end; its last steps were not recorded", self.me)
+            return EXIT_FAILED
         return EXIT_OK
 
     def start_barrier(self) -> bool:

@@ -45,7 +45,7 @@ import queue
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import zenoh
 
@@ -68,10 +68,11 @@ def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str,
                    config: str | os.PathLike[str] | None = None,
                    credentials: str | os.PathLike[str] | None = None,
                    lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, setup_timeout: float = DEFAULT_BARRIER_TIMEOUT_S,
-                   strategy: str = "lp-first") -> int:
+                   strategy: str = "lp-first", clock: Callable[[], float] = time.time) -> int:
     """Run agent ``agent_id`` free-running, step 0 due at ``start_at`` (``time.time()``), until
     its last step (``rejoin``: the plant of the killed process, to restart from); return the exit
-    status (0: done). See the module docstring."""
+    status (0: done). ``clock``: the wall clock the agent reads (:func:`jumped_clock` for a
+    simulated jump). See the module docstring."""
     if not 1 <= agent_id <= scenario.n:
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
     P.validate_run_id(run_id)
@@ -80,17 +81,28 @@ def run_free_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str,
     def make_driver(session: zenoh.Session, setup: Setup, info: dict[str, Any]) -> FreeDriver:
         core = FreeCore(scenario, agent_id, setup, start=start_at, strategy=strategy, rejoin=rejoin)
         info = {**info, "clock": "wall", "start_at": start_at, "rejoin": rejoin is not None}
-        return FreeDriver(session, core, run_id, Path(plant_file), info)
+        return FreeDriver(session, core, run_id, Path(plant_file), info, clock)
 
     return serve(zconfig, connect, scenario, agent_id, run_id, setup_timeout, make_driver)
+
+
+def jumped_clock(at: float, by: float) -> Callable[[], float]:
+    """``time.time()``, but from ``at`` (seconds since the epoch) on it reads ``by`` seconds later
+    (earlier if negative): a wall-clock jump on one host, for the fault bench and the tests
+    (``python -m agents --test-clock-jump``), without changing the system clock."""
+    def now() -> float:
+        t = time.time()
+        return t + by if t >= at else t
+    return now
 
 
 class FreeDriver:
     """The loop of one free-running agent process (see the module docstring), over a :class:`Transport`."""
 
     def __init__(self, session: zenoh.Session, core: FreeCore, run: str, plant_file: Path,
-                 setup_info: dict[str, Any]) -> None:
+                 setup_info: dict[str, Any], clock: Callable[[], float] = time.time) -> None:
         self.core, self.run_id = core, run
+        self.now = clock
         self.io = Transport(session, core, run, core.sc)
         self.setup_info = setup_info
         self.me = core.id
@@ -111,17 +123,17 @@ class FreeDriver:
             "neighbours": sorted(self.neighbours), "pid": os.getpid(), "noise": self.sc.noise,
             **self.setup_info, "heavy_imports": heavy}))
         log.info("agent %d: free-running on run %s, period %.3g s, step 0 at %.3f (in %.2f s)", self.me,
-                 self.run_id, self.core.period, self.core.start, self.core.start - time.time())
+                 self.run_id, self.core.period, self.core.start, self.core.start - self.now())
         core = self.core
         while not core.done:
-            now = time.time()
+            now = self.now()
             due = min([core.next_deadline(), *self.loss_due.values()])
             if due <= now:
                 self.expire_losses(now)
                 self.send(core.on_deadline(now))
                 if core.solving:
                     core.solve()
-                    for record in core.finish_tick(time.time()):
+                    for record in core.finish_tick(self.now()):
                         self.io.publish(record)
                     with atomic(self.plant_file) as tmp:
                         tmp.write_text(json.dumps(core.plant().to_wire()), encoding="utf-8")
@@ -154,13 +166,13 @@ class FreeDriver:
     def on_output(self, key: str, payload: bytes) -> None:
         msg = self.io.decoded_output(key, payload)
         if msg is not None:
-            self.send(self.core.receive(msg, time.time()).messages)
+            self.send(self.core.receive(msg, self.now()).messages)
 
     def on_query(self, query: zenoh.Query) -> None:
         msg = self.io.decoded_request(query)
         if msg is None:
             return
-        got = self.core.receive(msg, time.time())
+        got = self.core.receive(msg, self.now())
         if got.messages:
             self.io.answer(query, got.messages[0])
         else:
@@ -171,10 +183,10 @@ class FreeDriver:
             return      # declined or refused: the get's end aborts the exchange
         msg = self.io.decoded_reply(target, reply.ok)
         if msg is not None:
-            self.send(self.core.receive(msg, time.time()).messages)   # the decision, repeated at once
+            self.send(self.core.receive(msg, self.now()).messages)   # the decision, repeated at once
 
     def on_get_done(self, xid: int, target: int) -> None:
-        self.send(self.core.exchange_failed(target, xid, time.time(), "no reply"))
+        self.send(self.core.exchange_failed(target, xid, self.now(), "no reply"))
 
     def on_alive(self, key: str, kind: zenoh.SampleKind) -> None:
         named = self.io.liveliness(key)
@@ -191,10 +203,10 @@ class FreeDriver:
             self.loss_due.pop(agent, None)
             if agent not in self.core.live:
                 log.info("agent %d: neighbour %d is back", self.me, agent)
-                self.send(self.core.neighbour_back(agent, time.time()))
+                self.send(self.core.neighbour_back(agent, self.now()))
         else:
             self.alive.discard(agent)
-            self.loss_due.setdefault(agent, time.time() + LOSS_GRACE_S)
+            self.loss_due.setdefault(agent, self.now() + LOSS_GRACE_S)
 
     # -- outgoing -------------------------------------------------------------------------------
 

@@ -212,6 +212,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--remote-timeout", type=_seconds(positive=True), metavar="S",
                    help="with --spawn: how long to wait for the agents started on other hosts to connect "
                         f"before giving up with exit status 1 (default {DEFAULT_REMOTE_TIMEOUT_S:g})")
+    p.add_argument("--barrier-timeout", type=_seconds(positive=True), metavar="S",
+                   help="each agent's --barrier-timeout: how long it waits for the recorder and its neighbours "
+                        "(and, in a lock-step run, for a recorder that went away) before it goes on without "
+                        "them or stops (default: the agents' 30 s)")
     return p
 
 
@@ -285,7 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
-                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes))
+                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
+                      barrier_timeout=args.barrier_timeout)
     return execute(sc, opts)[0]
 
 
@@ -309,6 +314,7 @@ class RunOptions:
     start_in: float | None = None
     remote_timeout: float | None = None
     changes: bool = False
+    barrier_timeout: float | None = None
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -533,6 +539,11 @@ class _ZenohRun:
     def __post_init__(self) -> None:
         self.children = Children(self.signals)
 
+    def agent_flags(self) -> list[str]:
+        """The agents' options that the launcher passes on (``--barrier-timeout``)."""
+        bt = self.args.barrier_timeout
+        return [] if bt is None else ["--barrier-timeout", repr(bt)]
+
     def open_router(self) -> tuple[str, str]:
         """The router's endpoint and the one this host's clients use: ``--connect``'s, or those of
         an embedded router (the secure profile's with ``--secure``)."""
@@ -605,7 +616,7 @@ class _ZenohRun:
         for i in remote:
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, scenario_arg, self.run_id, reach, self.sc.steps, self.sc.seed,
-                                python="python", credentials=cred, wall=self.wall(i, here=False))
+                                python="python", credentials=cred, wall=self.wall(i, here=False)) + self.agent_flags()
             err(f"  agent {i}: {_quote(cmd)}")
             if self.args.changes:
                 err(f"    (copy {self.run_dir / SET_SCENARIO} to that host first, into its working directory)")
@@ -631,7 +642,7 @@ class _ZenohRun:
         for i in spawn:
             cmd = agent_command(i, scenario_arg, self.run_id, local, self.sc.steps, self.sc.seed,
                                 credentials=self.secure.agent_credentials(i) if self.secure else None,
-                                wall=self.wall(i))
+                                wall=self.wall(i)) + self.agent_flags()
             with self.signals.held():  # a started process is always in `children`, to be stopped
                 self.children.start(i, cmd, self.run_dir / f"agent-{i}.log")
             self.started_agents = True

@@ -104,6 +104,7 @@ class Recorder:
         self._gone_due: dict[int, float] = {}
         self._steps_done = 0
         self._bad_truth = 0
+        self._write_error: OSError | None = None
         self._session: zenoh.Session | None = None
         self._writer: RunLogWriter | None = None
         self._thread: threading.Thread | None = None
@@ -251,6 +252,11 @@ class Recorder:
                     self._handle(item)
                 self._expire()
                 self._advance()
+            except OSError as e:  # the run log cannot be written (a full disk): said once, not per frame
+                if self._write_error is None:
+                    self._write_error = e
+                    log.error("recorder of run %s: cannot write the run log in %s: %s; it holds what came "
+                              "before", self.run_id, self.out_dir, e.strerror or e)
             except Exception:  # never let one bad item stop the recording
                 log.exception("recorder of run %s: error while recording", self.run_id)
 

@@ -1,4 +1,5 @@
 """``python -m benchmarks [--quick] [--out FILE] [--strategy S]`` (``python launch.py bench``): how fast the controller and the runtime are.
+(``--faults``: the fault matrix of :mod:`benchmarks.faults` instead.)
 
 Prints a table on stdout (progress on stderr) and writes the figures as JSON to ``FILE``
 (default ``runs/bench-<UTC time>.json``). ``--quick`` is a smoke run of every section with tiny
@@ -926,7 +927,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--strategy", choices=STRATEGIES, default="lp-first",
                         help="the controller's strategy in the end-to-end and scale runs (default lp-first; "
                              "section 1b always runs both on the same steps)")
+    parser.add_argument("--faults", action="store_true",
+                        help="run the fault matrix instead (benchmarks/faults.py): each fault injected into a short "
+                             "run, what was lost, the exit status and whether the invariant held")
     args = parser.parse_args(argv)
+    if args.faults:
+        from benchmarks import faults
+
+        return faults.main(["--out", str(args.out)] if args.out else [])
     out = args.out or Path("runs") / f"bench-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}.json"
     mode = "quick" if args.quick else "full"
     workdir = Path(tempfile.mkdtemp(prefix="dpmtl-bench-"))

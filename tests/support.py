@@ -4,85 +4,18 @@ take, the launcher as a subprocess (:class:`Launched`) and a run's records in co
 from __future__ import annotations
 
 import json
-import queue
-import re
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 from agents.runlog import read_run
+from benchmarks.faults import Launched  # noqa: F401  (the launcher as a child process; the fault bench's too)
 
 #: The checkout (``launch.py`` lives here).
 ROOT = Path(__file__).resolve().parent.parent
 #: Upper bound on one whole launcher run (start-up of four agent processes included).
 RUN_TIMEOUT_S = 600.0
-#: How long the launcher's output threads get to end after it exited.
-WAIT_S = 5.0
 #: Steps of the short launcher runs (a smoke run: fewer than the horizon, which the launcher
 #: allows), and of the in-process reference run they are compared with (``inproc_records``).
 SMOKE_STEPS = 4
-
-
-class Launched:
-    """``launch.py`` run as a subprocess, its stderr read line by line on a thread."""
-
-    def __init__(self, *args: str, out: Path, env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen([sys.executable, "launch.py", *args, "--out", str(out)], cwd=ROOT,
-                                     text=True, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, env=env)
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.stderr: list[str] = []
-        self.stdout = ""
-        self._threads = [threading.Thread(target=self._pump, daemon=True),
-                         threading.Thread(target=self._read_stdout, daemon=True)]
-        for th in self._threads:
-            th.start()
-
-    def _pump(self) -> None:
-        for line in self.proc.stderr:
-            self.stderr.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    def _read_stdout(self) -> None:
-        self.stdout = self.proc.stdout.read()
-
-    def wait_for(self, pattern: str, timeout: float = RUN_TIMEOUT_S) -> re.Match:
-        """The first stderr line from now on matching ``pattern``."""
-        deadline = time.monotonic() + timeout
-        while True:
-            line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.0))
-            assert line is not None, "the launcher ended early:\n" + "".join(self.stderr)
-            if m := re.search(pattern, line):
-                return m
-
-    def started(self) -> tuple[str, str, Path]:
-        """(router endpoint, run id, run directory) once the recorder is recording."""
-        endpoint = self.wait_for(r"router: listening on (\S+)")[1]
-        m = self.wait_for(r"run (\S+): recording into (.+?)/?$")
-        return endpoint, m[1], Path(m[2])
-
-    def finish(self, timeout: float = RUN_TIMEOUT_S) -> int:
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            for th in self._threads:
-                th.join(WAIT_S)
-            for pipe in (self.proc.stdout, self.proc.stderr):
-                if not any(th.is_alive() for th in self._threads):
-                    pipe.close()
-
-    def signal(self, signum: int) -> None:
-        self.proc.send_signal(signum)
-
-    @property
-    def text(self) -> str:
-        return "".join(self.stderr)
 
 
 def comparable(run_dir: Path) -> list[str]:

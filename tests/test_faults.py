@@ -75,22 +75,6 @@ def whole_steps(records) -> int:
     return sum(all((t, a) in have for a in (1, 2, 3, 4)) for t in {t for t, _ in have})
 
 
-def agent_pids(run: Launched, n: int = 4) -> dict[int, int]:
-    pids = {}
-    while len(pids) < n:
-        m = run.wait_for(r"agent (\d+): pid (\d+)")
-        pids[int(m[1])] = int(m[2])
-    return pids
-
-
-def wait_steps(run: Launched, done: int, steps: int = STEPS) -> int:
-    """Wait until the launcher's progress shows at least ``done`` steps (it prints every tenth)."""
-    while True:
-        k = int(run.wait_for(rf"\b(\d+)/{steps} steps")[1])
-        if k >= done:
-            return k
-
-
 # ---------------------------------------------------------------- a dead agent, via the launcher
 
 @pytest.mark.zenoh
@@ -103,8 +87,8 @@ def test_a_killed_agent_is_named_in_the_summary_and_the_others_finish(tmp_path):
     pids: dict[int, int] = {}
     try:
         _, _, run_dir = run.started()
-        pids = agent_pids(run)
-        wait_steps(run, FAULT_AFTER + 1)
+        pids = run.agent_pids(4)
+        run.wait_steps(FAULT_AFTER + 1, STEPS)
         os.kill(pids[2], signal.SIGKILL)
         status = run.finish()
     finally:
@@ -336,8 +320,8 @@ def test_sigterm_stops_every_agent_and_keeps_a_readable_log(tmp_path):
     pids: dict[int, int] = {}
     try:
         _, _, run_dir = run.started()
-        pids = agent_pids(run)
-        wait_steps(run, 1, steps)
+        pids = run.agent_pids(4)
+        run.wait_steps(1, steps)
         run.signal(signal.SIGTERM)
         status = run.finish()
         left = wait_gone(pids.values(), 5.0)
@@ -368,8 +352,8 @@ def test_a_crashed_launcher_leaves_a_readable_log_and_no_agent_waits_forever(tmp
     pids: dict[int, int] = {}
     try:
         _, _, run_dir = run.started()
-        pids = agent_pids(run)
-        wait_steps(run, 2, steps)
+        pids = run.agent_pids(4)
+        run.wait_steps(2, steps)
         run.signal(signal.SIGKILL)
         assert run.finish() == -signal.SIGKILL
         # agents wait at most one barrier time-out for a recorder that is gone
