@@ -73,7 +73,9 @@ JUMP_STEP, JUMP_S = 6, 1.0
 SLOW_S = LEASE_S / 4
 #: The disk of the disk-full row: room for the header and a few steps, not for the whole log.
 DISK_BYTES = 32 * 1024
-DISK_STEPS = 60
+DISK_STEPS = 40
+#: The flood's rate (messages per second): a third of the hostile-input test's, as the rows share two cores.
+FLOOD_RATE = 1000.0
 #: Rows run at the same time.
 WORKERS = 3
 #: Upper bound on one row (start-up on a loaded machine included), and on one launcher run.
@@ -363,7 +365,7 @@ class Matrix:
         flooder = None
         try:
             endpoint, run_id, run_dir = run.started()
-            flooder = Flooder(endpoint, run_id, scenario.load(str(self.scenario), steps=LOCK_STEPS))
+            flooder = Flooder(endpoint, run_id, scenario.load(str(self.scenario), steps=LOCK_STEPS), FLOOD_RATE)
             row.after_step = -1
             self._finish(row, run, run_dir, LOCK_STEPS)
         finally:

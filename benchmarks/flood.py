@@ -146,12 +146,12 @@ HUGE = b"\x00" * (1 << 20)
 
 
 class Flooder:
-    """Floods a run's keys from its own session until closed, keeping every agent's backlog of
+    """Floods a run's keys from its own session until closed, at most ``rate`` messages per second, keeping every agent's backlog of
     unrejected flood messages under ``BACKLOG``; a second session hijacks the gossip queryables
     and answers the agents' real requests with bad replies."""
 
-    def __init__(self, endpoint: str, run_id: str, sc: Scenario) -> None:
-        self.run_id, self.sc = run_id, sc
+    def __init__(self, endpoint: str, run_id: str, sc: Scenario, rate: float = MAX_RATE) -> None:
+        self.run_id, self.sc, self.max_rate = run_id, sc, rate
         self.ctx = ProtocolContext.for_scenario(sc)
         self.session = zenoh.open(zenoh_io.client_config(endpoint))
         self.hijacker = zenoh.open(zenoh_io.client_config(endpoint))
@@ -254,7 +254,7 @@ class Flooder:
                     self.sent["huge"] += 2
             rounds += 1
             self.elapsed = time.monotonic() - start
-            ahead = sum(self.sent.values()) / MAX_RATE - self.elapsed
+            ahead = sum(self.sent.values()) / self.max_rate - self.elapsed
             if ahead > 0:
                 self._stop.wait(ahead)
         self.elapsed = time.monotonic() - start
