@@ -146,11 +146,13 @@ class Children:
         return True
 
     def stop(self, grace: float = GRACE_S) -> None:
-        """SIGTERM every running child, SIGKILL those still running after ``grace`` seconds."""
+        """SIGTERM every running child, SIGKILL those still running after ``grace`` seconds. A
+        stopped child (SIGSTOP) is continued after the SIGTERM, so that it ends now, not after the grace."""
         live = [p for p in self.procs.values() if p.poll() is None]
         for p in live:
             try:
                 p.terminate()
+                p.send_signal(signal.SIGCONT)
             except ProcessLookupError:
                 pass
         deadline = time.monotonic() + grace
