@@ -588,6 +588,11 @@ class _ZenohRun:
     def __post_init__(self) -> None:
         self.children = Children(self.signals)
 
+    def agent_flags(self) -> list[str]:
+        """The agents' options that the launcher passes on (``--barrier-timeout``)."""
+        bt = self.args.barrier_timeout
+        return [] if bt is None else ["--barrier-timeout", repr(bt)]
+
     def open_router(self) -> tuple[str, str]:
         """The router's endpoint and the one this host's clients use: ``--connect``'s, or those of
         an embedded router (the secure profile's with ``--secure``)."""
@@ -675,7 +680,7 @@ class _ZenohRun:
         for i in remote if not self.args.mesh else ():
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, scenario_arg, self.run_id, reach, self.sc.steps, self.sc.seed,
-                                python="python", credentials=cred, wall=self.wall(i, here=False)) + self.extra()
+                                python="python", credentials=cred, wall=self.wall(i, here=False)) + self.agent_flags()
             err(f"  agent {i}: {_quote(cmd)}")
             if self.args.changes:
                 err(f"    (copy {self.run_dir / SET_SCENARIO} to that host first, into its working directory)")
@@ -704,15 +709,10 @@ class _ZenohRun:
         for i in spawn:
             cmd = agent_command(i, scenario_arg, self.run_id, local, self.sc.steps, self.sc.seed,
                                 credentials=self.secure.agent_credentials(i) if self.secure else None,
-                                wall=self.wall(i)) + self.extra()
+                                wall=self.wall(i)) + self.agent_flags()
             with self.signals.held():  # a started process is always in `children`, to be stopped
                 self.children.start(i, cmd, self.run_dir / f"agent-{i}.log")
             self.started_agents = True
-
-    def extra(self) -> list[str]:
-        """The agents' flags besides :func:`agent_command`'s: ``--barrier-timeout``."""
-        bt = self.args.barrier_timeout
-        return ["--barrier-timeout", repr(bt)] if bt is not None else []
 
     def member(self) -> int:
         """``--join``: this host's part of a mesh run (its router is open): start its agents, wait
