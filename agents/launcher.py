@@ -185,6 +185,10 @@ def _parser() -> argparse.ArgumentParser:
                         "from other hosts (default: a free port on 127.0.0.1)")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help="use the router at ENDPOINT instead of embedding one")
+    p.add_argument("--connect-timeout", type=_seconds(positive=False), metavar="S",
+                   help="with --connect: retry a router that does not answer yet until S seconds after "
+                        "the start, then give up with exit status 1 (default: the agents' barrier time-out, "
+                        "30)")
     p.add_argument("--secure", action="store_true",
                    help="secure profile: the embedded router admits only this run's agents and "
                         "recorder, with fresh per-run logins (runs/<run-id>/secrets/, removed when the "
@@ -250,6 +254,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--period, --start-in: only with --clock virtual or wall")
     if args.start_in is not None and args.clock != "wall":
         parser.error("--start-in: only with --clock wall")
+    if args.connect_timeout is not None and not args.connect:
+        parser.error("--connect-timeout: only with --connect (a router that is already running)")
     if args.remote_timeout is not None and args.spawn == "all":
         parser.error("--remote-timeout: only with --spawn (agents on other hosts)")
     for flag, value in (("--listen", args.listen), ("--connect", args.connect)):
@@ -285,7 +291,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
-                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes))
+                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
+                      connect_timeout=args.connect_timeout)
     return execute(sc, opts)[0]
 
 
@@ -309,6 +316,7 @@ class RunOptions:
     start_in: float | None = None
     remote_timeout: float | None = None
     changes: bool = False
+    connect_timeout: float | None = None
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -569,21 +577,30 @@ class _ZenohRun:
         """Start the recorder (it serves ``setup`` to every agent) and show the progress bar."""
         import zenoh
 
+        from agents import zenoh_io
+        from agents.agent import DEFAULT_BARRIER_TIMEOUT_S
         from agents.recorder import Recorder
 
         progress = self.progress = Progress(self.sc.steps)
+        # --connect: a router started a moment after the launcher is retried, until the time-out
+        # counted from this process's start (an embedded router is up already: one attempt).
+        timeout = self.args.connect_timeout
+        timeout = DEFAULT_BARRIER_TIMEOUT_S if timeout is None else timeout
+        retry = max(timeout - zenoh_io.process_age(), 0.0) if self.args.connect else 0.0
         try:
             with self.signals.held():
                 self.rec = Recorder(self.sc, self.run_id, local, self.run_dir,
                                     on_step=lambda t, records: progress.update(t + 1),
                                     credentials=self.secure.recorder if self.secure else None,
-                                    setup=setup, clock=self.args.clock).start()
+                                    setup=setup, clock=self.args.clock, connect_timeout=retry,
+                                    connect_stop=lambda: self.signals.received is not None).start()
         except (zenoh.ZError, ValueError, OSError) as e:
-            from agents import zenoh_io
-
             shutil.rmtree(self.run_dir, ignore_errors=True)  # nothing was recorded
+            if self.signals.received is not None:    # Ctrl-C while the router was retried
+                raise Stopped(self.signals.received) from None
             log.debug("the recorder connecting to %s: %s", local, e)
-            raise _Failed(f"error: cannot connect to the router at {local}: {zenoh_io.error_reason(e)}") from None
+            tried = f" (retried for {timeout:g} s from the start: --connect-timeout)" if self.args.connect else ""
+            raise _Failed(f"error: cannot connect to the router at {local}: {zenoh_io.error_reason(e)}{tried}") from None
         _link_latest(self.run_dir)
         err(f"run {self.run_id}: recording into {self.run_dir}{os.sep}")
 

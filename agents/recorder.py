@@ -71,7 +71,8 @@ class Recorder:
     run's setup to serve (and to describe in the run log's header); :meth:`Setup.of` the
     scenario when not given. ``clock``: the run's (``"wall"``: free-running agents, whose summary
     has the ``async`` section; an agent that is gone and comes back, restarted with ``--rejoin``,
-    is recorded again).
+    is recorded again). ``connect_timeout``: how long (s) :meth:`start` retries a router that does
+    not answer yet (0: one attempt); ``connect_stop()`` True ends the retries (a signal came).
     """
 
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
@@ -80,7 +81,8 @@ class Recorder:
                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, config: str | os.PathLike[str] | None = None,
                  credentials: str | os.PathLike[str] | None = None,
                  grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None,
-                 clock: str = "lockstep") -> None:
+                 clock: str = "lockstep", connect_timeout: float = 0.0,
+                 connect_stop: Callable[[], bool] | None = None) -> None:
         self.scenario = scenario
         self.clock = clock
         self.setup = setup
@@ -90,6 +92,7 @@ class Recorder:
         self.ctx = ProtocolContext.for_scenario(scenario)
         self.agents = tuple(range(1, scenario.n + 1))
         self._zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
+        self._connect, self._connect_timeout, self._connect_stop = connect, float(connect_timeout), connect_stop
         self._grace = float(grace_s)
         self._fsync = fsync
         self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
@@ -126,7 +129,9 @@ class Recorder:
                                     setup=setup_header(self.setup, "served by the recorder"))
         self._started_at = time.perf_counter()
         try:
-            self._session = session = zenoh.open(self._zconfig)
+            self._session = session = zenoh_io.open_client(
+                self._zconfig, self._connect, time.monotonic() + self._connect_timeout,
+                f"recorder of run {self.run_id}", self._connect_stop)
         except BaseException:
             self._writer.close()
             raise

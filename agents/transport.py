@@ -39,6 +39,7 @@ import zenoh
 
 from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # exit statuses of an agent process
 from agents import protocol as P
+from agents import zenoh_io
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
 from dpmtl_core import feasibility
 from dpmtl_core.agent_base import AgentContract
@@ -294,13 +295,18 @@ class Driver(Protocol):
 def serve(zconfig: zenoh.Config, connect: str, scenario: Scenario, agent_id: int, run_id: str,
           setup_timeout: float, make_driver: Callable[[zenoh.Session, Setup, dict[str, Any]], Driver],
           own: Setup | None = None) -> int:
-    """Open the session to the router at ``connect``, obtain the run's setup (:func:`obtain_setup`),
+    """Open the session to the router at ``connect`` (retried until ``setup_timeout`` s after the
+    process started: :func:`agents.zenoh_io.open_client`), obtain the run's setup (:func:`obtain_setup`),
     build the driver with ``make_driver(session, setup, info)``, run it and close the session on
     every path; the exit status. Shared by the lock-step and the free-running agent."""
+    # A router started a moment after its agents is retried until the barrier time-out, counted
+    # from the process's start (zenoh_io.open_client).
+    until = time.monotonic() + setup_timeout - zenoh_io.process_age()
     try:
-        session = zenoh.open(zconfig)
+        session = zenoh_io.open_client(zconfig, connect, until, f"agent {agent_id}")
     except zenoh.ZError as e:
-        log.error("agent %d: cannot connect to the router at %s: %s", agent_id, connect, e)
+        log.error("agent %d: cannot connect to the router at %s: %s (retried for %g s from the process's "
+                  "start: --barrier-timeout)", agent_id, connect, zenoh_io.error_reason(e), setup_timeout)
         return EXIT_FAILED
     driver = None
     try:

@@ -9,24 +9,29 @@ them and applies the per-run overrides (endpoints, lease, credentials) through
 it, and every config loaded here, router or client, default or secure, gets it (or ``--lease-ms``).
 :func:`client_config` is the one builder of every client's config (agents, the recorder; with a
 secure run's credentials, read by :func:`client_credentials`), and :func:`open_router` the one
-way to open a router, default or secure. Endpoints (``proto/host:port...``) are read by
-:func:`parse_endpoint`. Nothing else lives here: sessions, subscribers and queryables belong to
-the agent and recorder processes.
+way to open a router, default or secure; :func:`open_client` the one way a client opens its
+session, retrying a router that is not up yet until a deadline. Endpoints
+(``proto/host:port...``) are read by :func:`parse_endpoint`. Nothing else lives here: sessions,
+subscribers and queryables belong to the agent and recorder processes.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import socket
 import stat
+import time
 from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import zenoh
+
+log = logging.getLogger("dpmtl.zenoh")
 
 #: The package that holds the Zenoh configs (the top-level ``broker_config/``, mapped into
 #: ``agents`` by the build, see pyproject.toml).
@@ -300,3 +305,50 @@ def open_router(endpoint: str | None = None, lease_ms: int = DEFAULT_LEASE_MS, *
             if attempt == _PORT_ATTEMPTS - 1:
                 raise  # taken every time: not a race
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+# ------------------------------------------------------------------ a client's session, retried
+
+#: Pause (s) after the first failed attempt to reach a router, doubled after each further one up
+#: to :data:`RETRY_MAX_S`: a router started a moment after its clients is found within about
+#: 0.1 s, and one that never comes is asked about once a second.
+RETRY_FIRST_S = 0.1
+RETRY_MAX_S = 1.0
+_IMPORTED = time.monotonic()
+
+
+def process_age() -> float:
+    """Seconds since this process started (Linux: its start time in ``/proc/self/stat``, counted
+    on the boot clock; elsewhere since this module was imported). A client's connection deadline
+    counts from the process's start, so a time-out means the same for every agent however long
+    its imports took."""
+    try:
+        fields = Path("/proc/self/stat").read_text(encoding="ascii").rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")    # field 22: starttime, in clock ticks
+        return max(time.clock_gettime(time.CLOCK_BOOTTIME) - started, 0.0)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.monotonic() - _IMPORTED
+
+
+def open_client(config: zenoh.Config, connect: str, until: float, who: str,
+                stop: Callable[[], bool] | None = None) -> zenoh.Session:
+    """Open the client session ``config`` (to the router at ``connect``), retrying while no router
+    answers until ``until`` (``time.monotonic()``): the first failure is a warning (``who``:
+    no router at ... yet), later ones at DEBUG. Raises the last ``zenoh.ZError`` once an attempt
+    fails at or after ``until`` (or when ``stop()`` says so: a signal came): the last attempt
+    starts no later than ``until``, and on loopback a refused attempt takes milliseconds, so the
+    call returns within ``until`` plus one attempt."""
+    pause, attempt = RETRY_FIRST_S, 0
+    while True:
+        attempt += 1
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as e:
+            left = until - time.monotonic()
+            log.debug("%s: attempt %d to connect to %s failed: %s", who, attempt, connect, e)
+            if left <= 0 or (stop is not None and stop()):
+                raise
+            if attempt == 1:
+                log.warning("%s: no router at %s yet (%s); retrying for %.1f s", who, connect, error_reason(e), left)
+            time.sleep(min(pause, left))
+            pause = min(2 * pause, RETRY_MAX_S)

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,11 +20,14 @@ import pytest
 from agents import exits
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import freesim, scenario
-from tests.support import ROOT, Launched
+from tests.support import ROOT, RUN_TIMEOUT_S, WAIT_S, Launched
 
 LAUNCH = [sys.executable, "launch.py"]
 #: What a user must never read: Rust source paths, Python tracebacks.
 LEAKS = re.compile(r"\.rs:\d+|/\.cargo/|Traceback|Json5Err")
+#: How long an agent process may take to exit once it has decided to (interpreter teardown, with
+#: numpy and Zenoh loaded, on a loaded 2-core machine).
+EXIT_S = 5.0
 
 
 def launch(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -178,15 +182,125 @@ def test_a_port_in_use_is_one_line_and_status_1_before_the_sdp(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.zenoh
-def test_connecting_to_no_router_is_one_line_and_status_1(tmp_path):
+def _unused_port() -> int:
     with socket.socket() as s:   # a port nobody listens on
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+@pytest.mark.zenoh
+def test_connecting_to_no_router_is_one_line_and_status_1(tmp_path):
+    """The recorder retries the router at ``--connect`` until ``--connect-timeout`` after the
+    launcher's start, then the run gives up on one line."""
+    port, timeout = _unused_port(), 2.0
     started = time.monotonic()
-    proc = launch("--steps", "2", "--connect", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "runs"), timeout=120)
-    _one_line(proc, exits.EXIT_FAILED, f"error: cannot connect to the router at tcp/127.0.0.1:{port}: ")
-    assert time.monotonic() - started < 90
+    proc = launch("--steps", "2", "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", f"{timeout:g}",
+                  "--out", str(tmp_path / "runs"), timeout=120)
+    _one_line(proc, exits.EXIT_FAILED, f"error: cannot connect to the router at tcp/127.0.0.1:{port}: "
+                                       f"no router answers there (retried for {timeout:g} s from the start")
+    assert time.monotonic() - started >= timeout
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+class AgentProcess:
+    """``python -m agents ...`` with its log (stderr) read line by line on a thread."""
+
+    def __init__(self, cmd: list[str]) -> None:
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, text=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE)
+        self.lines: list[str] = []
+        self._new = threading.Condition()
+        self._reader = threading.Thread(target=self._pump, daemon=True)
+        self._reader.start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stderr:
+            with self._new:
+                self.lines.append(line)
+                self._new.notify_all()
+
+    def wait_for(self, pattern: str, timeout: float) -> str:
+        """The first log line matching ``pattern`` (awaited at most ``timeout`` s)."""
+        with self._new:
+            ok = self._new.wait_for(lambda: any(re.search(pattern, x) for x in self.lines) or
+                                    (self.proc.poll() is not None and not self._reader.is_alive()), timeout)
+            found = [x for x in self.lines if re.search(pattern, x)]
+        assert ok and found, f"no {pattern!r} in the log:\n{self.text}"
+        return found[0]
+
+    def finish(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._reader.join(WAIT_S)
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+@pytest.mark.zenoh
+def test_agents_started_before_their_router_retry_and_the_run_completes(tmp_path):
+    """Four agents are started with no router at their endpoint; once each has logged its first
+    failed attempt, the router and the recorder come up there, and the run completes."""
+    from agents.launcher import agent_command
+    from agents.recorder import Recorder
+    from agents.zenoh_io import open_router
+
+    steps, run_id = 2, "late-router"
+    endpoint = f"tcp/127.0.0.1:{_unused_port()}"
+    sc = scenario.load("case_study", steps=steps)
+    agents = {i: AgentProcess(agent_command(i, "case_study", run_id, endpoint, steps, sc.seed)
+                              + ["--barrier-timeout", "120"]) for i in (1, 2, 3, 4)}
+    router = rec = None
+    try:
+        for i, a in agents.items():
+            a.wait_for(rf"agent {i}: no router at {re.escape(endpoint)} yet \(no router answers there\); retrying",
+                       timeout=RUN_TIMEOUT_S)
+        router, _ = open_router(endpoint)
+        rec = Recorder(sc, run_id, endpoint, tmp_path / run_id).start()
+        finished = rec.wait(RUN_TIMEOUT_S)
+        codes = {i: a.finish(RUN_TIMEOUT_S) for i, a in agents.items()}
+    finally:
+        for a in agents.values():
+            if a.proc.poll() is None:
+                a.finish(0)
+        summary = rec.close() if rec is not None else None
+        if router is not None:
+            router.close()
+    logs = "\n".join(f"--- agent {i}\n{a.text[-2000:]}" for i, a in agents.items())
+    assert finished and codes == {1: 0, 2: 0, 3: 0, 4: 0}, logs
+    assert summary["steps"] == steps and len(rec.records) == 4 * steps, summary
+
+
+@pytest.mark.zenoh
+def test_an_agent_with_no_router_exits_1_after_its_barrier_time_out(tmp_path):
+    """No router ever comes: the agent retries until its barrier time-out, counted from its
+    process's start, then says so on one line and exits 1. Bound: the last attempt starts by the
+    deadline (zenoh_io.open_client) and a refused one on loopback takes milliseconds, so it exits
+    within the time-out plus the last pause's overshoot (at most RETRY_MAX_S) plus the exit of an
+    interpreter (EXIT_S, on a loaded machine)."""
+    from agents.launcher import agent_command
+    from agents.zenoh_io import RETRY_MAX_S
+
+    barrier = 3.0
+    endpoint = f"tcp/127.0.0.1:{_unused_port()}"
+    agent = AgentProcess(agent_command(1, "case_study", "no-router", endpoint, 2, None)
+                         + ["--barrier-timeout", f"{barrier:g}"])
+    status = agent.finish(RUN_TIMEOUT_S)
+    took = time.monotonic() - agent.started
+    assert status == exits.EXIT_FAILED, agent.text
+    errors = [line for line in agent.lines if " ERROR " in line]
+    assert len(errors) == 1 and errors[0].rstrip().endswith(
+        f"agent 1: cannot connect to the router at {endpoint}: no router answers there "
+        f"(retried for {barrier:g} s from the process's start: --barrier-timeout)"), agent.text
+    assert not LEAKS.search(agent.text), agent.text
+    # (the process's start time is known to a clock tick, 10 ms: the deadline may come that early)
+    assert barrier - 0.02 <= took <= barrier + RETRY_MAX_S + EXIT_S, took
 
 
 @pytest.mark.zenoh
