@@ -21,6 +21,10 @@ lock-step agent's (:mod:`agents.agent`): both drivers hold an :class:`agents.tra
 * **Liveliness.** A neighbour's token gone for :data:`~agents.transport.LOSS_GRACE_S` is
   ``core.neighbour_lost``; its token back is ``core.neighbour_back``: a lost neighbour is used
   again when it is back, nobody is dropped for being slow.
+* **No recorder, no run.** The recorder's token gone for :data:`~agents.transport.LOSS_GRACE_S`
+  (at once when its process dies, about one lease when it hangs) ends the agent: nobody records
+  its steps any more. It logs why and exits with status 1 (:data:`~agents.exits.EXIT_FAILED`), as
+  a lock-step agent does.
 * **Rejoin.** With ``rejoin`` (the plant read from ``plant_file`` by ``python -m agents
   --rejoin``) the agent builds its core from it (fresh filter, the missed steps caught up with
   the plant's shifted plan).
@@ -54,7 +58,8 @@ from agents import zenoh_io
 from agents.agent import DEFAULT_BARRIER_TIMEOUT_S
 from agents.protocol import KeyKind
 from agents.runlog import atomic
-from agents.transport import EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, InboxEvent, Transport, dispatch, serve
+from agents.transport import (EXIT_FAILED, EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, InboxEvent, Transport, dispatch,
+                              serve)
 from dpmtl_core.freerun import FreeCore, Plant
 from dpmtl_core.messages import Event, GossipRequest, Message, Output
 from dpmtl_core.scenario import Scenario
@@ -99,6 +104,7 @@ class FreeDriver:
         self.plant_file = plant_file
         self.alive: set[int] = set()           # neighbours whose token is present
         self.recorder_alive = False
+        self.recorder_due: float | None = None  # when the recorder's token's deletion takes effect
         self.loss_due: dict[int, float] = {}    # neighbour -> when its token's deletion takes effect
 
     def shutdown(self) -> None:
@@ -115,8 +121,13 @@ class FreeDriver:
         core = self.core
         while not core.done:
             now = time.time()
-            due = min([core.next_deadline(), *self.loss_due.values()])
+            due = min([core.next_deadline(), *self.loss_due.values(),
+                       *([self.recorder_due] if self.recorder_due is not None else [])])
             if due <= now:
+                if self.recorder_due is not None and now >= self.recorder_due:
+                    log.error("agent %d: the recorder of run %s is gone (its liveliness token went away): "
+                              "nobody records this run; stopping at step %d", self.me, self.run_id, core.t)
+                    return EXIT_FAILED
                 self.expire_losses(now)
                 self.send(core.on_deadline(now))
                 if core.solving:
@@ -183,6 +194,11 @@ class FreeDriver:
         what, agent = named
         if what is KeyKind.RECORDER_ALIVE:
             self.recorder_alive = kind == zenoh.SampleKind.PUT
+            if self.recorder_alive:
+                self.recorder_due = None
+            elif self.recorder_due is None:
+                log.warning("agent %d: the recorder's token went away", self.me)
+                self.recorder_due = time.time() + LOSS_GRACE_S
             return
         if agent not in self.neighbours:
             return

@@ -231,7 +231,9 @@ class AgentProcess:
 
     def finish(self, timeout: float) -> int:
         try:
-            return self.proc.wait(timeout)
+            status = self.proc.wait(timeout)
+            self.proc_ended = time.monotonic()
+            return status
         finally:
             if self.proc.poll() is None:
                 self.proc.kill()
@@ -371,3 +373,44 @@ def test_a_run_with_records_missing_exits_3_and_says_which(tmp_path):
     rep = launch("report", str(run_dir), timeout=300)
     assert rep.returncode == exits.EXIT_INCOMPLETE, rep.stderr
     assert m[0] in rep.stderr, rep.stderr
+
+
+# ------------------------------------------------------------------ no recorder, no run
+
+@pytest.mark.zenoh
+def test_free_running_agents_stop_when_the_recorder_is_gone(router, tmp_path):
+    """Free-running agents whose recorder goes (its session closed) once they run stop by
+    themselves, log why and exit 1. Bound, from the code: the recorder's token goes at once with
+    its session (within one lease if it hung), the loss takes effect LOSS_GRACE_S later, a tick
+    under way ends within the controller's time limit, and the process exits (EXIT_S)."""
+    from agents.launcher import agent_command
+    from agents.recorder import Recorder
+    from agents.transport import LOSS_GRACE_S
+    from agents.zenoh_io import DEFAULT_LEASE_MS
+
+    period, run_id = 0.5, "no-recorder"
+    sc = scenario.load("case_study", steps=200).with_values({"run.period_s": period})
+    rec = Recorder(sc, run_id, router, tmp_path / run_id, clock="wall").start()
+    start_at = round(time.time() + 3.0, 3)
+    agents = {i: AgentProcess(agent_command(i, "case_study", run_id, router, sc.steps, sc.seed,
+                                            wall=(start_at, period, tmp_path / f"plant-{i}.json")))
+              for i in (1, 2)}   # two are enough (free-running agents tick without their neighbours)
+    try:
+        for i, a in agents.items():   # each agent is in its loop (ticking, or waiting for step 0)
+            a.wait_for(rf"agent {i}: free-running on run {run_id}", timeout=RUN_TIMEOUT_S)
+        rec.close()
+        gone = time.monotonic()
+        bound = DEFAULT_LEASE_MS / 1000 + LOSS_GRACE_S + sc.time_limit_s + EXIT_S
+        codes = {i: a.finish(bound + 1.0) for i, a in agents.items()}   # +1: the assert below says how long
+        took = {i: a.proc_ended - gone for i, a in agents.items()}
+    finally:
+        for a in agents.values():
+            if a.proc.poll() is None:
+                a.finish(0)
+        rec.close()
+    logs = "\n".join(f"--- agent {i}\n{a.text[-2000:]}" for i, a in agents.items())
+    assert codes == {1: exits.EXIT_FAILED, 2: exits.EXIT_FAILED}, logs
+    print("recorder gone; agents exited after (s):", took, "bound", bound)
+    assert all(took_s <= bound for took_s in took.values()), (took, bound)
+    for i, a in agents.items():
+        assert re.search(rf"agent {i}: the recorder of run {run_id} is gone .*stopping at step \d+", a.text), a.text
