@@ -151,6 +151,9 @@ def _sigterm(signum: int, frame: object) -> NoReturn:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from agents.supervise import die_with_parent
+
+    die_with_parent()   # started by the launcher: end with it (SIGTERM), even if it is SIGKILLed
     try:
         args = parser().parse_args(argv)
         from agents import protocol

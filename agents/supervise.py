@@ -4,6 +4,12 @@
 points; :class:`Children` starts agent processes and always stops them (SIGTERM, then SIGKILL
 after :data:`GRACE_S`); :class:`StdoutToStderr` keeps C libraries' banners off stdout, which
 holds only the results table.
+
+No child outlives its parent, even a SIGKILLed one: :class:`Children` names itself to each child
+in :data:`PARENT_ENV`, and the child's entry point (``python -m agents``), or a process pool's
+initializer (the sweep's), calls :func:`die_with_parent`: on Linux the kernel then signals the
+child when its parent dies (``prctl(PR_SET_PDEATHSIG)``), elsewhere a watchdog thread notices
+that ``getppid()`` changed within :data:`ORPHAN_POLL_S`.
 """
 
 from __future__ import annotations
@@ -23,6 +29,47 @@ from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK
 #: Seconds a child gets to exit after SIGTERM before it is killed.
 GRACE_S = 5.0
 PROG = "dpmtl"
+#: The environment variable that gives a child process its parent's pid (:func:`die_with_parent`).
+PARENT_ENV = "DPMTL_PARENT_PID"
+#: Where the kernel cannot signal an orphan (no ``prctl``), how often (s) the watchdog checks the parent.
+ORPHAN_POLL_S = 0.5
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int | None = None, signum: int = signal.SIGTERM) -> None:
+    """End this process with ``signum`` when process ``parent`` (default: the pid in
+    :data:`PARENT_ENV`; nothing happens without one) is gone, even if it was SIGKILLed.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG)``, so the kernel sends ``signum`` as the parent exits. The
+    kernel counts the death of the parent *thread* that started this process, so parents start
+    their children from the main thread (the launcher, the sweep's pool). The parent may have died
+    before this call: ``getppid()`` is checked after it. Elsewhere, a daemon thread checks
+    ``getppid()`` every :data:`ORPHAN_POLL_S` s."""
+    if parent is None:
+        text = os.environ.get(PARENT_ENV, "")
+        if not text.isdigit():
+            return
+        parent = int(text)
+    armed = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            armed = ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent:      # gone already (before the prctl, or between fork and here)
+        os.kill(os.getpid(), signum)
+        return
+    if armed:
+        return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(ORPHAN_POLL_S)
+        os.kill(os.getpid(), signum)
+
+    threading.Thread(target=watch, name="dpmtl-orphan-watchdog", daemon=True).start()
 
 
 class Stopped(BaseException):
@@ -116,10 +163,12 @@ class Children:
 
         subprocess (fork + exec at once) is safe after Zenoh sessions are open in this process;
         a bare fork is not. A new session: Ctrl-C in the terminal reaches the launcher only, which
-        then stops the agents in order (SIGTERM, then SIGKILL after the grace period)."""
+        then stops the agents in order (SIGTERM, then SIGKILL after the grace period). The child
+        is told this process's pid (:data:`PARENT_ENV`) and ends with it (:func:`die_with_parent`)."""
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}
         with open(log_path, "wb") as out:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
+                                    start_new_session=True, env=env)
         self.procs[agent] = proc
         self.logs[agent] = log_path
         err(f"agent {agent}: pid {proc.pid}, log {log_path}")

@@ -21,13 +21,14 @@ import concurrent.futures as cf
 import contextlib
 import json
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from agents.export import write_csv, write_parquet
 from agents.runlog import atomic
-from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, StdoutToStderr, err
+from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, StdoutToStderr, die_with_parent, err
 from dpmtl_core.scenario import ScenarioError
 
 
@@ -68,7 +69,9 @@ def _executor(args: argparse.Namespace):
         except ImportError:
             raise SystemExit(f"{PROG}: error: --scheduler needs dask.distributed: pip install -e '.[cluster]'") from None
         return Client(args.scheduler).get_executor()
-    return cf.ProcessPoolExecutor(max_workers=max(1, args.jobs))
+    # Workers end with the sweep, even a SIGKILLed one (they write nothing: the sweep writes the runs).
+    return cf.ProcessPoolExecutor(max_workers=max(1, args.jobs), initializer=die_with_parent,
+                                  initargs=(os.getpid(), signal.SIGKILL))
 
 
 def tables(points: list[Any], done: dict[str, dict[str, Any]], seeds: list[int],

@@ -4,6 +4,7 @@ take, the launcher as a subprocess (:class:`Launched`) and a run's records in co
 from __future__ import annotations
 
 import json
+import os
 import queue
 import re
 import subprocess
@@ -89,3 +90,72 @@ def comparable(run_dir: Path) -> list[str]:
     """The records of the run in ``run_dir``, by (t, agent), as JSON text (NaN compares equal)."""
     records = sorted(read_run(run_dir).records, key=lambda r: (r.t, r.agent))
     return [json.dumps(r.comparable(), sort_keys=True) for r in records]
+
+
+# ------------------------------------------------------------------ processes, from /proc
+
+def processes() -> dict[int, tuple[int, str, str]]:
+    """Every process of this host (Linux ``/proc``): pid -> (parent pid, state, command line)."""
+    out: dict[int, tuple[int, str, str]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text(encoding="ascii", errors="replace")
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:   # gone meanwhile
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        out[int(entry.name)] = (int(fields[1]), fields[0], cmdline)
+    return out
+
+
+def descendants(root: int, table: dict[int, tuple[int, str, str]] | None = None) -> set[int]:
+    """The pids of the living (not zombie) descendants of process ``root``."""
+    table = processes() if table is None else table
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _, _) in table.items():
+        children.setdefault(ppid, []).append(pid)
+    found, todo = set(), [root]
+    while todo:
+        for pid in children.get(todo.pop(), []):
+            if pid not in found:
+                found.add(pid)
+                todo.append(pid)
+    return {pid for pid in found if table[pid][1] not in "ZX"}
+
+
+def running(pid: int) -> bool:
+    """Whether process ``pid`` exists and has not ended (a zombie has)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text(encoding="ascii", errors="replace").rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in "ZX"
+
+
+def await_exit(pids: set[int], timeout: float) -> set[int]:
+    """Wait until every process in ``pids`` has ended, at most ``timeout`` s; those still running.
+    The end of each is awaited as an event (a pidfd becomes readable when its process ends)."""
+    import select
+
+    deadline = time.monotonic() + timeout
+    fds: dict[int, int] = {}
+    try:
+        for pid in pids:
+            try:
+                fds[os.pidfd_open(pid)] = pid
+            except ProcessLookupError:
+                pass
+        poller = select.poll()
+        for fd in fds:
+            poller.register(fd, select.POLLIN)
+        waiting = set(fds)
+        while waiting and (left := deadline - time.monotonic()) > 0:
+            for fd, _ in poller.poll(left * 1000):
+                poller.unregister(fd)
+                waiting.discard(fd)
+    finally:
+        for fd in fds:
+            os.close(fd)
+    return {pid for pid in pids if running(pid)}

@@ -6,6 +6,7 @@ statuses are declared once, in :mod:`agents.exits`."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import socket
@@ -20,7 +21,7 @@ import pytest
 from agents import exits
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import freesim, scenario
-from tests.support import ROOT, RUN_TIMEOUT_S, WAIT_S, Launched
+from tests.support import ROOT, RUN_TIMEOUT_S, WAIT_S, Launched, await_exit, processes, running
 
 LAUNCH = [sys.executable, "launch.py"]
 #: What a user must never read: Rust source paths, Python tracebacks.
@@ -414,3 +415,27 @@ def test_free_running_agents_stop_when_the_recorder_is_gone(router, tmp_path):
     assert all(took_s <= bound for took_s in took.values()), (took, bound)
     for i, a in agents.items():
         assert re.search(rf"agent {i}: the recorder of run {run_id} is gone .*stopping at step \d+", a.text), a.text
+
+
+@pytest.mark.zenoh
+def test_agents_end_with_a_sigkilled_launcher(tmp_path):
+    """The launcher is SIGKILLed once it has started its agents: they end too (the kernel sends
+    each SIGTERM as its parent dies, agents.supervise.die_with_parent). Bound, from the code: the
+    signal at once (or the watchdog within ORPHAN_POLL_S), a solve under way ends within the
+    controller's time limit, then the process exits (EXIT_S)."""
+    from agents.supervise import ORPHAN_POLL_S
+
+    sc = scenario.load("case_study")
+    run = Launched("--steps", "500", out=tmp_path / "runs")
+    pids: set[int] = set()
+    try:
+        for _ in sc.agents:
+            pids.add(int(run.wait_for(r"agent \d+: pid (\d+), log ")[1]))
+        run.proc.kill()
+        run.finish(RUN_TIMEOUT_S)
+        left = await_exit(pids, ORPHAN_POLL_S + sc.time_limit_s + EXIT_S)
+    finally:
+        for pid in pids:   # never leave one behind, whatever happened
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert len(pids) == sc.n and not left, {pid: processes().get(pid) for pid in left}

@@ -15,10 +15,13 @@ import pytest
 
 from agents.runlog import LOG_FILE, read_run
 from dpmtl_core import scenario, sweep
-from tests.support import ROOT
+from agents.supervise import ORPHAN_POLL_S
+from tests.support import ROOT, await_exit, descendants, processes
 
 LAUNCH = [sys.executable, "launch.py"]
 TIMEOUT_S = 600
+#: How long a process signalled to end may take to be gone, on a loaded 2-core machine.
+ORPHAN_EXIT_S = 5.0
 #: Seeded runs are pinned to this relative tolerance (the golden run's, tests/test_sim.py).
 PINNED_REL_TOL = 1e-7
 #: A sweep small enough for a test: 2 points × 2 seeds of 8-step case studies.
@@ -188,8 +191,9 @@ def test_a_sweep_writes_results_points_and_plot_and_resumes(tmp_path):
 
 @pytest.mark.slow
 def test_a_killed_sweep_loses_only_the_runs_in_flight(tmp_path):
-    """SIGKILL once the first run is written; the next sweep does the rest, and the table equals
-    an uninterrupted sweep's (without the timings)."""
+    """SIGKILL once the first run is written; no process of the killed sweep remains (its pool
+    worker ends with it: agents.supervise.die_with_parent); the next sweep does the rest, and the
+    table equals an uninterrupted sweep's (without the timings)."""
     out = tmp_path / "killed"
     proc = subprocess.Popen(LAUNCH + ["sweep", *SMALL, "--jobs", "1", "--out", str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
@@ -197,11 +201,17 @@ def test_a_killed_sweep_loses_only_the_runs_in_flight(tmp_path):
         for line in proc.stderr:      # the progress line of the first finished run
             if "run 1/" in line or "1/4" in line:
                 break
+        workers = descendants(proc.pid)
         proc.kill()
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert workers, "the sweep had no worker process"
+    # The kernel signals a worker as its parent dies (PR_SET_PDEATHSIG; without it, the watchdog
+    # within ORPHAN_POLL_S): the rest of the deadline is only the scheduler's, on a loaded machine.
+    left = await_exit(workers, ORPHAN_POLL_S + ORPHAN_EXIT_S)
+    assert not left, {pid: processes().get(pid) for pid in left}
     finished = list((out / "runs").glob("*.json"))
     assert 1 <= len(finished) < 4 and not list((out / "runs").glob(".*.tmp"))
     for path in finished:
