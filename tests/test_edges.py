@@ -439,3 +439,47 @@ def test_agents_end_with_a_sigkilled_launcher(tmp_path):
             if running(pid):
                 os.kill(pid, signal.SIGKILL)
     assert len(pids) == sc.n and not left, {pid: processes().get(pid) for pid in left}
+
+
+# ------------------------------------------------------------------ the suite leaves nothing behind
+
+_LEAVING = '''
+import subprocess, sys
+from pathlib import Path
+
+import pytest
+
+ORPHAN = ("import subprocess, sys; p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(300)'], "
+          "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); print(p.pid)")
+
+
+@pytest.mark.zenoh
+def test_leaves_an_orphan():
+    # the grandchild outlives its parent: only the session's mark finds it
+    pid = subprocess.run([sys.executable, "-c", ORPHAN], capture_output=True, text=True, check=True).stdout
+    Path({pidfile!r}).write_text(pid.strip())
+
+
+@pytest.mark.zenoh
+def test_ends_its_process():
+    assert subprocess.run([sys.executable, "-c", "pass"]).returncode == 0
+'''
+
+
+@pytest.mark.zenoh
+def test_a_session_that_leaves_a_process_behind_fails(tmp_path):
+    """A pytest run (two xdist workers) with this suite's conftest, where one test leaves an
+    orphaned process: the session errors, naming that process and no other, and kills it."""
+    pidfile = tmp_path / "orphan.pid"
+    (tmp_path / "test_leaving.py").write_text(_LEAVING.format(pidfile=str(pidfile)), encoding="utf-8")
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c",
+                           str(ROOT / "pyproject.toml"), "--rootdir", str(ROOT), "-p", "tests.conftest",
+                           "-n", "2", str(tmp_path / "test_leaving.py")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, stdin=subprocess.DEVNULL,
+                          env={**os.environ, "DPMTL_LEFTOVER_WAIT_S": "0.5"})   # the orphan will not end
+    out = proc.stdout + proc.stderr
+    orphan = int(pidfile.read_text())
+    assert proc.returncode != 0, out
+    named = re.findall(r"the tests left (\d+) process\(es\) running: pid (\d+): ", out)
+    assert set(named) == {("1", str(orphan))}, out
+    assert "2 passed" in out and not running(orphan), out
