@@ -16,7 +16,8 @@ file of a secure run (one ``user:password`` line, mode 0600; see ``agents/securi
 agent waits for the recorder and its neighbours at the start, and (plus the controller's time
 limit and the gossip time-out, counted from the neighbour's last message) for a neighbour's output
 of a step, before it carries on without them: see :mod:`agents.agent`; with ``--clock wall``, only
-for the recorder and the setup. ``--lease-ms`` (default :data:`agents.zenoh_io.DEFAULT_LEASE_MS`,
+for the recorder and the setup; a router that does not answer yet is retried until that long after
+the process started (:func:`agents.zenoh_io.open_client`). ``--lease-ms`` (default :data:`agents.zenoh_io.DEFAULT_LEASE_MS`,
 read from ``broker_config/router.json5``) is the Zenoh lease. The command line the launcher runs is
 built by :func:`agents.launcher.agent_command`.
 ``--setup`` (default ``served``): use the gossip design and error bound the run's recorder serves
@@ -31,7 +32,8 @@ plant's state is written to ``--plant FILE``, and ``--rejoin`` restarts a killed
 so ``--clock wall --setup compute`` is refused.
 Exit status (:mod:`agents.exits`): 0 after the last step; 1 when the run failed (no router, no
 recorder, an internal error); 2 for a bad command line or scenario (a bad ``--connect`` endpoint
-too), reported on one line before Zenoh is opened; 130 after SIGINT, 143 after SIGTERM.
+too), reported on one line before Zenoh is opened; 130 after SIGINT, 143 after SIGTERM. Started
+by the launcher, the process ends with it (:func:`agents.supervise.die_with_parent`).
 """
 
 from __future__ import annotations
@@ -124,8 +126,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--credentials", type=Path, metavar="FILE",
                    help="credential file (user:password, mode 0600) of a secure run (launch.py --secure)")
     p.add_argument("--barrier-timeout", type=_seconds, default=None, metavar="S",
-                   help="seconds to wait for the recorder, neighbours and their outputs "
-                        f"(default {DEFAULT_BARRIER_TIMEOUT_S:g})")
+                   help="seconds to wait for the router (counted from the process's start), the recorder, "
+                        f"neighbours and their outputs (default {DEFAULT_BARRIER_TIMEOUT_S:g})")
     p.add_argument("--lease-ms", type=_positive_int, default=None, metavar="MS",
                    help=f"Zenoh lease in ms (default {DEFAULT_LEASE_MS})")
     p.add_argument("--setup", choices=SETUP_MODES, default=SETUP_MODES[0],
