@@ -187,8 +187,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="use the router at ENDPOINT instead of embedding one")
     p.add_argument("--connect-timeout", type=_seconds(positive=False), metavar="S",
                    help="with --connect: retry a router that does not answer yet until S seconds after "
-                        "the start, then give up with exit status 1 (default: the agents' barrier time-out, "
-                        "30)")
+                        "the start, then give up with exit status 1 (default: the agents' default barrier "
+                        "time-out)")
     p.add_argument("--secure", action="store_true",
                    help="secure profile: the embedded router admits only this run's agents and "
                         "recorder, with fresh per-run logins (runs/<run-id>/secrets/, removed when the "
