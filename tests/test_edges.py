@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -283,27 +284,39 @@ def test_agents_started_before_their_router_retry_and_the_run_completes(tmp_path
 @pytest.mark.zenoh
 def test_an_agent_with_no_router_exits_1_after_its_barrier_time_out(tmp_path):
     """No router ever comes: the agent retries until its barrier time-out, counted from its
-    process's start, then says so on one line and exits 1. Bound: the last attempt starts by the
-    deadline (zenoh_io.open_client) and a refused one on loopback takes milliseconds, so it exits
-    within the time-out plus the last pause's overshoot (at most RETRY_MAX_S) plus the exit of an
-    interpreter (EXIT_S, on a loaded machine)."""
+    process's start, then says so on one line and exits 1. Bound, from the code
+    (zenoh_io.open_client): no pause runs past the deadline and a refused attempt on loopback
+    takes milliseconds, so the error comes within the time-out plus the last pause's overshoot (at
+    most RETRY_MAX_S, on a loaded machine), and the process ends EXIT_S after it. The times are
+    the agent's own log stamps: its imports (before any attempt) are the machine's, not the code's.
+    If they outlast the time-out, the one attempt made is the last."""
     from agents.launcher import agent_command
     from agents.zenoh_io import RETRY_MAX_S
 
     barrier = 3.0
     endpoint = f"tcp/127.0.0.1:{_unused_port()}"
+    started = time.time()
     agent = AgentProcess(agent_command(1, "case_study", "no-router", endpoint, 2, None)
                          + ["--barrier-timeout", f"{barrier:g}"])
     status = agent.finish(RUN_TIMEOUT_S)
-    took = time.monotonic() - agent.started
+    ended = time.time()
     assert status == exits.EXIT_FAILED, agent.text
     errors = [line for line in agent.lines if " ERROR " in line]
     assert len(errors) == 1 and errors[0].rstrip().endswith(
         f"agent 1: cannot connect to the router at {endpoint}: no router answers there "
         f"(retried for {barrier:g} s from the process's start: --barrier-timeout)"), agent.text
     assert not LEAKS.search(agent.text), agent.text
-    # (the process's start time is known to a clock tick, 10 ms: the deadline may come that early)
-    assert barrier - 0.02 <= took <= barrier + RETRY_MAX_S + EXIT_S, took
+
+    def stamp(line: str) -> float:   # logging's asctime: local time, to the millisecond
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+    error_s = stamp(errors[0]) - started
+    retried = [line for line in agent.lines if "no router at" in line and "retrying" in line]
+    # (the process's start time is known to a clock tick, 10 ms, and the stamps to 1 ms)
+    assert error_s >= barrier - 0.02, (error_s, agent.text)
+    if retried:   # the first attempt came before the deadline
+        assert error_s <= barrier + RETRY_MAX_S, (error_s, agent.text)
+    assert ended - stamp(errors[0]) <= EXIT_S + 0.01, (ended - stamp(errors[0]), agent.text)
 
 
 @pytest.mark.zenoh
