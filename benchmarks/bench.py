@@ -356,7 +356,6 @@ def t0_inputs(sc, agent: int = 1) -> tuple[int, np.ndarray, np.ndarray, np.ndarr
 
 def sweep_point(n: int, others: str) -> None:
     """One point of ``controller_vs_n`` (run in a child process): JSON lines on stdout."""
-    from dpmtl_core import scenario
     from dpmtl_core.setup import Setup
     from dpmtl_core.controller import make_controller
 
@@ -579,7 +578,7 @@ def rounds_section(sizes: Sizes, workdir: Path, strategy: str = "lp-first") -> l
 def scale_row(graph: str, n: int, rows: int | None, sizes: Sizes, workdir: Path,
               strategy: str = "lp-first") -> dict[str, Any]:
     """One ``swarm`` run over Zenoh (see the module docstring)."""
-    from dpmtl_core import gossip, scenario
+    from dpmtl_core import gossip
     from dpmtl_core.setup import Setup
     from dpmtl_core.controller import make_controller
 

@@ -6,24 +6,29 @@ statuses are declared once, in :mod:`agents.exits`."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from pathlib import Path
+from datetime import datetime
 
 import pytest
 
 from agents import exits
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import freesim, scenario
-from tests.support import ROOT, Launched
+from tests.support import ROOT, RUN_TIMEOUT_S, WAIT_S, Launched, await_exit, processes, running
 
 LAUNCH = [sys.executable, "launch.py"]
 #: What a user must never read: Rust source paths, Python tracebacks.
 LEAKS = re.compile(r"\.rs:\d+|/\.cargo/|Traceback|Json5Err")
+#: How long an agent process may take to exit once it has decided to (interpreter teardown, with
+#: numpy and Zenoh loaded, on a loaded 2-core machine).
+EXIT_S = 5.0
 
 
 def launch(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -178,15 +183,139 @@ def test_a_port_in_use_is_one_line_and_status_1_before_the_sdp(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.zenoh
-def test_connecting_to_no_router_is_one_line_and_status_1(tmp_path):
+def _unused_port() -> int:
     with socket.socket() as s:   # a port nobody listens on
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+@pytest.mark.zenoh
+def test_connecting_to_no_router_is_one_line_and_status_1(tmp_path):
+    """The recorder retries the router at ``--connect`` until ``--connect-timeout`` after the
+    launcher's start, then the run gives up on one line."""
+    port, timeout = _unused_port(), 2.0
     started = time.monotonic()
-    proc = launch("--steps", "2", "--connect", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "runs"), timeout=120)
-    _one_line(proc, exits.EXIT_FAILED, f"error: cannot connect to the router at tcp/127.0.0.1:{port}: ")
-    assert time.monotonic() - started < 90
+    proc = launch("--steps", "2", "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", f"{timeout:g}",
+                  "--out", str(tmp_path / "runs"), timeout=120)
+    _one_line(proc, exits.EXIT_FAILED, f"error: cannot connect to the router at tcp/127.0.0.1:{port}: "
+                                       f"no router answers there (retried for {timeout:g} s from the start")
+    assert time.monotonic() - started >= timeout
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+class AgentProcess:
+    """``python -m agents ...`` with its log (stderr) read line by line on a thread."""
+
+    def __init__(self, cmd: list[str]) -> None:
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, text=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE)
+        self.lines: list[str] = []
+        self._new = threading.Condition()
+        self._reader = threading.Thread(target=self._pump, daemon=True)
+        self._reader.start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stderr:
+            with self._new:
+                self.lines.append(line)
+                self._new.notify_all()
+
+    def wait_for(self, pattern: str, timeout: float) -> str:
+        """The first log line matching ``pattern`` (awaited at most ``timeout`` s)."""
+        with self._new:
+            ok = self._new.wait_for(lambda: any(re.search(pattern, x) for x in self.lines) or
+                                    (self.proc.poll() is not None and not self._reader.is_alive()), timeout)
+            found = [x for x in self.lines if re.search(pattern, x)]
+        assert ok and found, f"no {pattern!r} in the log:\n{self.text}"
+        return found[0]
+
+    def finish(self, timeout: float) -> int:
+        try:
+            status = self.proc.wait(timeout)
+            self.proc_ended = time.monotonic()
+            return status
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._reader.join(WAIT_S)
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+@pytest.mark.zenoh
+def test_agents_started_before_their_router_retry_and_the_run_completes(tmp_path):
+    """Four agents are started with no router at their endpoint; once each has logged its first
+    failed attempt, the router and the recorder come up there, and the run completes."""
+    from agents.launcher import agent_command
+    from agents.recorder import Recorder
+    from agents.zenoh_io import open_router
+
+    steps, run_id = 2, "late-router"
+    endpoint = f"tcp/127.0.0.1:{_unused_port()}"
+    sc = scenario.load("case_study", steps=steps)
+    agents = {i: AgentProcess(agent_command(i, "case_study", run_id, endpoint, steps, sc.seed)
+                              + ["--barrier-timeout", "120"]) for i in (1, 2, 3, 4)}
+    router = rec = None
+    try:
+        for i, a in agents.items():
+            a.wait_for(rf"agent {i}: no router at {re.escape(endpoint)} yet \(no router answers there\); retrying",
+                       timeout=RUN_TIMEOUT_S)
+        router, _ = open_router(endpoint)
+        rec = Recorder(sc, run_id, endpoint, tmp_path / run_id).start()
+        finished = rec.wait(RUN_TIMEOUT_S)
+        codes = {i: a.finish(RUN_TIMEOUT_S) for i, a in agents.items()}
+    finally:
+        for a in agents.values():
+            if a.proc.poll() is None:
+                a.finish(0)
+        summary = rec.close() if rec is not None else None
+        if router is not None:
+            router.close()
+    logs = "\n".join(f"--- agent {i}\n{a.text[-2000:]}" for i, a in agents.items())
+    assert finished and codes == {1: 0, 2: 0, 3: 0, 4: 0}, logs
+    assert summary["steps"] == steps and len(rec.records) == 4 * steps, summary
+
+
+@pytest.mark.zenoh
+def test_an_agent_with_no_router_exits_1_after_its_barrier_time_out(tmp_path):
+    """No router ever comes: the agent retries until its barrier time-out, counted from its
+    process's start, then says so on one line and exits 1. Bound, from the code
+    (zenoh_io.open_client): no pause runs past the deadline and a refused attempt on loopback
+    takes milliseconds, so the error comes within the time-out plus the last pause's overshoot (at
+    most RETRY_MAX_S, on a loaded machine), and the process ends EXIT_S after it. The times are
+    the agent's own log stamps: its imports (before any attempt) are the machine's, not the code's.
+    If they outlast the time-out, the one attempt made is the last."""
+    from agents.launcher import agent_command
+    from agents.zenoh_io import RETRY_MAX_S
+
+    barrier = 3.0
+    endpoint = f"tcp/127.0.0.1:{_unused_port()}"
+    started = time.time()
+    agent = AgentProcess(agent_command(1, "case_study", "no-router", endpoint, 2, None)
+                         + ["--barrier-timeout", f"{barrier:g}"])
+    status = agent.finish(RUN_TIMEOUT_S)
+    ended = time.time()
+    assert status == exits.EXIT_FAILED, agent.text
+    errors = [line for line in agent.lines if " ERROR " in line]
+    assert len(errors) == 1 and errors[0].rstrip().endswith(
+        f"agent 1: cannot connect to the router at {endpoint}: no router answers there "
+        f"(retried for {barrier:g} s from the process's start: --barrier-timeout)"), agent.text
+    assert not LEAKS.search(agent.text), agent.text
+
+    def stamp(line: str) -> float:   # logging's asctime: local time, to the millisecond
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+    error_s = stamp(errors[0]) - started
+    retried = [line for line in agent.lines if "no router at" in line and "retrying" in line]
+    # (the process's start time is known to a clock tick, 10 ms, and the stamps to 1 ms)
+    assert error_s >= barrier - 0.02, (error_s, agent.text)
+    if retried:   # the first attempt came before the deadline
+        assert error_s <= barrier + RETRY_MAX_S, (error_s, agent.text)
+    assert ended - stamp(errors[0]) <= EXIT_S + 0.01, (ended - stamp(errors[0]), agent.text)
 
 
 @pytest.mark.zenoh
@@ -257,3 +386,112 @@ def test_a_run_with_records_missing_exits_3_and_says_which(tmp_path):
     rep = launch("report", str(run_dir), timeout=300)
     assert rep.returncode == exits.EXIT_INCOMPLETE, rep.stderr
     assert m[0] in rep.stderr, rep.stderr
+
+
+# ------------------------------------------------------------------ no recorder, no run
+
+@pytest.mark.zenoh
+def test_free_running_agents_stop_when_the_recorder_is_gone(router, tmp_path):
+    """Free-running agents whose recorder goes (its session closed) once they run stop by
+    themselves, log why and exit 1. Bound, from the code: the recorder's token goes at once with
+    its session (within one lease if it hung), the loss takes effect LOSS_GRACE_S later, a tick
+    under way ends within the controller's time limit, and the process exits (EXIT_S)."""
+    from agents.launcher import agent_command
+    from agents.recorder import Recorder
+    from agents.transport import LOSS_GRACE_S
+    from agents.zenoh_io import DEFAULT_LEASE_MS
+
+    period, run_id = 0.5, "no-recorder"
+    sc = scenario.load("case_study", steps=200).with_values({"run.period_s": period})
+    rec = Recorder(sc, run_id, router, tmp_path / run_id, clock="wall").start()
+    start_at = round(time.time() + 3.0, 3)
+    agents = {i: AgentProcess(agent_command(i, "case_study", run_id, router, sc.steps, sc.seed,
+                                            wall=(start_at, period, tmp_path / f"plant-{i}.json")))
+              for i in (1, 2)}   # two are enough (free-running agents tick without their neighbours)
+    try:
+        for i, a in agents.items():   # each agent is in its loop (ticking, or waiting for step 0)
+            a.wait_for(rf"agent {i}: free-running on run {run_id}", timeout=RUN_TIMEOUT_S)
+        rec.close()
+        gone = time.monotonic()
+        bound = DEFAULT_LEASE_MS / 1000 + LOSS_GRACE_S + sc.time_limit_s + EXIT_S
+        codes = {i: a.finish(bound + 1.0) for i, a in agents.items()}   # +1: the assert below says how long
+        took = {i: a.proc_ended - gone for i, a in agents.items()}
+    finally:
+        for a in agents.values():
+            if a.proc.poll() is None:
+                a.finish(0)
+        rec.close()
+    logs = "\n".join(f"--- agent {i}\n{a.text[-2000:]}" for i, a in agents.items())
+    assert codes == {1: exits.EXIT_FAILED, 2: exits.EXIT_FAILED}, logs
+    print("recorder gone; agents exited after (s):", took, "bound", bound)
+    assert all(took_s <= bound for took_s in took.values()), (took, bound)
+    for i, a in agents.items():
+        assert re.search(rf"agent {i}: the recorder of run {run_id} is gone .*stopping at step \d+", a.text), a.text
+
+
+@pytest.mark.zenoh
+def test_agents_end_with_a_sigkilled_launcher(tmp_path):
+    """The launcher is SIGKILLed once it has started its agents: they end too (the kernel sends
+    each SIGTERM as its parent dies, agents.supervise.die_with_parent). Bound, from the code: the
+    signal at once (or the watchdog within ORPHAN_POLL_S), a solve under way ends within the
+    controller's time limit, then the process exits (EXIT_S)."""
+    from agents.supervise import ORPHAN_POLL_S
+
+    sc = scenario.load("case_study")
+    run = Launched("--steps", "500", out=tmp_path / "runs")
+    pids: set[int] = set()
+    try:
+        for _ in sc.agents:
+            pids.add(int(run.wait_for(r"agent \d+: pid (\d+), log ")[1]))
+        run.proc.kill()
+        run.finish(RUN_TIMEOUT_S)
+        left = await_exit(pids, ORPHAN_POLL_S + sc.time_limit_s + EXIT_S)
+    finally:
+        for pid in pids:   # never leave one behind, whatever happened
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert len(pids) == sc.n and not left, {pid: processes().get(pid) for pid in left}
+
+
+# ------------------------------------------------------------------ the suite leaves nothing behind
+
+_LEAVING = '''
+import subprocess, sys
+from pathlib import Path
+
+import pytest
+
+ORPHAN = ("import subprocess, sys; p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(300)'], "
+          "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); print(p.pid)")
+
+
+@pytest.mark.zenoh
+def test_leaves_an_orphan():
+    # the grandchild outlives its parent: only the session's mark finds it
+    pid = subprocess.run([sys.executable, "-c", ORPHAN], capture_output=True, text=True, check=True).stdout
+    Path({pidfile!r}).write_text(pid.strip())
+
+
+@pytest.mark.zenoh
+def test_ends_its_process():
+    assert subprocess.run([sys.executable, "-c", "pass"]).returncode == 0
+'''
+
+
+@pytest.mark.zenoh
+def test_a_session_that_leaves_a_process_behind_fails(tmp_path):
+    """A pytest run (two xdist workers) with this suite's conftest, where one test leaves an
+    orphaned process: the session errors, naming that process and no other, and kills it."""
+    pidfile = tmp_path / "orphan.pid"
+    (tmp_path / "test_leaving.py").write_text(_LEAVING.format(pidfile=str(pidfile)), encoding="utf-8")
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c",
+                           str(ROOT / "pyproject.toml"), "--rootdir", str(ROOT), "-p", "tests.conftest",
+                           "-n", "2", str(tmp_path / "test_leaving.py")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, stdin=subprocess.DEVNULL,
+                          env={**os.environ, "DPMTL_LEFTOVER_WAIT_S": "0.5"})   # the orphan will not end
+    out = proc.stdout + proc.stderr
+    orphan = int(pidfile.read_text())
+    assert proc.returncode != 0, out
+    named = re.findall(r"the tests left (\d+) process\(es\) running: pid (\d+): ", out)
+    assert set(named) == {("1", str(orphan))}, out
+    assert "2 passed" in out and not running(orphan), out

@@ -26,7 +26,7 @@ from dpmtl_core.mtl import (
     Until,
     parse,
 )
-from tests.strategies import CASE_STUDY, Q3, R1, R2, REGIONS, formula_and_signal
+from tests.strategies import CASE_STUDY, Q3, R1, REGIONS, formula_and_signal
 
 # --------------------------------------------------------------------------------------------
 # Regions
@@ -96,7 +96,6 @@ def test_halfplane():
 def test_validation_errors_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("+", r"\+")):
         make()
-from tests.strategies import R1, R2, Q3, REGIONS, CASE_STUDY, formula_and_signal
 
 pytestmark = pytest.mark.core
 

@@ -6,7 +6,6 @@ the generated swarms, which certify their system task with their defaults."""
 
 from __future__ import annotations
 
-import itertools
 
 import numpy as np
 import pytest

@@ -18,7 +18,6 @@ import json
 import math
 import os
 import queue
-import re
 import signal
 import stat
 import subprocess
@@ -28,7 +27,6 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import msgpack
 import pytest
 import zenoh
 
