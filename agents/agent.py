@@ -130,7 +130,7 @@ from agents.transport import (EXIT_FAILED, EXIT_OK, EXIT_USAGE, HEAVY_MODULES, L
 from agents.protocol import KeyKind
 from dpmtl_core import feasibility
 from dpmtl_core.agent_core import AgentCore, Timeouts
-from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output
+from dpmtl_core.messages import Event, GossipReply, GossipRequest, LockstepMessage, Output
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
 
@@ -200,7 +200,7 @@ class LockstepDriver:
     def __init__(self, session: zenoh.Session, core: AgentCore, run: str, barrier_timeout: float,
                  gossip_timeout: float, setup_info: dict[str, Any]) -> None:
         self.core, self.run_id = core, run
-        self.io = Transport(session, core, run, core.sc)
+        self.io = Transport(session, core, run, core.sc, P.LOCKSTEP)
         self.setup_info = setup_info
         self.me = core.id
         self.sc = core.sc
@@ -449,7 +449,7 @@ class LockstepDriver:
 
     # -- outgoing -------------------------------------------------------------------------------
 
-    def send(self, msgs: list[Message]) -> None:
+    def send(self, msgs: list[LockstepMessage]) -> None:
         for m in msgs:
             if isinstance(m, Output):
                 self.io.put_output(m)

@@ -1,9 +1,13 @@
 """The free-running agent process: a :class:`~dpmtl_core.freerun.FreeCore` over Zenoh on the wall clock.
 
 ``python -m agents ... --clock wall --start-at T0`` calls :func:`run_free_agent` (``launch.py
---clock wall`` passes the flags). Keys, declarations, the setup and the wire protocol are the
-lock-step agent's (:mod:`agents.agent`): both drivers hold an :class:`agents.transport.Transport`
-(declarations, decoding, publishing, the setup), and neither inherits the other. What differs:
+--clock wall`` passes the flags). Keys, declarations and the setup are the lock-step agent's
+(:mod:`agents.agent`): both drivers hold an :class:`agents.transport.Transport` (declarations,
+decoding, publishing, the setup), and neither inherits the other. What differs:
+
+* **Messages.** The free-running protocol's (:class:`~dpmtl_core.messages.FreeOutput`,
+  :class:`~dpmtl_core.messages.FreeRequest`, :class:`~dpmtl_core.messages.FreeReply`), decoded
+  with :data:`agents.protocol.FREE_RUNNING`: a lock-step message is malformed here.
 
 * **Clock.** The core's clock is ``time.time()``, the host's wall clock (NTP keeps hosts
   together; network namespaces share one). Step k is due at ``T0 + k·T``, ``T0`` chosen by the
@@ -56,7 +60,7 @@ from agents.protocol import KeyKind
 from agents.runlog import atomic
 from agents.transport import EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, InboxEvent, Transport, dispatch, serve
 from dpmtl_core.freerun import FreeCore, Plant
-from dpmtl_core.messages import Event, GossipRequest, Message, Output
+from dpmtl_core.messages import Event, FreeMessage, FreeOutput, FreeRequest
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
 
@@ -91,7 +95,7 @@ class FreeDriver:
     def __init__(self, session: zenoh.Session, core: FreeCore, run: str, plant_file: Path,
                  setup_info: dict[str, Any]) -> None:
         self.core, self.run_id = core, run
-        self.io = Transport(session, core, run, core.sc)
+        self.io = Transport(session, core, run, core.sc, P.FREE_RUNNING)
         self.setup_info = setup_info
         self.me = core.id
         self.sc = core.sc
@@ -198,11 +202,11 @@ class FreeDriver:
 
     # -- outgoing -------------------------------------------------------------------------------
 
-    def send(self, msgs: list[Message]) -> None:
+    def send(self, msgs: list[FreeMessage]) -> None:
         for m in msgs:
-            if isinstance(m, Output):
+            if isinstance(m, FreeOutput):
                 self.io.put_output(m)
-            elif isinstance(m, GossipRequest):
+            elif isinstance(m, FreeRequest):
                 self.io.get(m, m.xid, self.sc.exchange_timeout, block=False)
             else:  # pragma: no cover - replies are sent in on_query
                 raise TypeError(f"not a message to send here: {m!r}")

@@ -10,26 +10,32 @@ checks, so a sender fails loudly instead of emitting what every receiver would d
 
 Keys (prefix ``dpmtl/<run>/``, docs/design.md §6)::
 
-    agent/<i>/y        publication of Output
-    agent/<i>/gossip   queryable: request payload GossipRequest, reply payload GossipReply
+    agent/<i>/y        publication of an output (Output, or FreeOutput in a free-running run)
+    agent/<i>/gossip   queryable: request payload GossipRequest (FreeRequest), reply GossipReply (FreeReply)
     agent/<i>/alive    liveliness token of agent i
     recorder/alive     liveliness token of the recorder
     truth/<i>          publication of agent i's StepRecords and Events (read by the recorder only)
     setup              queryable of the recorder: the reply is the run's Setup (no request payload)
 
-Payloads are msgpack maps ``{"v": 1, "kind": <kind>, <fields>...}`` with kinds ``output``,
-``gossip_request``, ``gossip_reply``, ``step`` (a StepRecord) and ``event`` (an Event, whose
-own kind travels as ``event``). Never pickle. The id that the key vouches for is
-``Output.sender``, ``GossipRequest.target`` (the queryable's owner: a request goes to the
-target's key and the reply comes back on it), ``GossipReply.sender``, ``StepRecord.agent`` and
-``Event.agent``.
+Payloads are msgpack maps ``{"v": 1, "kind": <kind>, <fields>...}``, every field of the kind
+present. Never pickle. The kinds are ``step`` (a StepRecord), ``event`` (an Event, whose own kind
+travels as ``event``) and, per protocol (:mod:`dpmtl_core.messages`), three messages::
 
-Free-running runs (``dpmtl_core.freerun``) add optional fields, left out of a payload when at
-their default, so a lock-step payload is unchanged: ``exchanges`` on an output (a list of
-``[neighbour, decided xid, committed xid]``, −1 for none) and ``xid`` (the exchange id, an int
-≥ 0) and ``fresh`` (a bool) on a gossip request and reply; and, with gossip rounds
-(docs/theory.md §12), ``asked`` on an output (per round, the agent committed with, 0 for none)
-and ``round`` (0 … R−1) on a gossip request and reply.
+    message        lock-step kind: fields                          free-running kind: fields
+    output         output: sender t y partner asked                free_output: sender t y exchanges
+    gossip ask     gossip_request: sender target t zeta round      free_request: sender target t zeta xid fresh
+    gossip answer  gossip_reply: sender target t zeta y round      free_reply: sender target t zeta y xid fresh
+
+``partner`` is an agent id or nil, ``asked`` a list with an agent id or 0 per round, ``round``
+an int ≥ 0, ``exchanges`` a list of ``[neighbour, decided xid, committed xid]`` (−1: none),
+``xid`` an int ≥ 0 and ``fresh`` a bool. The kind is the protocol's tag: a driver decodes with
+its own protocol's :class:`Codec` (:data:`LOCKSTEP` or :data:`FREE_RUNNING`), which takes only
+its protocol's kinds and fields, so a message of the other protocol is malformed for it and is
+rejected, with a reason naming the kind or the field, as any other malformed message is.
+
+The id that the key vouches for is the output's ``sender``, the request's ``target`` (the
+queryable's owner: a request goes to the target's key and the reply comes back on it), the
+reply's ``sender``, ``StepRecord.agent`` and ``Event.agent``.
 
 The setup (:class:`dpmtl_core.setup.Setup`: the gossip design and ρ, computed once by the
 launcher) travels as ``{"kind": "setup", <Setup.to_wire() fields, "v" among them>}``; it is bigger than
@@ -45,13 +51,14 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import msgpack
 import numpy as np
 
 from dpmtl_core.gossip import NO_AGENT
-from dpmtl_core.messages import EVENT_KINDS, Event, GossipReply, GossipRequest, Output, StepRecord
+from dpmtl_core.messages import (EVENT_KINDS, Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest,
+                                 Output, StepRecord)
 
 if TYPE_CHECKING:  # the agent core is imported only where a setup is decoded
     from dpmtl_core.setup import Setup
@@ -313,8 +320,8 @@ def _bool(v: Any, ctx: Ctx) -> bool:
     return v
 
 
-def _xid(v: Any, ctx: Ctx) -> int | None:
-    return None if v is None else _int(v, 0, MAX_INT)
+def _xid(v: Any, ctx: Ctx) -> int:
+    return _int(v, 0, MAX_INT)
 
 
 def _exchanges(v: Any, ctx: Ctx) -> tuple[tuple[int, int, int], ...]:
@@ -386,26 +393,34 @@ class _Schema:
     key_field: str                           # the id that must equal the key's agent id
     other: str | None = None                 # an id that must differ from key_field
     renamed: tuple[tuple[str, str], ...] = ()  # (wire name, attribute name)
-    # Fields of free-running runs only, with their defaults: left out of the payload when at
-    # the default, so a lock-step payload is what it was.
-    optional: tuple[tuple[str, Callable[[Any, Ctx], Any], Any], ...] = ()
+    protocol: str | None = None              # the agent protocol of a message (None: a record)
 
     def attribute(self, wire_name: str) -> str:
         return dict(self.renamed).get(wire_name, wire_name)
 
 
+#: The two agent protocols (:mod:`dpmtl_core.messages`), by the name a reason gives them.
+LOCKSTEP_PROTOCOL, FREE_PROTOCOL = "lock-step", "free-running"
+
 _SCHEMAS = {s.cls: s for s in (
     _Schema("output", Output, {
-        "sender": _agent, "t": _step, "y": _vector, "partner": _opt_agent,
-    }, key_field="sender", other="partner", optional=(("exchanges", _exchanges, ()), ("asked", _asked, ()))),
+        "sender": _agent, "t": _step, "y": _vector, "partner": _opt_agent, "asked": _asked,
+    }, key_field="sender", other="partner", protocol=LOCKSTEP_PROTOCOL),
     _Schema("gossip_request", GossipRequest, {
-        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector,
-    }, key_field="target", other="sender",
-       optional=(("xid", _xid, None), ("fresh", _bool, False), ("round", _round, 0))),
+        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "round": _round,
+    }, key_field="target", other="sender", protocol=LOCKSTEP_PROTOCOL),
     _Schema("gossip_reply", GossipReply, {
-        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "y": _vector,
-    }, key_field="sender", other="target",
-       optional=(("xid", _xid, None), ("fresh", _bool, False), ("round", _round, 0))),
+        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "y": _vector, "round": _round,
+    }, key_field="sender", other="target", protocol=LOCKSTEP_PROTOCOL),
+    _Schema("free_output", FreeOutput, {
+        "sender": _agent, "t": _step, "y": _vector, "exchanges": _exchanges,
+    }, key_field="sender", protocol=FREE_PROTOCOL),
+    _Schema("free_request", FreeRequest, {
+        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "xid": _xid, "fresh": _bool,
+    }, key_field="target", other="sender", protocol=FREE_PROTOCOL),
+    _Schema("free_reply", FreeReply, {
+        "sender": _agent, "target": _agent, "t": _step, "zeta": _vector, "y": _vector, "xid": _xid, "fresh": _bool,
+    }, key_field="sender", other="target", protocol=FREE_PROTOCOL),
     _Schema("step", StepRecord, {
         "t": _step,
         "agent": _agent,
@@ -433,6 +448,17 @@ _SCHEMAS = {s.cls: s for s in (
 _BY_KIND = {s.kind: s for s in _SCHEMAS.values()}
 
 
+def _own_fields(protocol: str) -> frozenset[str]:
+    """The fields of ``protocol``'s messages that no message of the other protocol has."""
+    def of(p: str) -> set[str]:
+        return {name for s in _SCHEMAS.values() if s.protocol == p for name in s.fields}
+    return frozenset(of(protocol) - of(FREE_PROTOCOL if protocol == LOCKSTEP_PROTOCOL else LOCKSTEP_PROTOCOL))
+
+
+#: Per protocol, the fields only its messages have: found in the other's, they name the mix-up.
+_OWN_FIELDS = {p: _own_fields(p) for p in (LOCKSTEP_PROTOCOL, FREE_PROTOCOL)}
+
+
 def _validate(m: dict[str, Any], kinds: tuple[str, ...], ctx: Ctx,
               key_agent: int | None) -> tuple[_Schema, dict[str, Any]]:
     """The schema of map ``m`` and its checked field values (by wire name), or ProtocolError."""
@@ -441,16 +467,25 @@ def _validate(m: dict[str, Any], kinds: tuple[str, ...], ctx: Ctx,
         raise ProtocolError(f"unsupported schema version {v!r} (expected {VERSION})")
     kind = m.get("kind")
     if kind not in kinds:
-        raise ProtocolError(f"kind {kind!r} where {' or '.join(kinds)} was expected")
+        expected = " or ".join(kinds)
+        theirs = _BY_KIND[kind].protocol if type(kind) is str and kind in _BY_KIND else None
+        ours = _BY_KIND[kinds[0]].protocol
+        if theirs is not None and ours is not None and theirs != ours:
+            raise ProtocolError(f"kind {kind!r} is a message of the {theirs} protocol, where the {ours} "
+                                f"{expected} was expected")
+        raise ProtocolError(f"kind {kind!r} where {expected} was expected")
     schema = _BY_KIND[kind]
     names = set(m) - {"v", "kind"}
+    for p, own in _OWN_FIELDS.items():
+        if schema.protocol not in (None, p) and (found := sorted(names & own)):
+            raise ProtocolError(f"{kind}: field(s) {', '.join(found)} of the {p} protocol in a "
+                                f"{schema.protocol} message")
     if missing := set(schema.fields) - names:
         raise ProtocolError(f"{kind}: missing field(s) {', '.join(sorted(missing))}")
-    if unknown := names - set(schema.fields) - {name for name, _, _ in schema.optional}:
+    if unknown := names - set(schema.fields):
         raise ProtocolError(f"{kind}: unknown field(s) {', '.join(sorted(map(str, unknown)))}")
     values = {}
-    checks = [*schema.fields.items(), *((name, check) for name, check, _ in schema.optional if name in m)]
-    for name, check in checks:
+    for name, check in schema.fields.items():
         try:
             values[name] = check(m[name], ctx)
         except ProtocolError as e:
@@ -479,7 +514,7 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def encode(msg: Output | GossipRequest | GossipReply | StepRecord | Event,
+def encode(msg: Output | GossipRequest | GossipReply | FreeOutput | FreeRequest | FreeReply | StepRecord | Event,
            ctx: ProtocolContext | None = None) -> bytes:
     """The payload of ``msg``. Checked as a receiver would (fully if ``ctx`` is given).
 
@@ -490,8 +525,6 @@ def encode(msg: Output | GossipRequest | GossipReply | StepRecord | Event,
         raise TypeError(f"cannot encode {type(msg).__name__}")
     m = {"v": VERSION, "kind": schema.kind}
     m.update((name, _plain(getattr(msg, schema.attribute(name)))) for name in schema.fields)
-    m.update((name, _plain(getattr(msg, name))) for name, _, default in schema.optional
-             if getattr(msg, name) != default)
     _, values = _validate(m, (schema.kind,), ctx, None)
     data = msgpack.packb({"v": VERSION, "kind": schema.kind, **values}, use_bin_type=True)
     if len(data) > MAX_PAYLOAD_BYTES:
@@ -516,22 +549,43 @@ def _decode(payload: bytes, kinds: tuple[str, ...], ctx: ProtocolContext,
     return schema.cls(**{schema.attribute(name): v for name, v in values.items()})
 
 
-def decode_output(key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> Output:
-    """An :class:`Output` received on ``agent/<key_agent_id>/y``; its sender must be that id."""
-    return _decode(payload, ("output",), ctx, key_agent_id)
+_O, _Q, _R = TypeVar("_O"), TypeVar("_Q"), TypeVar("_R")
 
 
-def decode_gossip_request(key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> GossipRequest:
-    """A :class:`GossipRequest` sent to ``agent/<key_agent_id>/gossip``: its target must be that id.
+@dataclass(frozen=True)
+class Codec(Generic[_O, _Q, _R]):
+    """The decoders of one agent protocol's messages (:data:`LOCKSTEP`, :data:`FREE_RUNNING`): a
+    driver decodes with its own protocol's, so a message of the other protocol, or with a field
+    of the other protocol, is malformed for it (a :class:`ProtocolError` naming the kind or the
+    field). Encoding needs no codec: :func:`encode` knows a message's protocol by its type."""
 
-    The requester's id is in the payload only; the key cannot vouch for it.
-    """
-    return _decode(payload, ("gossip_request",), ctx, key_agent_id)
+    output: type[_O]
+    request: type[_Q]
+    reply: type[_R]
+
+    @property
+    def protocol(self) -> str:
+        """The protocol's name, as reasons give it: ``lock-step`` or ``free-running``."""
+        return _SCHEMAS[self.output].protocol
+
+    def decode_output(self, key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> _O:
+        """The protocol's output received on ``agent/<key_agent_id>/y``; its sender must be that id."""
+        return _decode(payload, (_SCHEMAS[self.output].kind,), ctx, key_agent_id)
+
+    def decode_request(self, key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> _Q:
+        """The protocol's gossip request sent to ``agent/<key_agent_id>/gossip``: its target must
+        be that id. The requester's id is in the payload only; the key cannot vouch for it."""
+        return _decode(payload, (_SCHEMAS[self.request].kind,), ctx, key_agent_id)
+
+    def decode_reply(self, key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> _R:
+        """The protocol's gossip reply on ``agent/<key_agent_id>/gossip``; its sender must be that id."""
+        return _decode(payload, (_SCHEMAS[self.reply].kind,), ctx, key_agent_id)
 
 
-def decode_gossip_reply(key_agent_id: int, payload: bytes, ctx: ProtocolContext) -> GossipReply:
-    """A :class:`GossipReply` on ``agent/<key_agent_id>/gossip``; its sender must be that id."""
-    return _decode(payload, ("gossip_reply",), ctx, key_agent_id)
+#: The lock-step protocol's codec (:mod:`dpmtl_core.agent_core`).
+LOCKSTEP = Codec(Output, GossipRequest, GossipReply)
+#: The free-running protocol's codec (:mod:`dpmtl_core.freerun`).
+FREE_RUNNING = Codec(FreeOutput, FreeRequest, FreeReply)
 
 
 def decode_step_record(key_agent_id: int | None, payload: bytes,

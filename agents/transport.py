@@ -9,7 +9,8 @@ inherits the other; both hold a :class:`Transport`, which does the Zenoh part:
   transmit queue delays a put instead of dropping it), a subscriber on every graph neighbour's
   output key, a queryable on the agent's gossip key, liveliness subscribers (with history) on the
   agents' and the recorder's ``alive`` keys and, last, the agent's own liveliness token;
-* **decode**: what arrives is checked by :mod:`agents.protocol`; a
+* **decode**: what arrives is checked by :mod:`agents.protocol`, with the driver's protocol's
+  :class:`~agents.protocol.Codec` (a message of the other protocol is malformed here); a
   :class:`~agents.protocol.ProtocolError` becomes ``core.reject(reason, ...)`` (a ``bad_message``
   event, a logged line, a count), never an exception, and a malformed query is refused;
 * **publish**: outputs, the truth stream (step records and events, logged as they go), a gossip
@@ -39,10 +40,10 @@ import zenoh
 
 from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # exit statuses of an agent process
 from agents import protocol as P
-from agents.protocol import KeyKind, ProtocolContext, ProtocolError
+from agents.protocol import Codec, KeyKind, ProtocolContext, ProtocolError
 from dpmtl_core import feasibility
 from dpmtl_core.agent_base import AgentContract
-from dpmtl_core.messages import Event, GossipReply, GossipRequest, Output, StepRecord
+from dpmtl_core.messages import Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
 
@@ -107,10 +108,12 @@ class SetupConflict(Exception):
 
 
 class Transport:
-    """Agent ``core.id``'s declarations on ``session`` for run ``run_id``, and what goes through them."""
+    """Agent ``core.id``'s declarations on ``session`` for run ``run_id``, and what goes through
+    them; incoming messages are decoded with ``codec``, the core's protocol's."""
 
-    def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario) -> None:
-        self.session, self.core, self.run_id = session, core, run_id
+    def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario,
+                 codec: Codec) -> None:
+        self.session, self.core, self.run_id, self.codec = session, core, run_id, codec
         self.me = core.id
         self.ctx = ProtocolContext.for_scenario(scenario)
         self.neighbours = set(core.neighbours)
@@ -152,18 +155,18 @@ class Transport:
 
     # -- incoming ---------------------------------------------------------------------------
 
-    def decoded_output(self, key: str, payload: bytes) -> Output | None:
+    def decoded_output(self, key: str, payload: bytes) -> Output | FreeOutput | None:
         """The neighbour's output on ``key``, or None after rejecting it (logged and counted)."""
         try:
             kind, sender = P.parse_key(self.run_id, key)
             if kind is not KeyKind.OUTPUT or sender not in self.neighbours:
                 raise ProtocolError(f"output on {key!r}, which is not a neighbour's output key")
-            return P.decode_output(sender, payload, self.ctx)
+            return self.codec.decode_output(sender, payload, self.ctx)
         except ProtocolError as e:
             self.reject(e.reason, "output", key)
             return None
 
-    def decoded_request(self, query: zenoh.Query) -> GossipRequest | None:
+    def decoded_request(self, query: zenoh.Query) -> GossipRequest | FreeRequest | None:
         """The gossip request a query carries, or None after rejecting it and refusing the query."""
         key = str(query.key_expr)
         try:
@@ -171,20 +174,20 @@ class Transport:
             if kind is not KeyKind.GOSSIP or target != self.me:
                 raise ProtocolError(f"query on {key!r}, which is not this agent's gossip key")
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            return P.decode_gossip_request(self.me, payload, self.ctx)
+            return self.codec.decode_request(self.me, payload, self.ctx)
         except ProtocolError as e:
             self.reject(e.reason, "gossip_request", key)
             self.refuse(query, e.reason)
             return None
 
-    def decoded_reply(self, target: int, sample: zenoh.Sample) -> GossipReply | None:
+    def decoded_reply(self, target: int, sample: zenoh.Sample) -> GossipReply | FreeReply | None:
         """The gossip reply of ``target`` in ``sample``, or None after rejecting it."""
         key = str(sample.key_expr)
         try:
             kind, sender = P.parse_key(self.run_id, key)
             if kind is not KeyKind.GOSSIP or sender != target:
                 raise ProtocolError(f"reply on {key!r} to a request sent to agent {target}")
-            msg = P.decode_gossip_reply(target, sample.payload.to_bytes(), self.ctx)
+            msg = self.codec.decode_reply(target, sample.payload.to_bytes(), self.ctx)
             if msg.target != self.me:
                 raise ProtocolError(f"gossip_reply addressed to agent {msg.target}")
             return msg
@@ -206,10 +209,10 @@ class Transport:
 
     # -- outgoing ---------------------------------------------------------------------------
 
-    def put_output(self, msg: Output) -> None:
+    def put_output(self, msg: Output | FreeOutput) -> None:
         self.y_pub.put(P.encode(msg, self.ctx))
 
-    def answer(self, query: zenoh.Query, msg: GossipReply) -> None:
+    def answer(self, query: zenoh.Query, msg: GossipReply | FreeReply) -> None:
         """Reply to ``query`` with ``msg`` on this agent's gossip key, and finalize the query."""
         try:
             query.reply(P.gossip_key(self.run_id, self.me), P.encode(msg, self.ctx))
@@ -224,7 +227,7 @@ class Transport:
             log.debug("agent %d: error reply failed: %s", self.me, e)
         drop(query)
 
-    def get(self, msg: GossipRequest, slot: Hashable, timeout: float, *, block: bool) -> None:
+    def get(self, msg: GossipRequest | FreeRequest, slot: Hashable, timeout: float, *, block: bool) -> None:
         """Send gossip request ``msg`` as a get on the target's gossip key: each reply comes back
         as :class:`ReplyArrived` and the get's end as :class:`GetDone`, both with ``slot``.
         ``block``: congestion control BLOCK (else Zenoh's default)."""

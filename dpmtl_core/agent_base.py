@@ -12,7 +12,9 @@ free-running :class:`~dpmtl_core.freerun.FreeCore`. A transport drives either th
     core.counts                         # the message counts, a read-only mapping
 
 Every event method returns the messages the event causes (a list, maybe empty; ``receive`` a
-:class:`Received`), and the transport sends them. :class:`AgentContract` states this as a
+:class:`Received`), and the transport sends them. Each core speaks its own protocol's messages
+(:data:`~dpmtl_core.messages.LockstepMessage` or :data:`~dpmtl_core.messages.FreeMessage`):
+``Message`` below is either, and a transport hands a core only its own. :class:`AgentContract` states this as a
 ``typing.Protocol``; :class:`AgentBase` holds what the two cores share: the privacy noise (the
 seeded ``privacy_noise`` stream of the agent, or OS entropy), the neighbour sets, the event list
 and the counts, ``reject`` / ``take_events`` / ``_refuse``, and the end of every step: the

@@ -57,7 +57,7 @@ from dpmtl_core import gossip
 from dpmtl_core.agent_base import AgentBase, Received, _tup
 from dpmtl_core.controller import Plan, make_controller
 from dpmtl_core.estimation import AgentEstimator
-from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.messages import Event, GossipReply, GossipRequest, LockstepMessage, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
 
@@ -143,7 +143,7 @@ class AgentCore(AgentBase):
 
     # -- events -----------------------------------------------------------------------------
 
-    def start_step(self, now: float = 0.0) -> list[Message]:
+    def start_step(self, now: float = 0.0) -> list[LockstepMessage]:
         """Begin step t+1 at time ``now``: draw the noise, then ask the partner (if active) or
         publish."""
         if self.done:
@@ -158,7 +158,7 @@ class AgentCore(AgentBase):
         self._published_at = self._requested_at = None
         if self.rounds_mode:
             return self._begin_rounds(now)
-        out: list[Message] = []
+        out: list[LockstepMessage] = []
         if t >= 1 and self.schedule.active(t) + 1 == self.id:
             self.partner = self._draw_partner(t)
         if self.partner is not None:
@@ -172,7 +172,7 @@ class AgentCore(AgentBase):
             out.append(self._answer(request))
         return out
 
-    def receive(self, msg: Message, now: float = 0.0) -> Received:
+    def receive(self, msg: LockstepMessage, now: float = 0.0) -> Received:
         """Take a message from a neighbour at time ``now``: what to send in answer (maybe
         nothing), and why it was refused, if it was."""
         if not isinstance(msg, (Output, GossipRequest, GossipReply)):
@@ -195,14 +195,14 @@ class AgentCore(AgentBase):
         self._reply = msg
         return Received([self._publish(now, committed=msg.sender)])
 
-    def heard(self, agent: int, now: float) -> list[Message]:
+    def heard(self, agent: int, now: float) -> list[LockstepMessage]:
         """A sign of life from neighbour ``agent`` at ``now`` (a message, or its token appearing):
         its barrier deadline counts from the latest one. It causes no message (an empty list)."""
         if agent in self.neighbours:
             self._last_heard[agent] = max(now, self._last_heard.get(agent, now))
         return []
 
-    def gossip_failed(self, now: float = 0.0, reason: str = "no reply") -> list[Message]:
+    def gossip_failed(self, now: float = 0.0, reason: str = "no reply") -> list[LockstepMessage]:
         """The partner's reply will not come (``reason``): publish without committing (neither
         side averages) and record a ``gossip_failed`` event. Nothing if no exchange is open."""
         if self.rounds_mode:
@@ -214,7 +214,7 @@ class AgentCore(AgentBase):
                                   {"partner": self.partner, "reason": reason, "waited_s": round(waited, 3)}))
         return [self._publish(now)]
 
-    def neighbour_lost(self, agent: int, now: float = 0.0) -> list[Message]:
+    def neighbour_lost(self, agent: int, now: float = 0.0) -> list[LockstepMessage]:
         """Neighbour ``agent`` is gone: the barrier and the partner choice no longer count it."""
         if agent not in self.live:
             return []
@@ -251,12 +251,12 @@ class AgentCore(AgentBase):
             due.append(self._sent_at + self.timeouts.barrier_s / 2)
         return min(due) if due else None
 
-    def on_deadline(self, now: float) -> list[Message]:
+    def on_deadline(self, now: float) -> list[LockstepMessage]:
         """Act on the deadlines that have passed at ``now``; return what to send. Before its
         deadline nothing happens, so calling it early is harmless."""
         if self.timeouts is None or self.t < 0 or self._finished:
             return []
-        out: list[Message] = []
+        out: list[LockstepMessage] = []
         if self.rounds_mode:
             while not self._published and self._round_since is not None \
                     and now >= self._round_since + self.timeouts.gossip_s:
@@ -356,7 +356,7 @@ class AgentCore(AgentBase):
                 roles.append(None)
         return roles
 
-    def _begin_rounds(self, now: float) -> list[Message]:
+    def _begin_rounds(self, now: float) -> list[LockstepMessage]:
         t = self.t
         z, self._dz = self.estimator.begin_rounds(t, self.s, self.y)
         self._answered, self._contacts, self._asking, self._round_since = {}, {}, False, None
@@ -371,9 +371,9 @@ class AgentCore(AgentBase):
             del self._round_requests[key]
         return self._advance(now)
 
-    def _advance(self, now: float) -> list[Message]:
+    def _advance(self, now: float) -> list[LockstepMessage]:
         """Work through the rounds until one must wait; publish after the last."""
-        out: list[Message] = []
+        out: list[LockstepMessage] = []
         t = self.t
         while self._round < len(self._roles):
             r = self._round
@@ -413,7 +413,7 @@ class AgentCore(AgentBase):
             return None
         return self._roles[self._round][1]
 
-    def _round_failed(self, now: float, reason: str) -> list[Message]:
+    def _round_failed(self, now: float, reason: str) -> list[LockstepMessage]:
         """The current round's exchange will not happen (no reply, no request, partner lost):
         nothing is applied, a ``gossip_failed`` event is recorded, and the next round starts."""
         peer = self._waiting_peer()
@@ -426,8 +426,8 @@ class AgentCore(AgentBase):
         self._round += 1
         return self._advance(now)
 
-    def _receive_round(self, msg: Message, now: float) -> Received:
-        t, r = msg.t, getattr(msg, "round", 0)
+    def _receive_round(self, msg: LockstepMessage, now: float) -> Received:
+        t, r = msg.t, msg.round
         if isinstance(msg, GossipRequest):
             if msg.target != self.id or msg.sender not in self.neighbours or not 1 <= t < self.sc.steps \
                     or not 0 <= r < self.sc.rounds or t < self.t or not self._may_ask(msg.sender, t, r):

@@ -21,7 +21,7 @@ agent steps on its own clock with period T (``[run] period_s``) and uses what it
   R/(n·T), R = ``graph.rounds``: over the network R wakes per period, as the lock-step schedule
   has R rounds per step (``graph.exchange`` is lock-step only: wakes are always pairwise, with
   the pairwise design P). A wake picks a partner by the agent's row of P over its live neighbours and sends a
-  :class:`~dpmtl_core.messages.GossipRequest` with its ζ_i (a snapshot) and an exchange id
+  :class:`~dpmtl_core.messages.FreeRequest` with its ζ_i (a snapshot) and an exchange id
   ``xid`` (``step·XID_PER_STEP + count``: increasing, also across a rejoin). An agent in an exchange (asking,
   or answering and not yet told the outcome) declines (:attr:`Received.declined`); a wake while
   in an exchange is skipped.
@@ -74,7 +74,8 @@ from dpmtl_core.agent_base import AgentBase, Received, _tup
 from dpmtl_core.controller import Plan, make_controller
 from dpmtl_core.estimation import ConsensusCopy, KalmanFilter, own_filters
 from dpmtl_core.free_bound import DECLARED_FAULT, FreeBound, free_rho, latest_step, round_trip
-from dpmtl_core.messages import DEADLINE, NOT_RUN, Event, GossipReply, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.messages import (DEADLINE, NOT_RUN, Event, FreeMessage, FreeOutput, FreeReply, FreeRequest,
+                                 StepRecord)
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
 
@@ -332,10 +333,10 @@ class FreeCore(AgentBase):
             due.append(self._open.at + self.sc.exchange_timeout)
         return min(due)
 
-    def on_deadline(self, now: float) -> list[Message]:
+    def on_deadline(self, now: float) -> list[FreeMessage]:
         """Act, in time order, on what is due at ``now``: a reply that timed out, gossip wakes,
         the tick (after which :attr:`solving` is set and the rest waits for :meth:`finish_tick`)."""
-        out: list[Message] = []
+        out: list[FreeMessage] = []
         while not self.done and not self.solving:
             due = [(self._next_wake, 1), (self.due(self.t + 1), 2)]
             if self._open is not None:
@@ -352,7 +353,7 @@ class FreeCore(AgentBase):
                 out += self._tick(now)
         return out
 
-    def _wake(self, now: float, draw: float) -> list[Message]:
+    def _wake(self, now: float, draw: float) -> list[FreeMessage]:
         if (self.estimator.zeta is None or self._open is not None or self._blocked or not self.live
                 or self._xid_count >= XID_PER_STEP):
             self._counts["skipped_wakes"] += 1
@@ -368,7 +369,7 @@ class FreeCore(AgentBase):
         self._xid_count += 1
         self._open = _Open(xid, partner, self.estimator.zeta.copy(), now)
         self._counts["gossip"] += 1
-        return [GossipRequest(self.id, partner, self.t, _tup(self.estimator.zeta), xid, self.fresh)]
+        return [FreeRequest(self.id, partner, self.t, _tup(self.estimator.zeta), xid, self.fresh)]
 
     @property
     def _blocked(self) -> bool:
@@ -381,7 +382,7 @@ class FreeCore(AgentBase):
 
     # -- the step ---------------------------------------------------------------------------
 
-    def _tick(self, now: float) -> list[Message]:
+    def _tick(self, now: float) -> list[FreeMessage]:
         k = self.t + 1
         while self.due(k + 1) <= now and k + 1 < self.sc.steps:
             k += 1
@@ -396,7 +397,7 @@ class FreeCore(AgentBase):
         self._begin(k)
         self.solving = True
         self._counts["published"] += 1
-        return [Output(self.id, k, _tup(self.y), None, self._decisions())]
+        return [FreeOutput(self.id, k, _tup(self.y), self._decisions())]
 
     def _begin(self, k: int) -> None:
         self.t, self._xid_count = k, 0
@@ -484,12 +485,12 @@ class FreeCore(AgentBase):
 
     # -- messages ---------------------------------------------------------------------------
 
-    def receive(self, msg: Message, now: float) -> Received:
+    def receive(self, msg: FreeMessage, now: float) -> Received:
         """Take a message from a neighbour at ``now``: what to send, why it was refused, and
         whether a gossip request was declined (the transport tells the asker, as it can)."""
         if msg.sender not in self.neighbours:
             return self._refuse(msg, "message from an agent that is not a neighbour")
-        if isinstance(msg, Output):
+        if isinstance(msg, FreeOutput):
             if msg.t >= self.sc.steps:
                 return self._refuse(msg, f"output of step {msg.t} beyond the run")
             if not self.estimator.hear(msg.sender, msg.t, np.array(msg.y)) and self.estimator.t >= 0:
@@ -500,9 +501,9 @@ class FreeCore(AgentBase):
                 if j == self.id:
                     self._told(msg.sender, decided, committed)
             return Received([])
-        if isinstance(msg, GossipRequest):
-            if msg.target != self.id or msg.xid is None:
-                return self._refuse(msg, "gossip request without an exchange id, or not for this agent")
+        if isinstance(msg, FreeRequest):
+            if msg.target != self.id:
+                return self._refuse(msg, "gossip request not for this agent")
             # busy, or still holding an undecided exchange of this asker (it was lost and is back)
             if self.done or self.estimator.zeta is None or self.solving or self.busy or msg.sender in self._waiting:
                 self._counts["declined"] += 1
@@ -510,8 +511,8 @@ class FreeCore(AgentBase):
             own = self.estimator.zeta.copy()
             weight = self._weight(msg.fresh)
             self._waiting[msg.sender] = _Waiting(msg.xid, msg.sender, own, np.array(msg.zeta), weight)
-            return Received([GossipReply(self.id, msg.sender, msg.t, _tup(own), _tup(self.y), msg.xid, self.fresh)])
-        if isinstance(msg, GossipReply):
+            return Received([FreeReply(self.id, msg.sender, msg.t, _tup(own), _tup(self.y), msg.xid, self.fresh)])
+        if isinstance(msg, FreeReply):
             o = self._open
             if o is None or msg.sender != o.partner or msg.xid != o.xid:
                 return Received([])     # a reply after its time-out: the exchange is already aborted
@@ -523,14 +524,14 @@ class FreeCore(AgentBase):
             return Received(self._repeat())
         raise TypeError(f"not a message: {msg!r}")
 
-    def exchange_failed(self, partner: int, xid: int, now: float, reason: str) -> list[Message]:
+    def exchange_failed(self, partner: int, xid: int, now: float, reason: str) -> list[FreeMessage]:
         """The transport knows the reply to exchange ``xid`` will not come (declined, no
         queryable, an error reply): abort it now rather than at its time-out; what to send."""
         if self._open is not None and self._open.xid == xid and self._open.partner == partner:
             return self._abort(now, reason)
         return []
 
-    def neighbour_lost(self, j: int, now: float) -> list[Message]:
+    def neighbour_lost(self, j: int, now: float) -> list[FreeMessage]:
         """Neighbour ``j`` is gone (its token, or silence for the lease): not asked any more;
         an exchange open with it is aborted (its decision goes out in a repeat of the current
         output, returned to be sent), one it asked for is no longer waited for."""
@@ -544,7 +545,7 @@ class FreeCore(AgentBase):
             self._waiting[j].blocking = False
         return out
 
-    def neighbour_back(self, j: int, now: float) -> list[Message]:
+    def neighbour_back(self, j: int, now: float) -> list[FreeMessage]:
         """Neighbour ``j`` is back (its token, or its outputs after a silence). It causes no
         message (an empty list): ``j`` is asked again from the next wake on."""
         if j in self.neighbours and j not in self.live:
@@ -587,7 +588,7 @@ class FreeCore(AgentBase):
         self._partner_since_tick = partner
         self.fresh = False
 
-    def _abort(self, now: float, reason: str) -> list[Message]:
+    def _abort(self, now: float, reason: str) -> list[FreeMessage]:
         o = self._open
         self._open = None
         prev = self._decided.get(o.partner, [-1, -1])
@@ -597,13 +598,13 @@ class FreeCore(AgentBase):
             "partner": o.partner, "reason": reason, "waited_s": round(now - o.at, 3)}))
         return self._repeat()
 
-    def _repeat(self) -> list[Message]:
+    def _repeat(self) -> list[FreeMessage]:
         """The current output again, with the decision just taken: the partner learns it one
         latency later instead of at the next tick (the same ỹ: nothing new is disclosed). On a
         lossy network it goes out in :attr:`copies` copies, so that a decision is wholly lost
         only with the small chance the bound charges to 1 − γ_min (docs/theory.md §13)."""
         self._counts["repeated"] += self.copies
-        return [Output(self.id, self.t, _tup(self.y), None, self._decisions())] * self.copies
+        return [FreeOutput(self.id, self.t, _tup(self.y), self._decisions())] * self.copies
 
     def _decisions(self) -> tuple[tuple[int, int, int], ...]:
         return tuple((j, d, c) for j, (d, c) in sorted(self._decided.items()))

@@ -35,7 +35,7 @@ from dpmtl_core import seeding
 from dpmtl_core.setup import Setup
 from dpmtl_core.free_bound import FreeBound, certificate_summary, free_rho
 from dpmtl_core.freerun import FreeCore, Plant
-from dpmtl_core.messages import Event, GossipRequest, Message, Output, StepRecord
+from dpmtl_core.messages import Event, FreeMessage, FreeOutput, FreeRequest, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.sim import RunResult
@@ -95,9 +95,9 @@ class _Network:
         if due is not None:   # a deadline passed while frozen or dead is due now
             self.push(max(self.true(i, due), self.now), _DEADLINE, "deadline", i, self.version[i], due)
 
-    def send(self, i: int, tau: float, msgs: list[Message]) -> None:
+    def send(self, i: int, tau: float, msgs: list[FreeMessage]) -> None:
         for m in msgs:
-            for j in self.sc.neighbours(i) if isinstance(m, Output) else (m.target,):
+            for j in self.sc.neighbours(i) if isinstance(m, FreeOutput) else (m.target,):
                 self.transmit(tau, ("message", j, m))
 
     def transmit(self, tau: float, item: tuple) -> None:
@@ -168,7 +168,7 @@ class _Network:
         self.collect(i)
         self.schedule(i)
 
-    def on_message(self, tau: float, j: int, m: Message) -> None:
+    def on_message(self, tau: float, j: int, m: FreeMessage) -> None:
         core = self.cores[j]
         if core is None:
             return                      # dead: lost
@@ -177,7 +177,7 @@ class _Network:
             return
         got = core.receive(m, self.local(j, tau))
         self.send(j, tau, got.messages)
-        if got.declined and isinstance(m, GossipRequest):
+        if got.declined and isinstance(m, FreeRequest):
             self.transmit(tau, ("declined", m.sender, j, m.xid))
         self.collect(j)
         self.schedule(j)

@@ -1,10 +1,31 @@
 """What agents say to each other and what they record: plain frozen dataclasses.
 
-These are the events the sans-IO agent core (``agent_core``) consumes and emits. Transports
-(the in-process simulator, the Zenoh runtime in ``agents/``) only move them; the wire encoding and
-its validation live in ``agents/protocol.py``. Vectors are tuples of floats with one entry per
-coordinate of the plane (|D| = 2 in the paper). Nothing private (true state, inputs, plan) is
-in a message; it is only in :class:`StepRecord`, which goes to the recorder.
+These are the events the sans-IO agent cores consume and emit. Transports (the in-process
+simulators, the Zenoh drivers in ``agents/``) only move them; the wire encoding and its
+validation live in ``agents/protocol.py``. Nothing private (true state, inputs, plan) is in a
+message; it is only in :class:`StepRecord`, which goes to the recorder.
+
+There are two protocols, each with its own three messages, and a core takes only its own:
+
+=============  ==========================  ==========================
+message        lock-step (``agent_core``)  free-running (``freerun``)
+=============  ==========================  ==========================
+output         :class:`Output`             :class:`FreeOutput`
+gossip ask     :class:`GossipRequest`      :class:`FreeRequest`
+gossip answer  :class:`GossipReply`        :class:`FreeReply`
+=============  ==========================  ==========================
+
+The fields both protocols share mean the same in every message:
+
+* ``sender``: the id i (1..n) of the agent that sent the message; ``target``: the agent a gossip
+  request is for, or the agent whose request a reply answers.
+* ``y``: the sender's noisy output ỹ_i = c_i s_i + v_i (state units, one entry per coordinate of
+  the plane: |D| = 2 in the paper), differentially private.
+* ``zeta``: the sender's consensus estimate ζ_i of the centroid η (state units), the value it
+  gossips; in a request the asker's, in a reply the partner's.
+* ``t``: a step number, but the protocols count differently: see each class.
+
+Vectors are tuples of floats.
 """
 
 from __future__ import annotations
@@ -15,70 +36,117 @@ from typing import Any
 Vector = tuple[float, ...]
 
 
+# -- the lock-step protocol -----------------------------------------------------------------------
+
 @dataclass(frozen=True)
 class Output:
-    """Agent ``sender``'s noisy output ỹ[t], published every step.
+    """Lock-step: agent ``sender``'s output ỹ[t] of step ``t``, published every step.
 
     ``partner`` commits a gossip exchange: it is set only by the step's active agent, and only
     when the exchange with that partner completed; the partner applies the pairwise average only
     when it sees its own id here, so an exchange is applied by both sides or by neither.
 
-    ``exchanges`` (free-running runs only, :mod:`dpmtl_core.freerun`): for each neighbour the
-    sender has asked, ``(neighbour, decided, committed)``: the id of the last exchange with it
-    the sender has decided, and of the last one it committed (−1: none). It is repeated in every
-    output, so a partner waiting for the decision learns it from any output that arrives.
-
-    ``asked`` (lock-step runs with gossip rounds, docs/theory.md §12): one entry per round, the
-    agent the sender asked and committed with in that round (0: none). It commits those
-    exchanges as ``partner`` does for one round: a partner that answered in round r keeps the
-    average only if it sees its id at entry r; otherwise it takes it back.
+    ``asked`` (with gossip rounds, docs/theory.md §12): one entry per round, the agent the sender
+    asked and committed with in that round (0: none). It commits those exchanges as ``partner``
+    does for one round: a partner that answered in round r keeps the average only if it sees its
+    id at entry r; otherwise it takes it back. Empty in the paper's one-round steps.
     """
 
     sender: int
     t: int
     y: Vector
     partner: int | None = None
-    exchanges: tuple[tuple[int, int, int], ...] = ()
     asked: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
 class GossipRequest:
-    """The active agent ``sender`` asks ``target`` to exchange at step ``t``; carries ζ_sender[t−1].
+    """Lock-step: the active agent ``sender`` asks ``target`` to exchange in round ``round`` of
+    step ``t``; ``zeta`` is ζ_sender[t−1] (with rounds, the sender's value after its rounds
+    before ``round``; with ``estimator.order = "increment-first"`` the increment Δz[t] is in it).
 
-    Free-running (:mod:`dpmtl_core.freerun`): ``t`` is the sender's step, ``zeta`` its ζ now,
-    ``xid`` the exchange's id (increasing per sender), ``fresh`` True while the sender has
-    rejoined and not yet exchanged (it takes the partner's ζ instead of averaging).
-
-    ``round`` (lock-step runs with gossip rounds): the round r = 0 … R−1 of step t, and ``zeta``
-    the sender's value after its rounds before r."""
+    ``round``: r = 0 … R−1 (R = ``graph.rounds``; 0 in the paper's one-round steps)."""
 
     sender: int
     target: int
     t: int
     zeta: Vector
-    xid: int | None = None
-    fresh: bool = False
     round: int = 0
 
 
 @dataclass(frozen=True)
 class GossipReply:
-    """``sender`` answers a :class:`GossipRequest` of ``target``: ζ_sender[t−1] and ỹ_sender[t]
-    (free-running: its ζ and last ỹ now, the request's ``t`` and ``xid``, and its own ``fresh``;
-    with gossip rounds: the request's ``round`` and the sender's value after its earlier rounds)."""
+    """Lock-step: ``sender`` answers the :class:`GossipRequest` of ``target`` for step ``t`` and
+    round ``round`` (the request's): ``zeta`` is ζ_sender[t−1] (with rounds, its value after its
+    earlier rounds), ``y`` its ỹ_sender[t]."""
 
     sender: int
     target: int
     t: int
     zeta: Vector
     y: Vector
-    xid: int | None = None
-    fresh: bool = False
     round: int = 0
 
 
-Message = Output | GossipRequest | GossipReply
+LockstepMessage = Output | GossipRequest | GossipReply
+
+
+# -- the free-running protocol --------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FreeOutput:
+    """Free-running: agent ``sender``'s output ỹ[t] of its step ``t`` (the step it had begun when
+    it sent this: outputs keep their step stamps, and may arrive late), published at every tick
+    and repeated with each decision.
+
+    ``exchanges``: for each neighbour the sender has asked, ``(neighbour, decided, committed)``:
+    the ``xid`` of the last exchange with it the sender has decided, and of the last one it
+    committed (−1: none). It is repeated in every output, so a partner waiting for the decision
+    learns it from any output that arrives.
+    """
+
+    sender: int
+    t: int
+    y: Vector
+    exchanges: tuple[tuple[int, int, int], ...] = ()
+
+
+@dataclass(frozen=True)
+class FreeRequest:
+    """Free-running: ``sender``, woken by its Poisson clock at its step ``t``, asks ``target`` to
+    exchange; ``zeta`` is its ζ now (a snapshot).
+
+    ``xid``: the exchange's id, ≥ 0 and increasing per sender (also across a rejoin);
+    ``fresh``: True while the sender has rejoined and not yet exchanged (it takes the partner's
+    ζ instead of averaging)."""
+
+    sender: int
+    target: int
+    t: int
+    zeta: Vector
+    xid: int
+    fresh: bool = False
+
+
+@dataclass(frozen=True)
+class FreeReply:
+    """Free-running: ``sender`` answers the :class:`FreeRequest` ``xid`` of ``target``, whose
+    ``t`` it repeats: ``zeta`` is its ζ now (a snapshot), ``y`` its last ỹ, ``fresh`` its own
+    (as in the request)."""
+
+    sender: int
+    target: int
+    t: int
+    zeta: Vector
+    y: Vector
+    xid: int
+    fresh: bool = False
+
+
+FreeMessage = FreeOutput | FreeRequest | FreeReply
+
+#: A message of either protocol (what :class:`~dpmtl_core.agent_base.AgentContract` speaks of).
+Message = LockstepMessage | FreeMessage
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Any, Callable, Iterable
 
 from dpmtl_core import feasibility
 from dpmtl_core.agent_core import MESSAGE_COUNTS, AgentCore
-from dpmtl_core.messages import Event, Message, Output, StepRecord
+from dpmtl_core.messages import Event, LockstepMessage, Output, StepRecord
 from dpmtl_core.metrics import summarize
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
@@ -31,11 +31,11 @@ class RunResult:
     messages: dict[str, int] = field(default_factory=dict)
 
 
-def deliver(cores: dict[int, AgentCore], messages: Iterable[Message],
-            on_message: Callable[[Message], None] | None = None) -> None:
+def deliver(cores: dict[int, AgentCore], messages: Iterable[LockstepMessage],
+            on_message: Callable[[LockstepMessage], None] | None = None) -> None:
     """Deliver ``messages`` and every message they cause, first in first out (the in-process
     transport): an output to the sender's neighbours, a gossip request or reply to its target."""
-    queue: deque[Message] = deque(messages)
+    queue: deque[LockstepMessage] = deque(messages)
     while queue:
         m = queue.popleft()
         if on_message is not None:

@@ -248,7 +248,7 @@ def watch_outputs(endpoint: str, run_id: str) -> tuple[zenoh.Session, dict[tuple
     def arrived(sample: zenoh.Sample) -> None:
         at = time.monotonic()
         _, agent = P.parse_key(run_id, str(sample.key_expr))
-        arrivals.setdefault((agent, P.decode_output(agent, sample.payload.to_bytes(), ctx).t), at)
+        arrivals.setdefault((agent, P.LOCKSTEP.decode_output(agent, sample.payload.to_bytes(), ctx).t), at)
 
     session.declare_subscriber(P.agent_wildcard(run_id, P.KeyKind.OUTPUT), arrived)
     return session, arrivals

@@ -18,7 +18,7 @@ from dpmtl_core import free_bound, freerun, metrics, scenario, swarm
 from dpmtl_core.setup import Setup
 from dpmtl_core.freerun import FreeCore
 from dpmtl_core.freesim import _Network, simulate_free
-from dpmtl_core.messages import Output
+from dpmtl_core.messages import FreeOutput
 
 pytestmark = pytest.mark.core
 
@@ -269,9 +269,9 @@ def test_a_clock_or_a_round_trip_beyond_the_declared_bounds_voids_the_certificat
     cs = cores(trivial, setup)
     for c in cs.values():
         tick(c, 0.0)
-    cs[1].receive(Output(2, 1, (0.0, 0.0)), 1.0)                   # step 1 at 1.0: on time
+    cs[1].receive(FreeOutput(2, 1, (0.0, 0.0)), 1.0)                   # step 1 at 1.0: on time
     assert cs[1].voided is None
-    cs[1].receive(Output(2, 3, (0.0, 0.0)), 1.5)                   # step 3 seen at 1.5: a clock ahead
+    cs[1].receive(FreeOutput(2, 3, (0.0, 0.0)), 1.5)                   # step 3 seen at 1.5: a clock ahead
     assert cs[1].voided == freerun.CLOCK_SKEW
     _, (rec,) = tick(cs[1], 1.0)
     assert not rec.certified and cs[1].uncertified == {freerun.CLOCK_SKEW: 1}

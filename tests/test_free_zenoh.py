@@ -13,6 +13,7 @@ even on a loaded 2-core machine, so a deadline miss of a healthy agent is a find
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
@@ -20,12 +21,15 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
+from agents import protocol as P
 from agents import zenoh_io
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE
 from dpmtl_core import scenario
 from dpmtl_core.freerun import DEADLINE
+from dpmtl_core.messages import GossipRequest, Output
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS = 40
@@ -60,6 +64,21 @@ def wait_until(when: float) -> None:
 def tails(logs: dict[str, Path], chars: int = 3000) -> str:
     return "\n".join(f"--- {name}\n{path.read_text(errors='replace')[-chars:]}" for name, path in logs.items()
                      if path.exists())
+
+
+def send_lock_step_messages(endpoint: str, run_id: str) -> zenoh.Reply:
+    """From a client of the run's router: a lock-step output on agent 2's key (agents 1 and 3
+    subscribe to it) and a lock-step gossip request to agent 1, both valid in a lock-step run and
+    malformed here. Returns agent 1's answer to the request."""
+    session = zenoh.open(zenoh_io.client_config(endpoint))
+    try:
+        session.put(P.output_key(run_id, 2), P.encode(Output(2, 5, (0.0, 0.0))))
+        replies: queue.Queue = queue.Queue()
+        session.get(P.gossip_key(run_id, 1), replies.put, payload=P.encode(GossipRequest(2, 1, 5, (0.0, 0.0))),
+                    timeout=EXIT_TIMEOUT_S)
+        return replies.get(timeout=EXIT_TIMEOUT_S)
+    finally:
+        session.close()
 
 
 def losses(events) -> dict[tuple[int, int], list[str]]:
@@ -104,6 +123,7 @@ def test_free_running_agents_ride_out_a_stopped_and_a_killed_agent(router, tmp_p
         # The faults, at the times the protocol promises for steps (T0 + k·period).
         wait_until(t0 + STOP_AT * PERIOD_S)
         procs["2"].send_signal(signal.SIGSTOP)
+        answer = send_lock_step_messages(router, run_id)
         wait_until(t0 + CONT_AT * PERIOD_S)
         procs["2"].send_signal(signal.SIGCONT)
         wait_until(t0 + KILL_AT * PERIOD_S)
@@ -178,6 +198,15 @@ def test_free_running_agents_ride_out_a_stopped_and_a_killed_agent(router, tmp_p
     assert zenoh_io.DEFAULT_LEASE_MS < 10 * PERIOD_S * 1000
     assert {(e["seen_by"], e["agent"]) for e in a["lost"]} == {(1, 2), (3, 2), (2, 3), (4, 3)}, figures
     assert (tmp_path / run_id / SUMMARY_FILE).is_file()
+
+    # The lock-step messages were refused (the request with an error reply), recorded and logged
+    # by each agent that got one, the reason naming the other protocol.
+    assert answer.err is not None and b"is a message of the lock-step protocol" in answer.err.payload.to_bytes()
+    crossed = {(e.agent, e.detail["kind"]) for e in rec.events
+               if e.kind == "bad_message" and "of the lock-step protocol" in e.detail["reason"]}
+    assert crossed == {(1, "output"), (3, "output"), (1, "gossip_request")}, crossed
+    for i in (1, 3):
+        assert "is a message of the lock-step protocol" in logs[str(i)].read_text(errors="replace")
 
 
 # ------------------------------------------------------------------------- bad command lines

@@ -13,7 +13,7 @@ from dpmtl_core import scenario
 from dpmtl_core.setup import Setup
 from dpmtl_core.freerun import DEADLINE, NOT_RUN, FreeCore, FreeEstimator, Plant
 from dpmtl_core.freesim import simulate_free
-from dpmtl_core.messages import GossipReply, GossipRequest, Output
+from dpmtl_core.messages import FreeOutput, FreeReply, FreeRequest
 
 pytestmark = pytest.mark.core
 
@@ -135,13 +135,13 @@ def two_cores(case, setup):
     return cores
 
 
-def exchange_request(cores) -> GossipRequest:
+def exchange_request(cores) -> FreeRequest:
     """Agent 1 asks agent 2 (forcing the wake now)."""
     c = cores[1]
     c.live = {2}
     msgs = c._wake(0.1, 0.0)
     (req,) = msgs
-    assert isinstance(req, GossipRequest) and req.target == 2
+    assert isinstance(req, FreeRequest) and req.target == 2
     return req
 
 
@@ -154,11 +154,11 @@ def test_an_exchange_whose_reply_is_lost_is_applied_by_neither(case, pair_setup)
     before = zetas(cores)
     req = exchange_request(cores)
     got = cores[2].receive(req, 0.2)
-    assert isinstance(got.messages[0], GossipReply)      # the reply is lost on the way
-    assert cores[2].busy and cores[2].receive(GossipRequest(3, 2, 1, (0.0, 0.0), 9), 0.3).declined  # in an exchange
+    assert isinstance(got.messages[0], FreeReply)      # the reply is lost on the way
+    assert cores[2].busy and cores[2].receive(FreeRequest(3, 2, 1, (0.0, 0.0), 9), 0.3).declined  # in an exchange
     cores[1].on_deadline(0.1 + cores[1].sc.exchange_timeout)    # the reply's time-out: aborted
     (out,) = cores[1].on_deadline(1.0)                          # the next tick's output says so
-    assert isinstance(out, Output) and (2, req.xid, -1) in out.exchanges
+    assert isinstance(out, FreeOutput) and (2, req.xid, -1) in out.exchanges
     cores[2].receive(out, 1.05)
     assert not cores[2].busy
     after = zetas(cores)
@@ -173,7 +173,7 @@ def test_losing_the_partner_of_an_open_exchange_sends_the_abort_it_counts(case, 
     req = exchange_request(cores)
     repeated = cores[1].counts["repeated"]
     (out,) = cores[1].neighbour_lost(2, 0.15)
-    assert isinstance(out, Output) and (2, req.xid, -1) in out.exchanges
+    assert isinstance(out, FreeOutput) and (2, req.xid, -1) in out.exchanges
     assert cores[1].counts["repeated"] == repeated + 1 and cores[1].counts["aborted"] == 1
     assert cores[1].neighbour_lost(2, 0.2) == []             # already gone: nothing more
 
@@ -186,7 +186,7 @@ def test_an_exchange_is_applied_by_both_when_the_decision_comes_in_a_later_outpu
     cores[1].receive(reply, 0.3)                                 # committed here
     np.testing.assert_allclose(cores[1].estimator.zeta, (before[1] + before[2]) / 2)
     assert cores[2].busy                                         # still waiting for the decision
-    declined = cores[2].receive(GossipRequest(1, 2, 0, (0.0, 0.0), 99), 0.4)
+    declined = cores[2].receive(FreeRequest(1, 2, 0, (0.0, 0.0), 99), 0.4)
     assert declined.declined and not declined.messages
     z_before = cores[1].estimator.z.copy()
     (lost_output,) = cores[1].on_deadline(1.0)                   # this output is lost...

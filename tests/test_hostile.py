@@ -77,7 +77,7 @@ def other(agent: int) -> int:
 
 def bad_outputs(j: int) -> list[tuple[str, bytes]]:
     """(what is wrong, payload) of outputs for ``agent/<j>/y`` that validation rejects."""
-    good = {"v": 1, "kind": "output", "sender": j, "t": 0, "y": [0.5, -0.5], "partner": None}
+    good = {"v": 1, "kind": "output", "sender": j, "t": 0, "y": [0.5, -0.5], "partner": None, "asked": []}
     return [
         ("not msgpack", b"\xc1\xc1\xc1"),
         ("empty", b""),
@@ -106,6 +106,9 @@ def bad_outputs(j: int) -> list[tuple[str, bytes]]:
         ("sender not in the run", pack({**good, "sender": 99})),
         ("partner is the sender", pack({**good, "partner": j})),
         ("partner not in the run", pack({**good, "partner": 99})),
+        ("a free-running output", pack({**{k: v for k, v in good.items() if k not in ("partner", "asked")},
+                                        "kind": "free_output", "exchanges": []})),
+        ("a free-running field", pack({**good, "exchanges": []})),
     ]
 
 
@@ -117,7 +120,7 @@ def bad_requests(i: int) -> list[tuple[str, bytes]]:
     """(what is wrong, payload) of gossip requests to ``agent/<i>/gossip`` that are rejected: by
     the protocol, or by the core (the sender is not a neighbour, so never the step's active one)."""
     sender = CASE.neighbours(i)[0]
-    good = {"v": 1, "kind": "gossip_request", "sender": sender, "target": i, "t": 1, "zeta": [0.5, 0.5]}
+    good = {"v": 1, "kind": "gossip_request", "sender": sender, "target": i, "t": 1, "zeta": [0.5, 0.5], "round": 0}
     return [
         ("not msgpack", b"\xc1"),
         ("empty", b""),
@@ -131,6 +134,8 @@ def bad_requests(i: int) -> list[tuple[str, bytes]]:
         ("sender not in the run", pack({**good, "sender": 99})),
         ("step from the past (-1)", pack({**good, "t": -1})),
         ("step after the run", pack({**good, "t": STEPS})),
+        ("a free-running request", pack({**{k: v for k, v in good.items() if k != "round"},
+                                         "kind": "free_request", "xid": 0, "fresh": False})),
         # valid on the wire; the core refuses it (counted and logged like the others)
         ("sender not a neighbour", pack({**good, "sender": non_neighbour(i), "t": 1})),
         ("sender not a neighbour, later step", pack({**good, "sender": non_neighbour(i), "t": STEPS - 1})),
@@ -140,7 +145,7 @@ def bad_requests(i: int) -> list[tuple[str, bytes]]:
 def bad_replies(sender: int, target: int, t: int) -> list[tuple[str, bytes]]:
     """Replies a hijacker sends back on ``agent/<sender>/gossip`` to a real request of ``target``."""
     good = {"v": 1, "kind": "gossip_reply", "sender": sender, "target": target, "t": t,
-            "zeta": [0.5, 0.5], "y": [0.5, 0.5]}
+            "zeta": [0.5, 0.5], "y": [0.5, 0.5], "round": 0}
     return [
         ("not msgpack", b"\xc1"),
         ("schema version 2", pack({**good, "v": 2})),
@@ -166,19 +171,19 @@ def test_every_flood_message_is_rejected():
     for j in range(1, N + 1):
         for why, payload in bad_outputs(j):
             with pytest.raises(ProtocolError):
-                P.decode_output(j, payload, CTX)
+                P.LOCKSTEP.decode_output(j, payload, CTX)
         with pytest.raises(ProtocolError):
-            P.decode_output(j, HUGE, CTX)
+            P.LOCKSTEP.decode_output(j, HUGE, CTX)
         for why, payload in bad_requests(j):
             try:
-                req = P.decode_gossip_request(j, payload, CTX)
+                req = P.LOCKSTEP.decode_request(j, payload, CTX)
             except ProtocolError:
                 continue
             assert req.sender not in CASE.neighbours(j), why  # the core refuses these
         for t in range(1, STEPS):
             for why, payload in bad_replies(j, CASE.neighbours(j)[0], t):
                 with pytest.raises(ProtocolError):
-                    reply = P.decode_gossip_reply(j, payload, CTX)
+                    reply = P.LOCKSTEP.decode_reply(j, payload, CTX)
                     if reply.target != CASE.neighbours(j)[0]:  # the agent checks whom it is for
                         raise ProtocolError("for another agent")
         for why, payload in bad_truth(j):
@@ -308,7 +313,7 @@ class Flooder:
             try:
                 kind, target = P.parse_key(self.run_id, str(query.key_expr))
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                req = P.decode_gossip_request(target, payload, CTX)
+                req = P.LOCKSTEP.decode_request(target, payload, CTX)
                 if req.sender in CASE.neighbours(target):  # a real agent's request: answer it badly
                     for _, reply in bad_replies(target, req.sender, req.t):
                         query.reply(P.gossip_key(self.run_id, target), reply)
@@ -373,7 +378,7 @@ def test_a_flooded_run_gives_the_clean_records(tmp_path, inproc_records, record_
     reasons = " | ".join(e.detail["reason"] for e in bad)
     for expected in ("not a valid msgpack payload", "unsupported schema version", "NaN is not allowed",
                      "does not match key agent", "is out of range", "exceeds", "unknown field",
-                     "vector of length 3", "not this step's active neighbour"):
+                     "vector of length 3", "not this step's active neighbour", "of the free-running protocol"):
         assert expected in reasons, expected
     kinds = Counter(e.detail.get("kind") for e in bad)
     assert kinds["output"] > 0 and kinds["gossip_request"] > 0 and kinds["GossipRequest"] > 0

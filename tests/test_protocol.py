@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from agents import protocol as P
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
-from dpmtl_core.messages import EVENT_KINDS, Event, GossipReply, GossipRequest, Output, StepRecord
+from dpmtl_core.messages import (EVENT_KINDS, Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest,
+                                 Output, StepRecord)
 
 pytestmark = pytest.mark.core
 
@@ -29,12 +30,20 @@ def record(**changes) -> StepRecord:
     return StepRecord(**{**base, **changes})
 
 
+LOCK, FREE = P.LOCKSTEP, P.FREE_RUNNING
+
 EXAMPLES = [
-    (1, Output(sender=1, t=0, y=(0.5, -1.0), partner=None), P.decode_output),
-    (1, Output(sender=1, t=100, y=(0.0, 1e9), partner=4), P.decode_output),
-    (3, GossipRequest(sender=1, target=3, t=7, zeta=(1.0, 2.0)), P.decode_gossip_request),
-    (3, GossipReply(sender=3, target=1, t=7, zeta=(1.0, 2.0), y=(-1e9, 0.0)),
-     P.decode_gossip_reply),
+    (1, Output(sender=1, t=0, y=(0.5, -1.0), partner=None), LOCK.decode_output),
+    (1, Output(sender=1, t=100, y=(0.0, 1e9), partner=4), LOCK.decode_output),
+    (1, Output(sender=1, t=9, y=(0.0, 1.0), asked=(2, 0, 4)), LOCK.decode_output),
+    (3, GossipRequest(sender=1, target=3, t=7, zeta=(1.0, 2.0)), LOCK.decode_request),
+    (3, GossipRequest(sender=1, target=3, t=7, zeta=(1.0, 2.0), round=2), LOCK.decode_request),
+    (3, GossipReply(sender=3, target=1, t=7, zeta=(1.0, 2.0), y=(-1e9, 0.0)), LOCK.decode_reply),
+    (3, GossipReply(sender=3, target=1, t=7, zeta=(1.0, 2.0), y=(0.0, 0.0), round=1), LOCK.decode_reply),
+    (1, FreeOutput(sender=1, t=3, y=(1.0, 2.0)), FREE.decode_output),
+    (1, FreeOutput(sender=1, t=3, y=(1.0, 2.0), exchanges=((2, 5, -1), (4, 7, 7))), FREE.decode_output),
+    (2, FreeRequest(sender=1, target=2, t=3, zeta=(0.0, 1.0), xid=25, fresh=True), FREE.decode_request),
+    (2, FreeReply(sender=2, target=1, t=3, zeta=(0.0, 1.0), y=(1.0, 1.0), xid=0), FREE.decode_reply),
     (2, record(), P.decode_step_record),
     (2, record(partner=None, fallback="shifted plan", robustness=math.inf, objective=3.5),
      P.decode_truth),
@@ -134,23 +143,53 @@ def test_round_trip(key_agent, msg, decode):
 
 def test_schemas_cover_every_field_of_the_message_classes():
     for schema in P._BY_KIND.values():
-        assert {schema.attribute(name) for name in schema.fields} | {name for name, _, _ in schema.optional} == {
+        assert {schema.attribute(name) for name in schema.fields} == {
             f.name for f in dataclasses.fields(schema.cls)}, schema.kind
 
 
-FREE_EXAMPLES = [
-    (1, Output(1, 3, (1.0, 2.0), None, ((2, 5, -1), (4, 7, 7))), P.decode_output),
-    (2, GossipRequest(1, 2, 3, (0.0, 1.0), 25, True), P.decode_gossip_request),
-    (2, GossipReply(2, 1, 3, (0.0, 1.0), (1.0, 1.0), 25, False), P.decode_gossip_reply),
+def test_every_field_is_on_the_wire():
+    """No field is left out at its default: a payload has exactly its kind's fields."""
+    for _, msg, _ in EXAMPLES:
+        wire = wire_map(msg)
+        assert set(wire) - {"v", "kind"} == set(P._SCHEMAS[type(msg)].fields), msg
+
+
+# A message of each protocol, the other protocol's decoder of its role, and the kind's protocol.
+CROSSED = [
+    (1, Output(1, 3, (1.0, 2.0), 2), FREE.decode_output, "lock-step"),
+    (2, GossipRequest(1, 2, 3, (0.0, 1.0)), FREE.decode_request, "lock-step"),
+    (1, GossipReply(1, 2, 3, (0.0, 1.0), (1.0, 1.0)), FREE.decode_reply, "lock-step"),
+    (1, FreeOutput(1, 3, (1.0, 2.0), ((2, 5, 5),)), LOCK.decode_output, "free-running"),
+    (2, FreeRequest(1, 2, 3, (0.0, 1.0), 25), LOCK.decode_request, "free-running"),
+    (1, FreeReply(1, 2, 3, (0.0, 1.0), (1.0, 1.0), 25), LOCK.decode_reply, "free-running"),
 ]
 
 
-@pytest.mark.parametrize("key_agent, msg, decode", FREE_EXAMPLES)
-def test_free_running_fields_round_trip_and_stay_off_lock_step_payloads(key_agent, msg, decode):
-    assert decode(key_agent, P.encode(msg, CTX), CTX) == msg
-    lock_step = dataclasses.replace(msg, **{name: default for name, _, default in P._SCHEMAS[type(msg)].optional})
-    wire = msgpack.unpackb(P.encode(lock_step, CTX))
-    assert not {name for name, _, _ in P._SCHEMAS[type(msg)].optional} & set(wire)
+@pytest.mark.parametrize("key_agent, msg, decode, protocol", CROSSED)
+def test_a_message_of_the_other_protocol_is_rejected_naming_its_kind(key_agent, msg, decode, protocol):
+    kind = P._SCHEMAS[type(msg)].kind
+    with pytest.raises(ProtocolError) as e:
+        decode(key_agent, P.encode(msg, CTX), CTX)
+    assert e.value.reason.startswith(f"kind {kind!r} is a message of the {protocol} protocol, where the "), e.value.reason
+
+
+@pytest.mark.parametrize("msg, decode, field, value, protocol", [
+    (Output(1, 3, (1.0, 2.0)), LOCK.decode_output, "exchanges", [], "free-running"),
+    (GossipRequest(2, 1, 3, (0.0, 1.0)), LOCK.decode_request, "xid", 0, "free-running"),
+    (GossipReply(1, 2, 3, (0.0, 1.0), (1.0, 1.0)), LOCK.decode_reply, "fresh", False, "free-running"),
+    (FreeOutput(1, 3, (1.0, 2.0)), FREE.decode_output, "partner", None, "lock-step"),
+    (FreeOutput(1, 3, (1.0, 2.0)), FREE.decode_output, "asked", [], "lock-step"),
+    (FreeRequest(2, 1, 3, (0.0, 1.0), 25), FREE.decode_request, "round", 0, "lock-step"),
+    (FreeReply(1, 2, 3, (0.0, 1.0), (1.0, 1.0), 25), FREE.decode_reply, "round", 0, "lock-step"),
+])
+def test_a_field_of_the_other_protocol_is_rejected_by_name(msg, decode, field, value, protocol):
+    """Even under this protocol's kind (the form the one shared schema used to accept)."""
+    m = wire_map(msg)
+    m[field] = value
+    with pytest.raises(ProtocolError) as e:
+        decode(1, pack(m), CTX)
+    kind = P._SCHEMAS[type(msg)].kind
+    assert e.value.reason == f"{kind}: field(s) {field} of the {protocol} protocol in a {decode.__self__.protocol} message"
 
 
 @pytest.mark.parametrize("field, value, reason", [
@@ -158,18 +197,34 @@ def test_free_running_fields_round_trip_and_stay_off_lock_step_payloads(key_agen
     ("exchanges", [[2, -2, 5]], "out of range"), ("exchanges", 3, "expected an array"),
 ])
 def test_bad_free_running_output_fields_are_rejected(field, value, reason):
-    m = msgpack.unpackb(P.encode(Output(1, 3, (1.0, 2.0)), CTX))
+    m = wire_map(FreeOutput(1, 3, (1.0, 2.0)))
     m[field] = value
     with pytest.raises(P.ProtocolError, match=reason):
-        P.decode_output(1, msgpack.packb(m), CTX)
+        FREE.decode_output(1, pack(m), CTX)
 
 
-def test_bad_exchange_ids_are_rejected():
-    m = msgpack.unpackb(P.encode(GossipRequest(1, 2, 3, (0.0, 1.0), 25), CTX))
-    for bad, reason in ((-1, "out of range"), ("7", "expected an int")):
-        m["xid"] = bad
-        with pytest.raises(P.ProtocolError, match=reason):
-            P.decode_gossip_request(2, msgpack.packb(m), CTX)
+@pytest.mark.parametrize("field, bad, reason", [
+    ("xid", -1, "-1 is out of range"), ("xid", "7", "expected an int"), ("xid", None, "expected an int"),
+    ("fresh", 1, "expected a bool"),
+])
+def test_bad_exchange_ids_and_fresh_flags_are_rejected(field, bad, reason):
+    m = wire_map(FreeRequest(1, 2, 3, (0.0, 1.0), 25))
+    m[field] = bad
+    with pytest.raises(P.ProtocolError, match=f"field '{field}': {reason}"):
+        FREE.decode_request(2, pack(m), CTX)
+
+
+@pytest.mark.parametrize("msg, decode, field, bad, reason", [
+    (Output(1, 3, (1.0, 2.0)), LOCK.decode_output, "asked", [2, 9], "9 is not an agent"),
+    (Output(1, 3, (1.0, 2.0)), LOCK.decode_output, "asked", None, "expected an array"),
+    (GossipRequest(1, 2, 3, (0.0, 1.0)), LOCK.decode_request, "round", -1, "-1 is out of range"),
+    (GossipReply(2, 1, 3, (0.0, 1.0), (0.0, 0.0)), LOCK.decode_reply, "round", 1.0, "expected an int"),
+])
+def test_bad_gossip_round_fields_are_rejected(msg, decode, field, bad, reason):
+    m = wire_map(msg)
+    m[field] = bad
+    with pytest.raises(P.ProtocolError, match=f"field '{field}': {reason}"):
+        decode(2 if isinstance(msg, GossipRequest) else msg.sender, pack(m), CTX)
 
 
 def test_event_kind_travels_as_event():
@@ -192,7 +247,7 @@ def test_longest_text_of_widest_characters_round_trips():
 def test_ints_in_vectors_decode_and_encode_as_floats():
     m = wire_map(Output(1, 2, (1.0, 2.0)))
     m["y"] = [1, -2]
-    assert P.decode_output(1, pack(m), CTX).y == (1.0, -2.0)
+    assert LOCK.decode_output(1, pack(m), CTX).y == (1.0, -2.0)
     assert P.encode(Output(1, 2, (1, -2))) == P.encode(Output(1, 2, (1.0, -2.0)))
 
 
@@ -226,6 +281,7 @@ REJECTED_OUTPUTS = [
     (_output(kind="gossip_reply"), "kind"),
     (_output(kind=["output"]), "kind"),
     (_without(Output(1, 5, (1.0, 2.0)), "partner"), "missing field(s) partner"),
+    (_without(Output(1, 5, (1.0, 2.0)), "asked"), "missing field(s) asked"),
     (_output(extra=1), "unknown field(s) extra"),
     (_output(sender=True), "field 'sender': expected an int, got bool"),
     (_output(t=True), "field 't': expected an int, got bool"),
@@ -259,34 +315,34 @@ REJECTED_OUTPUTS = [
 @pytest.mark.parametrize("payload, reason", REJECTED_OUTPUTS)
 def test_bad_outputs_are_rejected(payload, reason):
     with pytest.raises(ProtocolError) as e:
-        P.decode_output(1, payload, CTX)
+        LOCK.decode_output(1, payload, CTX)
     assert reason in e.value.reason
 
 
 def test_payload_must_be_bytes():
     with pytest.raises(ProtocolError, match="not bytes"):
-        P.decode_output(1, "text", CTX)  # type: ignore[arg-type]
+        LOCK.decode_output(1, "text", CTX)  # type: ignore[arg-type]
 
 
 def test_gossip_ids_are_checked():
     request = wire_map(GossipRequest(1, 3, 7, (1.0, 2.0)))
     with pytest.raises(ProtocolError, match="target 3 does not match key agent 2"):
-        P.decode_gossip_request(2, pack(request), CTX)
+        LOCK.decode_request(2, pack(request), CTX)
     with pytest.raises(ProtocolError, match="sender equals target"):
-        P.decode_gossip_request(3, pack({**request, "sender": 3}), CTX)
+        LOCK.decode_request(3, pack({**request, "sender": 3}), CTX)
     with pytest.raises(ProtocolError, match="9 is not an agent"):
-        P.decode_gossip_request(9, pack({**request, "target": 9}), CTX)
+        LOCK.decode_request(9, pack({**request, "target": 9}), CTX)
     with pytest.raises(ProtocolError, match="kind 'gossip_request' where gossip_reply"):
-        P.decode_gossip_reply(3, pack(request), CTX)
+        LOCK.decode_reply(3, pack(request), CTX)
     reply = wire_map(GossipReply(3, 1, 7, (1.0, 2.0), (0.0, 0.0)))
     with pytest.raises(ProtocolError, match="sender 3 does not match key agent 1"):
-        P.decode_gossip_reply(1, pack(reply), CTX)
+        LOCK.decode_reply(1, pack(reply), CTX)
     with pytest.raises(ProtocolError, match="target equals sender"):
-        P.decode_gossip_reply(3, pack({**reply, "target": 3}), CTX)
+        LOCK.decode_reply(3, pack({**reply, "target": 3}), CTX)
     with pytest.raises(ProtocolError, match="field 'target': 5 is not an agent"):
-        P.decode_gossip_reply(3, pack({**reply, "target": 5}), CTX)
+        LOCK.decode_reply(3, pack({**reply, "target": 5}), CTX)
     with pytest.raises(ProtocolError, match="field 'y': vector of length 3"):
-        P.decode_gossip_reply(3, pack({**reply, "y": [0.0] * 3}), CTX)
+        LOCK.decode_reply(3, pack({**reply, "y": [0.0] * 3}), CTX)
 
 
 @pytest.mark.parametrize("changes, reason", [
@@ -356,11 +412,11 @@ def test_encode_refuses_what_receivers_would_reject():
 
 # ------------------------------------------------------------------------------- properties
 
-DECODERS = [P.decode_output, P.decode_gossip_request, P.decode_gossip_reply,
-            P.decode_step_record, P.decode_event, P.decode_truth]
-DECODER_OF = {Output: P.decode_output, GossipRequest: P.decode_gossip_request,
-              GossipReply: P.decode_gossip_reply, StepRecord: P.decode_step_record,
-              Event: P.decode_event}
+DECODERS = [LOCK.decode_output, LOCK.decode_request, LOCK.decode_reply, FREE.decode_output, FREE.decode_request,
+            FREE.decode_reply, P.decode_step_record, P.decode_event, P.decode_truth]
+DECODER_OF = {Output: LOCK.decode_output, GossipRequest: LOCK.decode_request, GossipReply: LOCK.decode_reply,
+              FreeOutput: FREE.decode_output, FreeRequest: FREE.decode_request, FreeReply: FREE.decode_reply,
+              StepRecord: P.decode_step_record, Event: P.decode_event}
 
 
 @st.composite
@@ -388,13 +444,24 @@ def messages(draw, ctx: ProtocolContext):
     def vec(element=finite):
         return tuple(draw(st.lists(element, min_size=ctx.d, max_size=ctx.d)))
 
-    kind = draw(st.sampled_from(["output", "request", "reply", "step", "event"]))
+    rounds = st.integers(0, 5)
+    xids = st.integers(0, P.MAX_INT)
+    kind = draw(st.sampled_from(["output", "request", "reply", "free_output", "free_request", "free_reply", "step",
+                                 "event"]))
     if kind == "output":
-        return me, Output(me, t, vec(), draw(st.none() | other))
+        asked = draw(st.lists(st.just(0) | other, max_size=4))
+        return me, Output(me, t, vec(), draw(st.none() | other), tuple(asked))
     if kind == "request":
-        return me, GossipRequest(draw(other), me, t, vec())
+        return me, GossipRequest(draw(other), me, t, vec(), draw(rounds))
     if kind == "reply":
-        return me, GossipReply(me, draw(other), t, vec(), vec())
+        return me, GossipReply(me, draw(other), t, vec(), vec(), draw(rounds))
+    if kind == "free_output":
+        exchanges = draw(st.lists(st.tuples(other, st.integers(-1, 99), st.integers(-1, 99)), max_size=3))
+        return me, FreeOutput(me, t, vec(), tuple(exchanges))
+    if kind == "free_request":
+        return me, FreeRequest(draw(other), me, t, vec(), draw(xids), draw(st.booleans()))
+    if kind == "free_reply":
+        return me, FreeReply(me, draw(other), t, vec(), vec(), draw(xids), draw(st.booleans()))
     if kind == "event":
         detail = draw(st.dictionaries(texts, detail_values, max_size=4))
         return me, Event(draw(st.sampled_from(EVENT_KINDS)), me, t, detail)
@@ -423,17 +490,24 @@ def _is_text(s) -> bool:
 def assert_valid(msg, key_agent: int | None, ctx: ProtocolContext) -> None:
     """An independent statement of what a decoded message must satisfy."""
     assert type(msg.t) is int and 0 <= msg.t <= ctx.max_t
-    if isinstance(msg, Output):
+    if isinstance(msg, (Output, FreeOutput)):
         assert msg.sender == key_agent and _is_agent(msg.sender, ctx) and _is_vector(msg.y, ctx)
-        assert msg.partner is None or (_is_agent(msg.partner, ctx) and msg.partner != msg.sender)
-    elif isinstance(msg, GossipRequest):
-        assert msg.target == key_agent and _is_agent(msg.target, ctx)
-        assert _is_agent(msg.sender, ctx) and msg.sender != msg.target
-        assert _is_vector(msg.zeta, ctx)
-    elif isinstance(msg, GossipReply):
-        assert msg.sender == key_agent and _is_agent(msg.sender, ctx)
-        assert _is_agent(msg.target, ctx) and msg.target != msg.sender
-        assert _is_vector(msg.zeta, ctx) and _is_vector(msg.y, ctx)
+        if isinstance(msg, Output):
+            assert msg.partner is None or (_is_agent(msg.partner, ctx) and msg.partner != msg.sender)
+            assert type(msg.asked) is tuple and all(type(a) is int and a == 0 or _is_agent(a, ctx) for a in msg.asked)
+        else:
+            assert type(msg.exchanges) is tuple and all(
+                type(e) is tuple and len(e) == 3 and _is_agent(e[0], ctx)
+                and all(type(x) is int and -1 <= x <= P.MAX_INT for x in e[1:]) for e in msg.exchanges)
+    elif isinstance(msg, (GossipRequest, GossipReply, FreeRequest, FreeReply)):
+        request = isinstance(msg, (GossipRequest, FreeRequest))
+        assert (msg.target if request else msg.sender) == key_agent
+        assert _is_agent(msg.sender, ctx) and _is_agent(msg.target, ctx) and msg.sender != msg.target
+        assert _is_vector(msg.zeta, ctx) and (request or _is_vector(msg.y, ctx))
+        if isinstance(msg, (GossipRequest, GossipReply)):
+            assert type(msg.round) is int and 0 <= msg.round <= P.MAX_INT
+        else:
+            assert type(msg.xid) is int and 0 <= msg.xid <= P.MAX_INT and type(msg.fresh) is bool
     elif isinstance(msg, StepRecord):
         assert msg.agent == key_agent and _is_agent(msg.agent, ctx)
         assert _is_agent(msg.active, ctx) or (type(msg.active) is int and msg.active == 0)

@@ -310,7 +310,7 @@ def test_the_wire_carries_only_protocol_keys_and_noisy_outputs(case_net):
         kind, agent = P.parse_key(run_id, key)
         if kind is not KeyKind.OUTPUT:
             continue
-        out = P.decode_output(agent, payload, ctx)  # every y payload passes the validator
+        out = P.LOCKSTEP.decode_output(agent, payload, ctx)  # every y payload passes the validator
         assert (out.t, agent) not in outputs
         outputs[(out.t, agent)] = out
         record = truth[(out.t, agent)]
@@ -364,7 +364,7 @@ def test_public_zeta_is_reproduced_from_the_wire_alone(case_net):
     for key, payload, _ in case_net.observer.samples:
         kind, agent = P.parse_key(run_id, key)
         if kind is KeyKind.OUTPUT:
-            out = P.decode_output(agent, payload, ctx)
+            out = P.LOCKSTEP.decode_output(agent, payload, ctx)
             outputs[(out.t, out.sender)] = out
     pairs = {o.t: (o.sender, o.partner) for o in outputs.values() if o.partner is not None}
     assert len(pairs) == case_net.summary["messages"]["gossip"] == CASE_STEPS - 1  # every exchange completed
@@ -377,7 +377,7 @@ def test_public_zeta_is_reproduced_from_the_wire_alone(case_net):
     for key, payload in case_net.observer.requests:
         kind, target = P.parse_key(run_id, key)
         assert kind is KeyKind.GOSSIP
-        requests.append(P.decode_gossip_request(target, payload, ctx))
+        requests.append(P.LOCKSTEP.decode_request(target, payload, ctx))
     assert {(q.t, q.sender, q.target) for q in requests} == {(t, a, l) for t, (a, l) in pairs.items()}
     for q in requests:
         assert np.array_equal(zeta[(q.t - 1, q.sender)], np.array(q.zeta))

@@ -495,7 +495,7 @@ class Attacker:
             except queue.Empty:
                 continue
             try:
-                req = P.decode_gossip_request(2, query.payload.to_bytes(), self.ctx)
+                req = P.LOCKSTEP.decode_request(2, query.payload.to_bytes(), self.ctx)
                 query.reply(P.gossip_key(self.run_id, 2),
                             P.encode(GossipReply(2, req.sender, req.t, (0.0, 0.0), (0.0, 0.0)), self.ctx))
             except Exception:

@@ -161,7 +161,7 @@ def test_output_reaches_a_subscriber(clients):
         key, payload = received.get(timeout=WAIT_S)
         kind, agent = P.parse_key(RUN, key)
         assert (kind, agent) == (KeyKind.OUTPUT, 1)
-        assert P.decode_output(agent, payload, CTX) == sent
+        assert P.LOCKSTEP.decode_output(agent, payload, CTX) == sent
     finally:
         pub.undeclare()
         sub.undeclare()
@@ -181,7 +181,7 @@ def test_gossip_query_reaches_a_queryable_and_the_reply_decodes(clients):
         query = queries.get(timeout=WAIT_S)
         try:
             _, me = P.parse_key(RUN, str(query.key_expr))
-            got = P.decode_gossip_request(me, query.payload.to_bytes(), CTX)
+            got = P.LOCKSTEP.decode_request(me, query.payload.to_bytes(), CTX)
             assert got == request
             answer = GossipReply(sender=me, target=got.sender, t=got.t, zeta=(3.0, 4.0),
                                  y=(0.5, 0.5))
@@ -192,7 +192,7 @@ def test_gossip_query_reaches_a_queryable_and_the_reply_decodes(clients):
         assert reply.ok is not None
         kind, agent = P.parse_key(RUN, str(reply.ok.key_expr))
         assert (kind, agent) == (KeyKind.GOSSIP, 2)
-        assert P.decode_gossip_reply(agent, reply.ok.payload.to_bytes(), CTX) == answer
+        assert P.LOCKSTEP.decode_reply(agent, reply.ok.payload.to_bytes(), CTX) == answer
     finally:
         querier.undeclare()
         queryable.undeclare()
