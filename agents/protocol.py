@@ -448,15 +448,13 @@ _SCHEMAS = {s.cls: s for s in (
 _BY_KIND = {s.kind: s for s in _SCHEMAS.values()}
 
 
-def _own_fields(protocol: str) -> frozenset[str]:
-    """The fields of ``protocol``'s messages that no message of the other protocol has."""
-    def of(p: str) -> set[str]:
-        return {name for s in _SCHEMAS.values() if s.protocol == p for name in s.fields}
-    return frozenset(of(protocol) - of(FREE_PROTOCOL if protocol == LOCKSTEP_PROTOCOL else LOCKSTEP_PROTOCOL))
+def _fields_of(protocol: str) -> set[str]:
+    return {name for s in _SCHEMAS.values() if s.protocol == protocol for name in s.fields}
 
 
-#: Per protocol, the fields only its messages have: found in the other's, they name the mix-up.
-_OWN_FIELDS = {p: _own_fields(p) for p in (LOCKSTEP_PROTOCOL, FREE_PROTOCOL)}
+#: Per protocol, the fields only its messages have: found in a message of the other, they name the mix-up.
+_OWN_FIELDS = {LOCKSTEP_PROTOCOL: _fields_of(LOCKSTEP_PROTOCOL) - _fields_of(FREE_PROTOCOL),
+               FREE_PROTOCOL: _fields_of(FREE_PROTOCOL) - _fields_of(LOCKSTEP_PROTOCOL)}
 
 
 def _validate(m: dict[str, Any], kinds: tuple[str, ...], ctx: Ctx,
