@@ -57,7 +57,7 @@ def bad_outputs(sc: Scenario, j: int) -> list[tuple[str, bytes]]:
     """(what is wrong, payload) of outputs for ``agent/<j>/y`` that validation rejects."""
     d, steps = sc.dim, sc.steps
     good = {"v": 1, "kind": "output", "sender": j, "t": 0, "y": [0.5, -0.5] * (d // 2) + [0.5] * (d % 2),
-            "partner": None}
+            "partner": None, "asked": []}
     return [
         ("not msgpack", b"\xc1\xc1\xc1"),
         ("empty", b""),
@@ -86,6 +86,9 @@ def bad_outputs(sc: Scenario, j: int) -> list[tuple[str, bytes]]:
         ("sender not in the run", pack({**good, "sender": 99})),
         ("partner is the sender", pack({**good, "partner": j})),
         ("partner not in the run", pack({**good, "partner": 99})),
+        ("a free-running output", pack({**{k: v for k, v in good.items() if k not in ("partner", "asked")},
+                                        "kind": "free_output", "exchanges": []})),
+        ("a free-running field", pack({**good, "exchanges": []})),
     ]
 
 
@@ -99,7 +102,7 @@ def bad_requests(sc: Scenario, i: int) -> list[tuple[str, bytes]]:
     the protocol, or by the core (the sender is not a neighbour, so never the step's active one)."""
     d, steps = sc.dim, sc.steps
     sender = sc.neighbours(i)[0]
-    good = {"v": 1, "kind": "gossip_request", "sender": sender, "target": i, "t": 1, "zeta": [0.5] * d}
+    good = {"v": 1, "kind": "gossip_request", "sender": sender, "target": i, "t": 1, "zeta": [0.5] * d, "round": 0}
     stranger = non_neighbour(sc, i)
     return [
         ("not msgpack", b"\xc1"),
@@ -114,6 +117,8 @@ def bad_requests(sc: Scenario, i: int) -> list[tuple[str, bytes]]:
         ("sender not in the run", pack({**good, "sender": 99})),
         ("step from the past (-1)", pack({**good, "t": -1})),
         ("step after the run", pack({**good, "t": steps})),
+        ("a free-running request", pack({**{k: v for k, v in good.items() if k != "round"},
+                                         "kind": "free_request", "xid": 0, "fresh": False})),
         # valid on the wire; the core refuses it (counted and logged like the others)
     ] + ([] if stranger is None else [
         ("sender not a neighbour", pack({**good, "sender": stranger, "t": 1})),
@@ -125,7 +130,7 @@ def bad_replies(sc: Scenario, sender: int, target: int, t: int) -> list[tuple[st
     """Replies a hijacker sends back on ``agent/<sender>/gossip`` to a real request of ``target``."""
     d = sc.dim
     good = {"v": 1, "kind": "gossip_reply", "sender": sender, "target": target, "t": t,
-            "zeta": [0.5] * d, "y": [0.5] * d}
+            "zeta": [0.5] * d, "y": [0.5] * d, "round": 0}
     return [
         ("not msgpack", b"\xc1"),
         ("schema version 2", pack({**good, "v": 2})),
@@ -268,7 +273,7 @@ class Flooder:
             try:
                 kind, target = P.parse_key(self.run_id, str(query.key_expr))
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                req = P.decode_gossip_request(target, payload, self.ctx)
+                req = P.LOCKSTEP.decode_request(target, payload, self.ctx)
                 if req.sender in self.sc.neighbours(target):  # a real agent's request: answer it badly
                     for _, reply in bad_replies(self.sc, target, req.sender, req.t):
                         query.reply(P.gossip_key(self.run_id, target), reply)

@@ -53,19 +53,19 @@ def test_every_flood_message_is_rejected():
     for j in range(1, N + 1):
         for why, payload in bad_outputs(CASE, j):
             with pytest.raises(ProtocolError):
-                P.decode_output(j, payload, CTX)
+                P.LOCKSTEP.decode_output(j, payload, CTX)
         with pytest.raises(ProtocolError):
-            P.decode_output(j, HUGE, CTX)
+            P.LOCKSTEP.decode_output(j, HUGE, CTX)
         for why, payload in bad_requests(CASE, j):
             try:
-                req = P.decode_gossip_request(j, payload, CTX)
+                req = P.LOCKSTEP.decode_request(j, payload, CTX)
             except ProtocolError:
                 continue
             assert req.sender not in CASE.neighbours(j), why  # the core refuses these
         for t in range(1, STEPS):
             for why, payload in bad_replies(CASE, j, CASE.neighbours(j)[0], t):
                 with pytest.raises(ProtocolError):
-                    reply = P.decode_gossip_reply(j, payload, CTX)
+                    reply = P.LOCKSTEP.decode_reply(j, payload, CTX)
                     if reply.target != CASE.neighbours(j)[0]:  # the agent checks whom it is for
                         raise ProtocolError("for another agent")
         for why, payload in bad_truth(CASE, j):
@@ -114,7 +114,7 @@ def test_a_flooded_run_gives_the_clean_records(tmp_path, inproc_records, record_
     reasons = " | ".join(e.detail["reason"] for e in bad)
     for expected in ("not a valid msgpack payload", "unsupported schema version", "NaN is not allowed",
                      "does not match key agent", "is out of range", "exceeds", "unknown field",
-                     "vector of length 3", "not this step's active neighbour"):
+                     "vector of length 3", "not this step's active neighbour", "of the free-running protocol"):
         assert expected in reasons, expected
     kinds = Counter(e.detail.get("kind") for e in bad)
     assert kinds["output"] > 0 and kinds["gossip_request"] > 0 and kinds["GossipRequest"] > 0
