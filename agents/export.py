@@ -7,6 +7,10 @@ Columns: ``t``, ``agent``; per coordinate d = 1..D ``s_d``, ``u_d``, ``y_d`` (th
 ``milp_status``, ``fallback``, ``objective``, ``solve_ms``. A missing value (no partner, no
 fallback, a NaN objective) is an empty cell. Only whole steps (every agent recorded) are
 exported; for a cut log the command says how many.
+
+``--format mcap`` writes the run instead as the live view's Foxglove channels in an MCAP file
+(:func:`agents.live_view.write_mcap`; the ``viz`` extra), and ``--ros2`` adds each agent's DP
+output and ζ_i as ROS 2 ``geometry_msgs/msg/PointStamped`` messages (the ``ros2`` extra).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from agents.supervise import EXIT_FAILED, EXIT_OK, EXIT_USAGE, PROG, err
 
 
 #: ``--format``: the first is the default.
-FORMATS = ("csv", "parquet")
+FORMATS = ("csv", "parquet", "mcap")
 
 
 def rows(run_dir: Path) -> tuple[list[str], list[dict[str, Any]], str | None]:
@@ -85,18 +89,29 @@ def write_parquet(path: Path, rows: list[dict[str, Any]], columns: list[str]) ->
 
 
 def main(argv: Sequence[str]) -> int:
-    """``dpmtl export RUN_DIR [--format csv|parquet] [--out FILE]``: the exit status."""
+    """``dpmtl export RUN_DIR [--format csv|parquet|mcap] [--ros2] [--out FILE]``: the exit status."""
     p = argparse.ArgumentParser(prog=f"{PROG} export",
                                 description="Write a run's step records as one table, a row per (t, agent).")
     p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a run directory (runs/<run-id>/)")
-    p.add_argument("--format", choices=FORMATS, default=FORMATS[0], help="csv (default) or parquet (needs pyarrow)")
-    p.add_argument("--out", type=Path, metavar="FILE", help="where to write (default: RUN_DIR/steps.csv or .parquet)")
+    p.add_argument("--format", choices=FORMATS, default=FORMATS[0],
+                   help="csv (default), parquet (needs pyarrow) or mcap (the live view's Foxglove channels; "
+                        "needs the viz extra)")
+    p.add_argument("--ros2", action="store_true",
+                   help="with --format mcap: also each agent's output and zeta as ROS 2 PointStamped (CDR; "
+                        "needs the ros2 extra)")
+    p.add_argument("--out", type=Path, metavar="FILE",
+                   help="where to write (default: RUN_DIR/steps.csv, .parquet or .mcap)")
     args = p.parse_args(argv)
     from agents.runlog import LOG_FILE, RunLogError
 
+    if args.ros2 and args.format != "mcap":
+        err("error: --ros2: only with --format mcap")
+        return EXIT_USAGE
     if not (args.run_dir / LOG_FILE).is_file():
         err(f"error: {args.run_dir}: no {LOG_FILE} (not a run directory)")
         return EXIT_USAGE
+    if args.format == "mcap":
+        return _mcap(args.run_dir, args.out or args.run_dir / "steps.mcap", args.ros2)
     try:
         columns, table, note = rows(args.run_dir)
     except RunLogError as e:
@@ -114,4 +129,21 @@ def main(argv: Sequence[str]) -> int:
     if note:
         err(note)
     print(f"{len(table)} rows ({len({r['t'] for r in table})} steps x {len({r['agent'] for r in table})} agents) in {out}")
+    return EXIT_OK
+
+
+def _mcap(run_dir: Path, out: Path, ros2: bool) -> int:
+    """``--format mcap``: the exit status (2 naming the extra when one is missing)."""
+    from agents.live_view import MissingExtra, write_mcap
+    from agents.runlog import RunLogError
+
+    try:
+        steps, events = write_mcap(run_dir, out, ros2=ros2)
+    except MissingExtra as e:
+        err(f"error: {e}")
+        return EXIT_USAGE
+    except RunLogError as e:
+        err(f"error: {e}")
+        return EXIT_FAILED
+    print(f"{steps} steps and {events} events{' (with ROS 2 messages)' if ros2 else ''} in {out}")
     return EXIT_OK

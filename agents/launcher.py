@@ -52,6 +52,7 @@ from typing import Any, NoReturn, Sequence
 
 from agents import report
 from agents.exits import EPILOG, EXIT_FAILED, EXIT_USAGE
+from agents.live_view import DEFAULT_PORT
 from agents.report import Progress, finish
 from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, err
 from dpmtl_core.feasibility import initial_warnings
@@ -212,7 +213,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--remote-timeout", type=_seconds(positive=True), metavar="S",
                    help="with --spawn: how long to wait for the agents started on other hosts to connect "
                         f"before giving up with exit status 1 (default {DEFAULT_REMOTE_TIMEOUT_S:g})")
+    p.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, type=_port, metavar="PORT",
+                   help="serve a live Foxglove WebSocket view of the run on 127.0.0.1:PORT (default "
+                        f"{DEFAULT_PORT}; 0: a free port); needs the viz extra (agents/live_view.py)")
     return p
+
+
+def _port(text: str) -> int:
+    """``--foxglove``'s port: 0 (any free port) to 65535."""
+    if not text.isdigit() or int(text) > 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {text}")
+    return int(text)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -283,9 +294,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         unknown = sorted(args.spawn - {a.id for a in sc.agents})
         if unknown:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
+    if args.foxglove is not None:
+        from agents.live_view import MissingExtra, require
+
+        try:
+            require("foxglove", "viz", "--foxglove")
+        except MissingExtra as e:
+            err(f"error: {e}")
+            return EXIT_USAGE
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
-                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes))
+                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
+                      foxglove=args.foxglove)
     return execute(sc, opts)[0]
 
 
@@ -309,6 +329,7 @@ class RunOptions:
     start_in: float | None = None
     remote_timeout: float | None = None
     changes: bool = False
+    foxglove: int | None = None
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -322,18 +343,30 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
     run_dir = Path(opts.out) / run_id
     signals = Signals()
     main_thread = threading.current_thread() is threading.main_thread()
+    view = None
+    if opts.foxglove is not None:   # README, "Watching a run"
+        from agents.live_view import LiveView
+
+        try:
+            view = LiveView(sc.resolved(), opts.foxglove)
+        except RuntimeError as e:
+            err(f"error: --foxglove: cannot serve on 127.0.0.1:{opts.foxglove}: {str(e).split(': ', 1)[-1]}")
+            return EXIT_FAILED, run_dir
+        err(f"foxglove: live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)")
     if main_thread:
         signals.install()
     try:
         if opts.transport == "inproc":
-            return _run_inproc(sc, run_dir, signals, opts.clock), run_dir
-        return _run_zenoh(sc, opts, run_id, run_dir, signals), run_dir
+            return _run_inproc(sc, run_dir, signals, opts.clock, view), run_dir
+        return _run_zenoh(sc, opts, run_id, run_dir, signals, view), run_dir
     except Stopped as e:  # after the run was recorded (drawing, printing) or before it began
         err(f"{e}: stopped")
         return e.status, run_dir
     finally:
         if main_thread:
             signals.restore()
+        if view is not None:
+            view.close()
 
 
 def _setting(text: str) -> tuple[str, Any]:
@@ -393,7 +426,7 @@ def _run_setup(sc: Scenario) -> Any:
         return None
 
 
-def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "lockstep") -> int:
+def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "lockstep", view: Any = None) -> int:
     from agents.protocol import ProtocolContext
     from agents.runlog import RunLogWriter, setup_header, write_summary
     from dpmtl_core import freesim, sim
@@ -414,6 +447,8 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "loc
             writer.append_step(r)
         records.extend(step)
         progress.update(t + 1)
+        if view is not None:
+            view.step(t, step)
 
     start = time.perf_counter()
     stopped: Stopped | None = None
@@ -429,6 +464,8 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "loc
                     result = sim.simulate(sc, on_step=on_step, setup=setup)
             for ev in result.events:
                 writer.append_event(ev)
+                if view is not None:
+                    view.event(ev)
         except Stopped as e:
             stopped = e
         except Exception as e:  # keep what was recorded, then report the error
@@ -515,6 +552,7 @@ class _ZenohRun:
     failures: dict[int, int] = field(default_factory=dict)  # agent -> its non-zero exit status
     started_agents: bool = False
     start_at: float | None = None   # --clock wall: when step 0 is due (time.time())
+    view: Any = None   # --foxglove: the live view the recorder shows every step and event
 
     def wall(self, agent: int, here: bool = True) -> tuple[float, float, str] | None:
         """The free-running flags of ``agent`` (None in a lock-step run); a remote agent keeps its
@@ -577,7 +615,7 @@ class _ZenohRun:
                 self.rec = Recorder(self.sc, self.run_id, local, self.run_dir,
                                     on_step=lambda t, records: progress.update(t + 1),
                                     credentials=self.secure.recorder if self.secure else None,
-                                    setup=setup, clock=self.args.clock).start()
+                                    setup=setup, clock=self.args.clock, view=self.view).start()
         except (zenoh.ZError, ValueError, OSError) as e:
             from agents import zenoh_io
 
@@ -700,7 +738,7 @@ class _ZenohRun:
 
 
 def _run_zenoh(sc: Scenario, args: RunOptions, run_id: str, run_dir: Path,
-               signals: Signals) -> int:
+               signals: Signals, view: Any = None) -> int:
     """A run over Zenoh: the router, the recorder, the agents here and elsewhere, to the end."""
     try:
         import zenoh  # noqa: F401
@@ -724,7 +762,7 @@ def _run_zenoh(sc: Scenario, args: RunOptions, run_id: str, run_dir: Path,
             tmp.write_text(json.dumps(sc.resolved()), encoding="utf-8")
         scenario_arg = str(path)
 
-    run = _ZenohRun(sc, args, run_id, run_dir, signals)
+    run = _ZenohRun(sc, args, run_id, run_dir, signals, view=view)
     stopped: Stopped | None = None
     failure: str | None = None
     try:

@@ -40,6 +40,8 @@ from dpmtl_core.messages import StepRecord  # noqa: E402
 from dpmtl_core.metrics import trajectories  # noqa: E402
 
 PATHS = "paths.png"
+#: ``dpmtl report DIR --animate``: the paths as they are walked (:func:`draw_animation`).
+ANIMATION = "paths.gif"
 CONSENSUS = "consensus.png"
 CERTIFICATE = "certificate.png"
 #: Every file :func:`draw_all` writes, in order.
@@ -128,7 +130,7 @@ def _clip(poly: list[tuple[float, float]], a: Sequence[float], b: float) -> list
     return out
 
 
-def _region_polygon(spec: dict[str, Any], lim: float) -> list[tuple[float, float]]:
+def region_polygon(spec: dict[str, Any], lim: float) -> list[tuple[float, float]]:
     """The region (first two coordinates) clipped to the square |x|, |y| <= lim."""
     square = [(-lim, -lim), (lim, -lim), (lim, lim), (-lim, lim)]
     if "lo" in spec:
@@ -165,7 +167,7 @@ def _region_label(name: str, spec: dict[str, Any]) -> str:
     return f"{name}: {text} ≤ {_num(float(spec['b']))}"
 
 
-def _region_edges(spec: dict[str, Any], lim: float) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+def region_edges(spec: dict[str, Any], lim: float) -> list[tuple[tuple[float, float], tuple[float, float]]]:
     """The region's own boundary segments inside the square |x|, |y| <= lim (not the parts that
     lie on the square because a side is infinite or beyond the bound)."""
     if "lo" in spec:
@@ -195,23 +197,29 @@ def _region_edges(spec: dict[str, Any], lim: float) -> list[tuple[tuple[float, f
 
 # ------------------------------------------------------------------------------------ figures
 
-def _draw_scene(ax: Any, run: _Run, lim: float, scale: float = 1.0) -> list[Any]:
-    """Regions, bound, paths, start/end markers and the centroid on ``ax``; the region handles."""
-    s = run.tr["s"]
+def _draw_regions(ax: Any, run: _Run, lim: float) -> list[Any]:
+    """The scenario's regions and the bound on ``ax``; the regions' legend handles."""
     handles: list[Any] = []
     if run.dim >= 2:
         for k, (name, spec) in enumerate(run.scenario.get("regions", {}).items()):
-            poly = _region_polygon(spec, lim)
+            poly = region_polygon(spec, lim)
             if len(poly) < 3:
                 continue
             colour = _REGION_COLOURS[k % len(_REGION_COLOURS)]
             ax.add_patch(Polygon(poly, closed=True, facecolor=colour, alpha=0.10, edgecolor="none", zorder=1))
-            for p, q in _region_edges(spec, lim):
+            for p, q in region_edges(spec, lim):
                 ax.plot([p[0], q[0]], [p[1], q[1]], color=colour, linewidth=1.1, linestyle=(0, (4, 2)), zorder=2)
             handles.append(Patch(facecolor=colour, alpha=0.35, edgecolor=colour, label=_region_label(name, spec)))
     if run.bound:
         ax.add_patch(Polygon([(-lim, -lim), (lim, -lim), (lim, lim), (-lim, lim)], closed=True,
                              facecolor="none", edgecolor="0.3", linewidth=0.8, zorder=2))
+    return handles
+
+
+def _draw_scene(ax: Any, run: _Run, lim: float, scale: float = 1.0) -> list[Any]:
+    """Regions, bound, paths, start/end markers and the centroid on ``ax``; the region handles."""
+    s = run.tr["s"]
+    handles = _draw_regions(ax, run, lim)
     if run.steps and run.dim >= 2:
         for idx in range(run.n):
             c = _agent_colour(idx)
@@ -421,7 +429,69 @@ def draw_all(run_dir: str | os.PathLike[str]) -> list[Path]:
                 draw_certificate(run, run_dir / CERTIFICATE)]
 
 
-__all__ = ["CERTIFICATE", "CONSENSUS", "FILES", "PATHS", "draw_all"]
+def _limit(run: _Run) -> float:
+    s = run.tr["s"]
+    return run.bound if run.bound else (float(np.max(np.abs(s))) * 1.1 if s.size else 1.0)
+
+
+def draw_animation(run_dir: str | os.PathLike[str], frames: int = 40, dpi: int = 60, fps: int = 8) -> Path:
+    """``paths.gif`` in ``run_dir``: the agents (dots and their paths so far) and the true
+    centroid η moving through the regions, with each ζ_i as a disc whose half-axes are the error
+    bound ρ_d[t] of docs/theory.md §3 (the centre is agent i's estimate of η). ``frames`` steps, evenly spaced from the first to the last
+    whole step; a GIF (matplotlib's Pillow writer), small by default."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.patches import Ellipse
+
+    run_dir = Path(run_dir)
+    run = _Run(read_run(run_dir))
+    if run.steps == 0 or run.dim < 2:
+        raise ValueError("no whole step in the plane to animate")
+    s, eta, zeta = run.tr["s"][:, :, :2], run.tr["eta"][:, :2], run.tr["zeta"][:, :, :2]
+    rho = np.array([[r.rho[0], r.rho[1]] for r in run.by_agent[run.agents[0]]])
+    ks = np.unique(np.linspace(0, run.steps - 1, max(1, min(frames, run.steps))).round().astype(int))
+    lim = _limit(run)
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(5.0, 5.0))
+        _draw_regions(ax, run, lim)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_xlabel("d1 (state units)")
+        ax.set_ylabel("d2 (state units)")
+        paths, dots, discs = [], [], []
+        for idx, a in enumerate(run.agents):
+            c = _agent_colour(idx)
+            paths.append(ax.plot([], [], color=c, linewidth=1.2, zorder=4)[0])
+            dots.append(ax.plot([], [], marker="o", markersize=6, color=c, markeredgecolor="black", zorder=6,
+                                linestyle="none", label=f"agent {a}")[0])
+            discs.append(ax.add_patch(Ellipse((0, 0), 0, 0, facecolor=c, alpha=0.15, edgecolor=c, linewidth=0.8,
+                                              zorder=3)))
+        centroid = ax.plot([], [], zorder=5, **_CENTROID)[0]
+        centre = ax.plot([], [], marker="s", markersize=5, color="white", markeredgecolor="black", zorder=6,
+                         linestyle="none", label="centroid η")[0]
+        ax.plot([], [], marker="o", markersize=9, color="0.6", alpha=0.3, linestyle="none", label="ζ_i ± ρ")
+        ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+        title = ax.set_title("")
+
+        def frame(k: int) -> list[Any]:
+            for idx in range(run.n):
+                paths[idx].set_data(s[: k + 1, idx, 0], s[: k + 1, idx, 1])
+                dots[idx].set_data([s[k, idx, 0]], [s[k, idx, 1]])
+                discs[idx].set_center((zeta[k, idx, 0], zeta[k, idx, 1]))
+                discs[idx].width, discs[idx].height = 2 * rho[k, 0], 2 * rho[k, 1]
+            centroid.set_data(eta[: k + 1, 0], eta[: k + 1, 1])
+            centre.set_data([eta[k, 0]], [eta[k, 1]])
+            title.set_text(f"{run.name}, t = {int(run.t[k])}")
+            return [*paths, *dots, *discs, centroid, centre, title]
+
+        fig.tight_layout()
+        path = run_dir / ANIMATION
+        FuncAnimation(fig, frame, frames=list(ks), blit=False).save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+        plt.close(fig)
+    return path
+
+
+__all__ = ["ANIMATION", "CERTIFICATE", "CONSENSUS", "FILES", "PATHS", "draw_all", "draw_animation"]
 
 
 # -- the figures of dpmtl audit and dpmtl sweep ---------------------------------------------

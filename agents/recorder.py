@@ -71,7 +71,8 @@ class Recorder:
     run's setup to serve (and to describe in the run log's header); :meth:`Setup.of` the
     scenario when not given. ``clock``: the run's (``"wall"``: free-running agents, whose summary
     has the ``async`` section; an agent that is gone and comes back, restarted with ``--rejoin``,
-    is recorded again).
+    is recorded again). ``view``: a live view (:class:`agents.live_view.LiveView`, ``--foxglove``)
+    shown every completed step and every event; its methods only enqueue, so the worker stays cheap.
     """
 
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
@@ -80,8 +81,9 @@ class Recorder:
                  lease_ms: int = zenoh_io.DEFAULT_LEASE_MS, config: str | os.PathLike[str] | None = None,
                  credentials: str | os.PathLike[str] | None = None,
                  grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None,
-                 clock: str = "lockstep") -> None:
+                 clock: str = "lockstep", view: Any = None) -> None:
         self.scenario = scenario
+        self.view = view
         self.clock = clock
         self.setup = setup
         self.run_id = P.validate_run_id(run_id)
@@ -315,6 +317,8 @@ class Recorder:
                      item.agent, item.t, item.detail)
         elif item.kind == "infeasible":   # why that fallback: the predicates that cannot hold
             log.info("recorder of run %s: %s", self.run_id, item.detail.get("message"))
+        if self.view is not None:
+            self.view.event(item)
         if self.on_event is not None:
             try:
                 self.on_event(item)
@@ -367,6 +371,8 @@ class Recorder:
                 if not over or all(r is None for r in present):
                     break
                 self._steps_done = t + 1
+            if self.view is not None:
+                self.view.step(t, [r for r in present if r is not None])
             if self.on_step is not None:
                 try:
                     self.on_step(t, [r for r in present if r is not None])

@@ -377,6 +377,9 @@ def report(argv: Sequence[str]) -> int:
         description="Print the results table of a recorded run and redraw its plots, from its run "
                     "log only (a log cut by a crash is read up to its last whole record).")
     parser.add_argument("run_dir", metavar="DIR", type=Path, help="a run directory (runs/<run-id>/)")
+    parser.add_argument("--animate", action="store_true",
+                        help="also write paths.gif: the agents, the centroid and each zeta_i with rho moving "
+                             "through the regions")
     args = parser.parse_args(argv)
     from agents.runlog import LOG_FILE, RunLogError, read_run
 
@@ -391,4 +394,12 @@ def report(argv: Sequence[str]) -> int:
     except (RunLogError, OSError) as e:
         err(f"cannot read the run log: {e}")
         return EXIT_FAILED
-    return finish(run_dir)
+    status = finish(run_dir)
+    if args.animate:
+        from agents.plots import draw_animation
+
+        try:
+            print(f"animation: {draw_animation(run_dir).name}")
+        except ValueError as e:
+            err(f"no animation: {e}")
+    return status

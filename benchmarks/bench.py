@@ -135,6 +135,8 @@ class Sizes:
     # the cost of gossip rounds over Zenoh: the case study's steps at each R (matching rounds)
     rounds: tuple[int, ...] = (1, 4, 16)
     rounds_steps: int = 3
+    # the live view and the MCAP export: (steps over Zenoh, pairs without/with the view, steps exported)
+    view: tuple[int, int, int] = (5, 1, 5)
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).
@@ -148,7 +150,7 @@ FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), s
                     ("grid", 4, None), ("grid", 8, 2), ("grid", 16, None), ("grid", 32, 4)),
              scale_steps=50, run_timeout_s=3600.0, launch_steps=500, startup_repeats=5, gossip_grid=(8, 8),
              gossip_repeats=3, tightness=(("case_study", 60, 8, 8), ("ring8", 50, 4, 2), ("grid32", 50, 2, 1)),
-             rounds_steps=100)
+             rounds_steps=100, view=(100, 3, 500))
 
 #: The agents' barrier time-out in the bench runs: 32 processes starting on two cores take longer
 #: than the default 30 s to all be up.
@@ -449,10 +451,10 @@ class _MemorySampler(threading.Thread):
 
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
-                   strategy: str = "lp-first") -> dict[str, Any]:
-    """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
-    (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
-    memory and exit statuses."""
+                   strategy: str = "lp-first", view: Any = None) -> dict[str, Any]:
+    """One run of ``sc`` over Zenoh: an embedded router, the recorder here (showing the run on
+    ``view``, a live view, if given), one process per agent (the launcher's command line and
+    :class:`agents.supervise.Children`). Returns timings, records, summary, memory and exit statuses."""
     from agents import zenoh_io
     from agents.recorder import Recorder
 
@@ -464,7 +466,7 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
     finished = False
     try:
         rec = Recorder(sc, run_id, endpoint, workdir / run_id,
-                       on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
+                       on_step=lambda t, records: ends.__setitem__(t, time.perf_counter()), view=view).start()
         start = time.perf_counter()
         for a in sc.agents:
             cmd = agent_command(a.id, scenario_arg, run_id, endpoint, sc.steps, sc.seed) + ["--strategy", strategy]
@@ -810,6 +812,10 @@ def table(res: dict[str, Any]) -> list[str]:
                        [[r["rounds"], r["steps"], r["exchanges_per_step"], r["messages_per_step"],
                          r["zenoh_ms_per_step"], r["records_identical"], r.get("certified_from_step", "never")]
                         for r in res["rounds"]])
+    if res.get("live_view"):
+        from benchmarks.bench_live_view import lines as live_lines
+
+        lines += ["", "7. The live view and the MCAP export"] + live_lines(res["live_view"])
     return lines
 
 
@@ -888,6 +894,10 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     with StdoutToStderr():
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
+    _log("live view and MCAP export")
+    from benchmarks import bench_live_view
+
+    live = bench_live_view.section(*sizes.view, workdir)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -895,7 +905,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
                     "platform": platform.platform(), "versions": _versions()},
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
-        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds,
+        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "live_view": live,
         "wall_s": time.perf_counter() - start,
     }
 

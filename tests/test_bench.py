@@ -113,8 +113,12 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
     for heading in ("1. Diff-MILP", "1b. The solve strategies", "2. Against the cvxpy baseline",
                     "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh", "5. Certificate tightness",
-                    "6. Gossip rounds over Zenoh"):
+                    "6. Gossip rounds over Zenoh", "7. The live view and the MCAP export"):
         assert heading in stdout
+    view, mcap = res["live_view"]["view"], res["live_view"]["mcap"]
+    assert view["steps"] == bench.QUICK.view[0] and len(view["ratios"]) == bench.QUICK.view[1]
+    assert min(view["messages_received"]) >= view["steps"] * (3 * 4 + 4)   # every step's channels reached the client
+    assert mcap["steps"] == bench.QUICK.view[2] and mcap["mcap_ros2_bytes_per_1000"] > mcap["mcap_bytes_per_1000"] > 0
 
 
 @pytest.mark.core
