@@ -348,7 +348,9 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
         from agents.live_view import LiveView
 
         try:
-            view = LiveView(sc.resolved(), opts.foxglove)
+            # the in-process simulator holds every agent's plan: the view shows them there
+            plans = opts.transport == "inproc" and opts.clock == "lockstep"
+            view = LiveView(sc.resolved(), opts.foxglove, plans=plans)
         except RuntimeError as e:
             err(f"error: --foxglove: cannot serve on 127.0.0.1:{opts.foxglove}: {str(e).split(': ', 1)[-1]}")
             return EXIT_FAILED, run_dir
@@ -461,7 +463,8 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "loc
                 if clock == "virtual":
                     result = freesim.simulate_free(sc, on_step=on_step, setup=setup)
                 else:
-                    result = sim.simulate(sc, on_step=on_step, setup=setup)
+                    result = sim.simulate(sc, on_step=on_step, setup=setup, on_core=None if view is None else
+                                          lambda core: view.plan(core.id, core.plan.states))
             for ev in result.events:
                 writer.append_event(ev)
                 if view is not None:

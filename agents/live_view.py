@@ -13,11 +13,14 @@ Channels, in the plane of the first two coordinates (frame ``world``, z = 0):
 * ``/events``: the run's events as ``foxglove.Log``;
 * ``/regions``: the scenario's regions and the bound as a ``SceneUpdate`` of line primitives;
 * ``/scene``: a ``SceneUpdate`` per step: per agent ỹ_i (small sphere), ζ_i with ρ as a disc, the
-  true position and the last :data:`TRAIL` steps of its true path, and the true centroid.
+  true position and the last :data:`TRAIL` steps of its true path, and the true centroid;
+* ``/agent/<i>/plan``: in the in-process simulation only, the agent's planned path, the planned
+  true states of its MILP from s_i[t] on (JSON ``{t, states}``; also a thin line in ``/scene``).
 
 The view holds what the recorder holds and nothing more: the step records of the evaluation
 stream (true states included, as in the run log) and the events. An agent's MILP plan never leaves
-its process (README, "The privacy boundary"), so no channel carries it. With ``ros2``, each agent's
+its process (README, "The privacy boundary"), so over Zenoh no channel carries it; the in-process
+simulator runs every agent in the launcher's process, which has the plans. With ``ros2``, each agent's
 DP output and ζ_i are also written as ``geometry_msgs/msg/PointStamped`` (CDR, ``ros2msg`` schema)
 on ``/dpmtl/agent_<i>/output`` and ``/dpmtl/agent_<i>/zeta`` (ROS 2 names may not start a token
 with a digit).
@@ -81,6 +84,8 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
              "estimate": _vec("own estimate z_i"), "rho": _vec("error bound per coordinate")},
     "state": {"t": {"type": "integer"}, "s": _vec("true state"), "u": _vec("applied input")},
     "centroid": {"t": {"type": "integer"}, "eta": _vec("true centroid")},
+    "plan": {"t": {"type": "integer"}, "states": {"type": "array", "items": _vec("planned true state"),
+                                                  "description": "s_i[t], s_i[t+1], ... as planned"}},
     "certificate": {"t": {"type": "integer"}, "all_certified": {"type": "boolean"},
                     "agents": {"type": "array", "items": {"type": "object", "properties": {
                         "agent": {"type": "integer"}, "certified": {"type": "boolean"},
@@ -116,9 +121,10 @@ def region_segments(scenario: dict[str, Any]) -> list[tuple[str, list[tuple[tupl
 class Channels:
     """The run's channels in one foxglove ``Context`` (a live server's or an MCAP file's), and
     what to log on them for the scenario, a step and an event. ``ros2``: the PointStamped
-    channels too (needs rosbags). Not thread-safe: one thread logs."""
+    channels too (needs rosbags); ``plans``: the planned paths' channels too. Not thread-safe:
+    one thread logs."""
 
-    def __init__(self, scenario: dict[str, Any], context: Any, *, ros2: bool = False) -> None:
+    def __init__(self, scenario: dict[str, Any], context: Any, *, ros2: bool = False, plans: bool = False) -> None:
         fox = require("foxglove", "viz", "the Foxglove view")
         from foxglove import channels as fc
 
@@ -127,7 +133,9 @@ class Channels:
         self.dim = int(scenario.get("environment", {}).get("dim", 2))
         self._scale = (float(scenario.get("environment", {}).get("bound", 0.0)) or 100.0) / 100.0
         ch = lambda topic, name: fox.Channel(topic, schema=_json_schema(name), context=context)  # noqa: E731
-        self._agent = {i: {k: ch(f"/agent/{i}/{k}", k) for k in ("output", "zeta", "state")} for i in self.agents}
+        kinds = ("output", "zeta", "state") + (("plan",) if plans else ())
+        self._agent = {i: {k: ch(f"/agent/{i}/{k}", k) for k in kinds} for i in self.agents}
+        self._plans: dict[int, list[list[float]]] = {}
         self._centroid = ch("/centroid", "centroid")
         self._certificate = ch("/certificate", "certificate")
         self._events = fc.LogChannel("/events", context=context)
@@ -144,6 +152,10 @@ class Channels:
         """The regions on ``/regions`` (a live view logs them again for late subscribers)."""
         self._regions.log(self._region_update, log_time=log_time)
 
+    def plan(self, agent: int, states: Sequence[Sequence[float]]) -> None:
+        """Agent ``agent``'s planned true states of the coming step (shown with that step)."""
+        self._plans[agent] = [[float(v) for v in row] for row in states]
+
     def step(self, t: int, records: Sequence[StepRecord], log_time: int) -> None:
         """Everything of step ``t`` (``records``: the step's records, one per agent present)."""
         rec = sorted(records, key=lambda r: r.agent)
@@ -155,6 +167,8 @@ class Channels:
             chans["zeta"].log({"t": t, "zeta": list(r.zeta), "estimate": list(r.estimate), "rho": list(r.rho)},
                               log_time=log_time)
             chans["state"].log({"t": t, "s": list(r.s), "u": list(r.u)}, log_time=log_time)
+            if r.agent in self._plans and "plan" in chans:
+                chans["plan"].log({"t": t, "states": self._plans[r.agent]}, log_time=log_time)
             if self._ros2 is not None:
                 self._ros2.step(r, log_time)
         if rec and len(rec) == len(self.agents):
@@ -218,8 +232,11 @@ class Channels:
                 cylinders=[m.CylinderPrimitive(pose=_pose(m, r.zeta[0], r.zeta[1]),
                                                size=m.Vector3(x=2 * r.rho[0], y=2 * r.rho[1], z=0.01 * size),
                                                bottom_scale=1.0, top_scale=1.0, color=_colour(m, c, 0.15))],
-                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
-                                       points=trail, color=_colour(m, c, 1.0))] if len(trail) > 1 else [],
+                lines=([m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
+                                        points=trail, color=_colour(m, c, 1.0))] if len(trail) > 1 else [])
+                + ([m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, thickness=1.0, scale_invariant=True,
+                                    points=[m.Point3(x=p[0], y=p[1], z=0.0) for p in self._plans.pop(r.agent)],
+                                    color=_colour(m, c, 0.5))] if r.agent in self._plans else []),
                 texts=[m.TextPrimitive(pose=_pose(m, r.s[0], r.s[1]), billboard=True, font_size=12.0,
                                        scale_invariant=True, color=_colour(m, c, 1.0), text=str(r.agent))]))
         if eta is not None:
@@ -281,7 +298,7 @@ class LiveView:
     """
 
     def __init__(self, scenario: dict[str, Any], port: int = DEFAULT_PORT, host: str = "127.0.0.1",
-                 name: str = "dpmtl") -> None:
+                 name: str = "dpmtl", plans: bool = False) -> None:
         fox = require("foxglove", "viz", "--foxglove")
         view = self
         self.subscribed = threading.Event()
@@ -293,7 +310,7 @@ class LiveView:
         sc = scenario.get("scenario", {}).get("name", "run")
         self._opening = f"live view of {sc}: {len(scenario.get('agents', []))} agents"
         self._context = fox.Context()
-        self._channels = Channels(scenario, self._context)
+        self._channels = Channels(scenario, self._context, plans=plans)
         self._server = fox.start_server(name=name, host=host, port=port, context=self._context,
                                         server_listener=_Listener())
         self.port = int(self._server.port)
@@ -305,6 +322,11 @@ class LiveView:
     def step(self, t: int, records: Sequence[StepRecord]) -> None:
         """Show step ``t`` (enqueued with the time it came)."""
         self._inbox.put(("step", time.time_ns(), t, list(records)))
+
+    def plan(self, agent: int, states: Any) -> None:
+        """Show ``agent``'s planned true states (an array, a row per time) with its next step
+        (a view made with ``plans``: the in-process simulation, whose process has them)."""
+        self._inbox.put(("plan", agent, [list(map(float, row)) for row in states]))
 
     def event(self, ev: Event) -> None:
         """Show event ``ev`` on ``/events``."""
@@ -326,6 +348,8 @@ class LiveView:
                 if item[0] == "step":
                     ch.regions(item[1])
                     ch.step(item[2], item[3], item[1])
+                elif item[0] == "plan":
+                    ch.plan(item[1], item[2])
                 else:
                     ch.event(item[2], item[1])
             except Exception:   # a message the view cannot show must not stop the run

@@ -39,20 +39,22 @@ def topics(ros2: bool = False) -> set[str]:
 class Run(NamedTuple):
     run_dir: Path
     records: list
+    plans: dict   # (t, agent) -> the planned true states of that step
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     """A short run of the case study in process, its run log written as the launcher writes it."""
     sc = scenario.load("case_study", steps=STEPS)
-    result = sim.simulate(sc)
+    plans = {}
+    result = sim.simulate(sc, on_core=lambda core: plans.__setitem__((core.t, core.id), core.plan.states.copy()))
     run_dir = tmp_path_factory.mktemp("runs") / "run"
     writer = RunLogWriter(run_dir, ctx=ProtocolContext.for_scenario(sc), seed=sc.seed, scenario=sc.resolved(),
                           noise=sc.noise, transport="inproc")
     for r in result.records:
         writer.append_step(r)
     writer.close()
-    return Run(run_dir, result.records)
+    return Run(run_dir, result.records, plans)
 
 
 def read_mcap(path) -> dict[str, list]:
@@ -225,3 +227,29 @@ def test_report_animate_writes_a_gif_of_the_run(run, capsys):
             gif.seek(k)
             frames.append(gif.convert("RGB"))
     assert all(ImageChops.difference(a, b).getbbox() is not None for a, b in zip(frames, frames[1:]))  # it moves
+
+
+@pytest.mark.core
+def test_the_in_process_simulation_shows_each_agents_planned_path(run, tmp_path):
+    """Only the in-process simulator's process holds the plans (``plans=True``): the channel
+    ``/agent/<i>/plan`` carries agent i's planned true states of step t, from s_i[t] on, whose
+    next state is the one the agent then reached."""
+    import foxglove
+
+    context, out = foxglove.Context(), tmp_path / "plans.mcap"
+    by = {(r.t, r.agent): r for r in run.records}
+    with foxglove.open_mcap(out, context=context):
+        ch = live_view.Channels(scenario.load("case_study", steps=STEPS).resolved(), context, plans=True)
+        for t in range(STEPS):
+            for i in AGENTS:
+                ch.plan(i, run.plans[t, i])
+            ch.step(t, [by[t, i] for i in AGENTS], t)
+    got = read_mcap(out)
+    assert set(got) == topics() - {"/events", "/regions"} | {f"/agent/{i}/plan" for i in AGENTS}
+    for i in AGENTS:
+        plans = [json.loads(m[3]) for m in got[f"/agent/{i}/plan"]]
+        assert [p["t"] for p in plans] == list(range(STEPS))
+        assert all(len(p["states"]) == len(run.plans[p["t"], i]) > 2 for p in plans)
+        assert [tuple(p["states"][0]) for p in plans] == [by[t, i].s for t in range(STEPS)]
+        reached = [v for t in range(1, STEPS) for v in by[t, i].s]
+        assert [v for p in plans[:-1] for v in p["states"][1]] == pytest.approx(reached, abs=1e-9)

@@ -39,7 +39,7 @@ def test_choices_come_from_their_declarations():
     audit_options = _options(audit._parser())
     assert tuple(audit_options["--mechanism"].choices) == scenario.choices("privacy.mechanism") == ("classic", "analytic")
     assert tuple(audit_options["--consensus-input"].choices) == scenario.choices("estimator.consensus_input")
-    assert export.FORMATS == ("csv", "parquet")
+    assert export.FORMATS == ("csv", "parquet", "mcap")
 
 
 def test_a_scenario_keys_choices_are_its_declarations():
