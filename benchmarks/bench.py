@@ -90,6 +90,7 @@ import os
 import platform
 import secrets
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -697,6 +698,78 @@ def tightness_section(sizes: Sizes) -> dict[str, Any]:
             "rows": rows}
 
 
+# ------------------------------------------------------------------------------ the live view
+
+def live_view_cost(steps: int, pairs: int, workdir: Path, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Per-step wall of the case study over Zenoh without and with the live view (and a client
+    subscribed to every channel), ``pairs`` times one after the other; the ratio with / without."""
+    from agents.live_view import LiveView
+    from benchmarks.foxglove_client import FoxgloveClient
+    from dpmtl_core import scenario
+
+    sc = scenario.load("case_study", steps=steps)
+    without, with_view, received = [], [], []
+    for _ in range(pairs):
+        plain = run_over_zenoh(sc, "case_study", workdir, timeout_s)
+        view = LiveView(sc.resolved(), port=0)
+        client = FoxgloveClient(view.url)
+        client.subscribe()
+        view.subscribed.wait(10.0)
+        try:
+            watched = run_over_zenoh(sc, "case_study", workdir, timeout_s, view=view)
+            client.wait_for(lambda ms: sum(m.topic == "/certificate" for m in ms) >= steps, 30.0)
+            received.append(len(client.messages))
+        finally:
+            client.close()
+            view.close()
+        for r in (plain, watched):
+            if not r["finished"]:
+                raise RuntimeError(f"the case study over Zenoh did not finish: {r['codes']}")
+        without.append(_per_step_s(plain["step_ends"]) * 1e3)
+        with_view.append(_per_step_s(watched["step_ends"]) * 1e3)
+    ratios = [w / p for w, p in zip(with_view, without)]
+    return {"steps": steps, "pairs": pairs, "ms_per_step_without": without, "ms_per_step_with": with_view,
+            "ratio_median": statistics.median(ratios), "ratios": ratios, "messages_received": received}
+
+
+def mcap_size(steps: int, workdir: Path) -> dict[str, Any]:
+    """MCAP bytes per 1,000 steps of the case study, with and without ``--ros2``, and the run log's."""
+    from agents.live_view import write_mcap
+    from agents.runlog import LOG_FILE
+    import agents
+
+    with StdoutToStderr():
+        result = agents.run("case_study", transport="inproc", steps=steps, out=workdir / "mcap-run")
+    out: dict[str, Any] = {"steps": steps, "log_bytes_per_1000": (result.run_dir / LOG_FILE).stat().st_size * 1000 / steps}
+    for ros2 in (False, True):
+        path = workdir / f"run{'-ros2' if ros2 else ''}.mcap"
+        start = time.perf_counter()
+        write_mcap(result.run_dir, path, ros2=ros2)
+        key = "mcap_ros2" if ros2 else "mcap"
+        out[f"{key}_s"] = time.perf_counter() - start
+        out[f"{key}_bytes_per_1000"] = path.stat().st_size * 1000 / steps
+    return out
+
+
+def live_view_section(view_steps: int, pairs: int, mcap_steps: int, workdir: Path) -> dict[str, Any]:
+    """Section ``live_view``: what ``--foxglove`` costs per step over Zenoh (``view_steps`` steps,
+    ``pairs`` runs without and with the view, one after the other), and the MCAP export's bytes
+    per 1,000 steps of the case study (``mcap_steps`` steps, in process)."""
+    return {"view": live_view_cost(view_steps, pairs, workdir), "mcap": mcap_size(mcap_steps, workdir)}
+
+
+def live_view_lines(res: dict[str, Any]) -> list[str]:
+    """The printed rows of :func:`live_view_section`'s result."""
+    v, m = res["view"], res["mcap"]
+    return [f"live view (--foxglove, a client subscribed to every channel), the case study over Zenoh, "
+            f"{v['steps']} steps x {v['pairs']} pairs: "
+            f"{statistics.median(v['ms_per_step_without']):.1f} ms/step without, "
+            f"{statistics.median(v['ms_per_step_with']):.1f} ms/step with, ratio {v['ratio_median']:.3f}",
+            f"MCAP export of the case study ({m['steps']} steps), bytes per 1,000 steps: "
+            f"{m['mcap_bytes_per_1000'] / 1e6:.2f} MB, with --ros2 {m['mcap_ros2_bytes_per_1000'] / 1e6:.2f} MB "
+            f"(run log {m['log_bytes_per_1000'] / 1e6:.2f} MB)"]
+
+
 # ------------------------------------------------------------------------------------ table
 
 def _fmt(x: Any) -> str:
@@ -813,9 +886,7 @@ def table(res: dict[str, Any]) -> list[str]:
                          r["zenoh_ms_per_step"], r["records_identical"], r.get("certified_from_step", "never")]
                         for r in res["rounds"]])
     if res.get("live_view"):
-        from benchmarks.bench_live_view import lines as live_lines
-
-        lines += ["", "7. The live view and the MCAP export"] + live_lines(res["live_view"])
+        lines += ["", "7. The live view and the MCAP export"] + live_view_lines(res["live_view"])
     return lines
 
 
@@ -895,9 +966,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
     _log("live view and MCAP export")
-    from benchmarks import bench_live_view
-
-    live = bench_live_view.section(*sizes.view, workdir)
+    live = live_view_section(*sizes.view, workdir)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),

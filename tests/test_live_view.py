@@ -19,7 +19,7 @@ from agents.protocol import ProtocolContext
 from agents.runlog import RunLogWriter
 from agents.exits import EXIT_OK, EXIT_USAGE
 from agents.recorder import Recorder
-from benchmarks.bench_live_view import FoxgloveClient
+from benchmarks.foxglove_client import FoxgloveClient
 from dpmtl_core import scenario, sim
 from tests.support import ROOT, RUN_TIMEOUT_S
 
