@@ -294,14 +294,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         unknown = sorted(args.spawn - {a.id for a in sc.agents})
         if unknown:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
-    if args.foxglove is not None:
-        from agents.live_view import MissingExtra, require
-
-        try:
-            require("foxglove", "viz", "--foxglove")
-        except MissingExtra as e:
-            err(f"error: {e}")
-            return EXIT_USAGE
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
                       start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
@@ -344,13 +336,16 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
     signals = Signals()
     main_thread = threading.current_thread() is threading.main_thread()
     view = None
-    if opts.foxglove is not None:   # README, "Watching a run"
-        from agents.live_view import LiveView
+    if opts.foxglove is not None:   # before anything starts (README, "Watching a run")
+        from agents.live_view import LiveView, MissingExtra
 
         try:
             # the in-process simulator holds every agent's plan: the view shows them there
             plans = opts.transport == "inproc" and opts.clock == "lockstep"
             view = LiveView(sc.resolved(), opts.foxglove, plans=plans)
+        except MissingExtra as e:
+            err(f"error: {e}")
+            return EXIT_USAGE, run_dir
         except RuntimeError as e:
             err(f"error: --foxglove: cannot serve on 127.0.0.1:{opts.foxglove}: {str(e).split(': ', 1)[-1]}")
             return EXIT_FAILED, run_dir
