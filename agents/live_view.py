@@ -307,8 +307,6 @@ class LiveView:
             def on_subscribe(self, client: Any, channel: Any) -> None:
                 view.subscribed.set()
 
-        sc = scenario.get("scenario", {}).get("name", "run")
-        self._opening = f"live view of {sc}: {len(scenario.get('agents', []))} agents"
         self._context = fox.Context()
         self._channels = Channels(scenario, self._context, plans=plans)
         self._server = fox.start_server(name=name, host=host, port=port, context=self._context,
@@ -340,9 +338,7 @@ class LiveView:
 
     def _work(self) -> None:
         ch = self._channels
-        now = time.time_ns()
-        ch.regions(now)
-        ch.note(self._opening, now)
+        ch.regions(time.time_ns())
         while (item := self._inbox.get()) is not None:
             try:
                 if item[0] == "step":
