@@ -72,7 +72,8 @@ class Recorder:
     scenario when not given. ``clock``: the run's (``"wall"``: free-running agents, whose summary
     has the ``async`` section; an agent that is gone and comes back, restarted with ``--rejoin``,
     is recorded again). ``connect_timeout``: how long (s) :meth:`start` retries a router that does
-    not answer yet (0: one attempt); ``connect_stop()`` True ends the retries (a signal came).
+    not answer yet (0: one attempt); ``connect_stop()`` True ends the retries (a signal came). ``view``: a live view (:class:`agents.live_view.LiveView`, ``--foxglove``)
+    shown every completed step and every event; its methods only enqueue, so the worker stays cheap.
     """
 
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
@@ -82,8 +83,9 @@ class Recorder:
                  credentials: str | os.PathLike[str] | None = None,
                  grace_s: float = DEFAULT_GRACE_S, fsync: bool = False, setup: Setup | None = None,
                  clock: str = "lockstep", connect_timeout: float = 0.0,
-                 connect_stop: Callable[[], bool] | None = None) -> None:
+                 connect_stop: Callable[[], bool] | None = None, view: Any = None) -> None:
         self.scenario = scenario
+        self.view = view
         self.clock = clock
         self.setup = setup
         self.run_id = P.validate_run_id(run_id)
@@ -326,6 +328,8 @@ class Recorder:
                      item.agent, item.t, item.detail)
         elif item.kind == "infeasible":   # why that fallback: the predicates that cannot hold
             log.info("recorder of run %s: %s", self.run_id, item.detail.get("message"))
+        if self.view is not None:
+            self.view.event(item)
         if self.on_event is not None:
             try:
                 self.on_event(item)
@@ -378,6 +382,8 @@ class Recorder:
                 if not over or all(r is None for r in present):
                     break
                 self._steps_done = t + 1
+            if self.view is not None:
+                self.view.step(t, [r for r in present if r is not None])
             if self.on_step is not None:
                 try:
                     self.on_step(t, [r for r in present if r is not None])

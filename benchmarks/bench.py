@@ -98,6 +98,7 @@ import os
 import platform
 import secrets
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -145,6 +146,8 @@ class Sizes:
     rounds_steps: int = 3
     # a swarm over a router mesh against one router: (agents, routers, steps)
     mesh: tuple[int, int, int] = (48, 3, 6)
+    # the live view and the MCAP export: (steps over Zenoh, pairs without/with the view, steps exported)
+    view: tuple[int, int, int] = (5, 1, 5)
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).
@@ -159,7 +162,7 @@ FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), s
                     ("grid", 4, None), ("grid", 8, 2), ("grid", 16, None), ("grid", 32, 4)),
              scale_steps=50, run_timeout_s=3600.0, launch_steps=500, startup_repeats=5, gossip_grid=(8, 8),
              gossip_repeats=3, tightness=(("case_study", 60, 8, 8), ("ring8", 50, 4, 2), ("grid32", 50, 2, 1)),
-             rounds_steps=100)
+             rounds_steps=100, view=(100, 3, 500))
 
 #: The agents' barrier time-out in the bench runs: 32 processes starting on two cores take longer
 #: than the default 30 s to all be up.
@@ -459,10 +462,10 @@ class _MemorySampler(threading.Thread):
 
 
 def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
-                   strategy: str = "lp-first", routers: int = 1) -> dict[str, Any]:
-    """One run of ``sc`` over Zenoh: an embedded router, the recorder here, one process per agent
-    (the launcher's command line and :class:`agents.supervise.Children`). Returns timings, records, summary,
-    memory and exit statuses. ``routers`` > 1: a mesh of that many routers on loopback ports, each
+                   strategy: str = "lp-first", routers: int = 1, view: Any = None) -> dict[str, Any]:
+    """One run of ``sc`` over Zenoh: an embedded router, the recorder here (showing the run on
+    ``view``, a live view, if given), one process per agent (the launcher's command line and
+    :class:`agents.supervise.Children`). Returns timings, records, summary, memory and exit statuses. ``routers`` > 1: a mesh of that many routers on loopback ports, each
     connected to every other (as ``launch.py --hosts`` makes them), agent i a client of router
     (i − 1) mod ``routers``, the recorder of the first."""
     from agents import zenoh_io
@@ -480,7 +483,7 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
     finished = False
     try:
         rec = Recorder(sc, run_id, endpoint, workdir / run_id,
-                       on_step=lambda t, records: ends.__setitem__(t, time.perf_counter())).start()
+                       on_step=lambda t, records: ends.__setitem__(t, time.perf_counter()), view=view).start()
         start = time.perf_counter()
         for a in sc.agents:
             cmd = agent_command(a.id, scenario_arg, run_id, endpoints[(a.id - 1) % len(endpoints)], sc.steps,
@@ -750,6 +753,78 @@ def tightness_section(sizes: Sizes) -> dict[str, Any]:
             "rows": rows}
 
 
+# ------------------------------------------------------------------------------ the live view
+
+def live_view_cost(steps: int, pairs: int, workdir: Path, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Per-step wall of the case study over Zenoh without and with the live view (and a client
+    subscribed to every channel), ``pairs`` times one after the other; the ratio with / without."""
+    from agents.live_view import LiveView
+    from benchmarks.foxglove_client import FoxgloveClient
+    from dpmtl_core import scenario
+
+    sc = scenario.load("case_study", steps=steps)
+    without, with_view, received = [], [], []
+    for _ in range(pairs):
+        plain = run_over_zenoh(sc, "case_study", workdir, timeout_s)
+        view = LiveView(sc.resolved(), port=0)
+        client = FoxgloveClient(view.url)
+        client.subscribe()
+        view.subscribed.wait(10.0)
+        try:
+            watched = run_over_zenoh(sc, "case_study", workdir, timeout_s, view=view)
+            client.wait_for(lambda ms: sum(m.topic == "/certificate" for m in ms) >= steps, 30.0)
+            received.append(len(client.messages))
+        finally:
+            client.close()
+            view.close()
+        for r in (plain, watched):
+            if not r["finished"]:
+                raise RuntimeError(f"the case study over Zenoh did not finish: {r['codes']}")
+        without.append(_per_step_s(plain["step_ends"]) * 1e3)
+        with_view.append(_per_step_s(watched["step_ends"]) * 1e3)
+    ratios = [w / p for w, p in zip(with_view, without)]
+    return {"steps": steps, "pairs": pairs, "ms_per_step_without": without, "ms_per_step_with": with_view,
+            "ratio_median": statistics.median(ratios), "ratios": ratios, "messages_received": received}
+
+
+def mcap_size(steps: int, workdir: Path) -> dict[str, Any]:
+    """MCAP bytes per 1,000 steps of the case study, with and without ``--ros2``, and the run log's."""
+    from agents.live_view import write_mcap
+    from agents.runlog import LOG_FILE
+    import agents
+
+    with StdoutToStderr():
+        result = agents.run("case_study", transport="inproc", steps=steps, out=workdir / "mcap-run")
+    out: dict[str, Any] = {"steps": steps, "log_bytes_per_1000": (result.run_dir / LOG_FILE).stat().st_size * 1000 / steps}
+    for ros2 in (False, True):
+        path = workdir / f"run{'-ros2' if ros2 else ''}.mcap"
+        start = time.perf_counter()
+        write_mcap(result.run_dir, path, ros2=ros2)
+        key = "mcap_ros2" if ros2 else "mcap"
+        out[f"{key}_s"] = time.perf_counter() - start
+        out[f"{key}_bytes_per_1000"] = path.stat().st_size * 1000 / steps
+    return out
+
+
+def live_view_section(view_steps: int, pairs: int, mcap_steps: int, workdir: Path) -> dict[str, Any]:
+    """Section ``live_view``: what ``--foxglove`` costs per step over Zenoh (``view_steps`` steps,
+    ``pairs`` runs without and with the view, one after the other), and the MCAP export's bytes
+    per 1,000 steps of the case study (``mcap_steps`` steps, in process)."""
+    return {"view": live_view_cost(view_steps, pairs, workdir), "mcap": mcap_size(mcap_steps, workdir)}
+
+
+def live_view_lines(res: dict[str, Any]) -> list[str]:
+    """The printed rows of :func:`live_view_section`'s result."""
+    v, m = res["view"], res["mcap"]
+    return [f"live view (--foxglove, a client subscribed to every channel), the case study over Zenoh, "
+            f"{v['steps']} steps x {v['pairs']} pairs: "
+            f"{statistics.median(v['ms_per_step_without']):.1f} ms/step without, "
+            f"{statistics.median(v['ms_per_step_with']):.1f} ms/step with, ratio {v['ratio_median']:.3f}",
+            f"MCAP export of the case study ({m['steps']} steps), bytes per 1,000 steps: "
+            f"{m['mcap_bytes_per_1000'] / 1e6:.2f} MB, with --ros2 {m['mcap_ros2_bytes_per_1000'] / 1e6:.2f} MB "
+            f"(run log {m['log_bytes_per_1000'] / 1e6:.2f} MB)"]
+
+
 # ------------------------------------------------------------------------------------ table
 
 def _fmt(x: Any) -> str:
@@ -867,6 +942,8 @@ def table(res: dict[str, Any]) -> list[str]:
                         for r in res["rounds"]])
     if res.get("mesh"):
         lines += ["", "7. A router mesh: " + mesh_lines(res["mesh"])[0]] + mesh_lines(res["mesh"])[1:]
+    if res.get("live_view"):
+        lines += ["", "8. The live view and the MCAP export"] + live_view_lines(res["live_view"])
     return lines
 
 
@@ -946,6 +1023,8 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
     mesh = mesh_section(*sizes.mesh, workdir)
+    _log("live view and MCAP export")
+    live = live_view_section(*sizes.view, workdir)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -954,6 +1033,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
         "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "mesh": mesh,
+        "live_view": live,
         "wall_s": time.perf_counter() - start,
     }
 
