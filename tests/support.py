@@ -21,6 +21,8 @@ from benchmarks.faults import Launched  # noqa: F401  (the launcher as a child p
 ROOT = Path(__file__).resolve().parent.parent
 #: Upper bound on one whole launcher run (start-up of four agent processes included).
 RUN_TIMEOUT_S = 600.0
+#: How long the launcher's output threads get to end after it exited.
+WAIT_S = 5.0
 #: Steps of the short launcher runs (a smoke run: fewer than the horizon, which the launcher
 #: allows), and of the in-process reference run they are compared with (``inproc_records``).
 SMOKE_STEPS = 4
