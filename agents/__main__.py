@@ -4,7 +4,7 @@
                      [--steps N] [--seed N] [--config FILE] [--credentials FILE]
                      [--barrier-timeout S] [--lease-ms MS] [--setup served|compute]
                      [--clock lockstep|wall --start-at T0 --plant FILE [--period S] [--rejoin]]
-                     [--log-level LEVEL]
+                     [--ros2-bridge DOMAIN [--ros2-pose TOPIC]] [--log-level LEVEL]
 
 ``--scenario`` is a shipped scenario name (``case_study``, ...) or a ``.toml``/``.json`` file;
 ``--steps`` and ``--seed`` override the scenario's run length and root seed (every agent of a run
@@ -29,6 +29,9 @@ step k is due at ``T0 + k·period`` (``--start-at T0`` in seconds since the epoc
 plant's state is written to ``--plant FILE``, and ``--rejoin`` restarts a killed agent from it.
 ``--setup compute`` is for lock-step agents only: a free-running agent always uses the served setup,
 so ``--clock wall --setup compute`` is refused.
+``--ros2-bridge DOMAIN`` (lock-step only; the ``ros2`` extra) also publishes the agent's outputs
+as a ROS 2 topic in rmw_zenoh's format in that ROS domain, and ``--ros2-pose TOPIC`` takes the
+agent's state at every step from a robot's pose on TOPIC (:mod:`agents.ros2`, :mod:`agents.agent`).
 Exit status (:mod:`agents.exits`): 0 after the last step; 1 when the run failed (no router, no
 recorder, an internal error); 2 for a bad command line or scenario (a bad ``--connect`` endpoint
 too), reported on one line before Zenoh is opened; 130 after SIGINT, 143 after SIGTERM.
@@ -141,9 +144,25 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--period", type=_seconds, metavar="S", help="--clock wall: the period (overrides run.period_s)")
     p.add_argument("--plant", type=Path, metavar="FILE", help="--clock wall: where the plant's state is kept")
     p.add_argument("--rejoin", action="store_true", help="--clock wall: restart from the plant file's state")
+    p.add_argument("--ros2-bridge", type=_natural, metavar="DOMAIN",
+                   help="also publish the outputs as a ROS 2 topic (rmw_zenoh's format) in ROS domain DOMAIN")
+    p.add_argument("--ros2-pose", metavar="TOPIC",
+                   help="with --ros2-bridge: take this agent's state from a robot's pose on TOPIC "
+                        "(geometry_msgs/PoseStamped or PointStamped)")
     p.add_argument("--log-level", default="INFO", choices=LOG_LEVELS,
                    help="logging level on stderr (default INFO)")
     return p
+
+
+def _check_ros2(args: argparse.Namespace, dim: int) -> None:
+    """The ROS 2 flags against the clock, the scenario and what is installed; _Usage if they do not fit."""
+    from agents import ros2
+
+    if args.clock != "lockstep":
+        raise _Usage("--ros2-bridge: only with --clock lockstep")
+    problem = ros2.flag_problem(args.ros2_bridge, dim, [args.ros2_pose] if args.ros2_pose is not None else [])
+    if problem:
+        raise _Usage(problem)
 
 
 def _sigterm(signum: int, frame: object) -> NoReturn:
@@ -183,6 +202,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.clock == "wall" and args.setup != "served":
             raise _Usage(f"--setup {args.setup}: only with --clock lockstep (a free-running agent uses the "
                          "setup the recorder serves)")
+        if args.ros2_pose is not None and args.ros2_bridge is None:
+            raise _Usage("--ros2-pose: only with --ros2-bridge DOMAIN")
+        if args.ros2_bridge is not None:
+            _check_ros2(args, sc.dim)
         if args.clock == "wall":
             if args.start_at is None or args.plant is None:
                 raise _Usage("--clock wall needs --start-at T0 and --plant FILE")
@@ -224,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
                                   setup_timeout=barrier_timeout)
         return agent.run_agent(sc, args.id, args.run_id, args.connect, config=args.config,
                                credentials=args.credentials, lease_ms=lease_ms, setup_mode=args.setup,
-                               strategy=args.strategy, barrier_timeout=barrier_timeout)
+                               strategy=args.strategy, barrier_timeout=barrier_timeout,
+                               ros2_domain=args.ros2_bridge, ros2_pose=args.ros2_pose)
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
 

@@ -97,6 +97,13 @@ their step.
   with exit status 1). If the recorder's token goes away during the run and does not come back
   within ``barrier_timeout``, nobody records the run any more and the agent stops (exit 1).
 
+**A robot (``ros2_pose``).** With a ROS 2 bridge (:mod:`agents.ros2`) and a pose topic, the
+agent waits up to ``barrier_timeout`` for the robot's first valid pose before it declares its
+keys (exit status 1 if none comes), and at the start of every step the latest valid pose replaces
+the simulated state (``core.measure``), so that it is what the step privatizes, publishes and
+plans from; refused pose samples are ``bad_message`` events of kind ``ros2_pose``. The robot is
+not commanded: the plan stays private.
+
 **Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
 counts (``core.counts``: ``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming
 messages) and returns 0. The session is closed in ``finally`` on every path; held queries are
@@ -151,7 +158,8 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
               lease_ms: int = zenoh_io.DEFAULT_LEASE_MS,
               barrier_timeout: float = DEFAULT_BARRIER_TIMEOUT_S,
               gossip_timeout: float | None = None,
-              setup_mode: str = "served", strategy: str = "lp-first") -> int:
+              setup_mode: str = "served", strategy: str = "lp-first",
+              ros2_domain: int | None = None, ros2_pose: str | None = None) -> int:
     """Run agent ``agent_id`` of ``scenario`` (its ``steps`` and ``seed`` already applied) in run
     ``run_id`` as a client of the router at ``connect``; return the exit status (0: all steps done).
 
@@ -160,7 +168,10 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
     agent's credential file in the secure profile (:mod:`agents.security`). ``barrier_timeout``
     (s): see the module docstring; ``gossip_timeout`` (s) defaults to half of it.
     ``setup_mode``: ``"served"`` or ``"compute"`` (see the module docstring). ``strategy``: the
-    controller's (:data:`dpmtl_core.controller.STRATEGIES`).
+    controller's (:data:`dpmtl_core.controller.STRATEGIES`). ``ros2_domain``: also publish the
+    outputs as a ROS 2 topic in that ROS domain (:mod:`agents.ros2`); ``ros2_pose``: a ROS 2 topic
+    whose latest pose replaces the simulated state at the start of every step (see the module
+    docstring).
     """
     if not 1 <= agent_id <= scenario.n:
         raise ValueError(f"agent id {agent_id} is not in 1..{scenario.n}")
@@ -180,7 +191,12 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         # only when it can compute.
         timeouts = runtime_timeouts(scenario, barrier_timeout, gossip_timeout)
         core = AgentCore(scenario, agent_id, setup, timeouts=timeouts, strategy=strategy)
-        return LockstepDriver(session, core, run_id, barrier_timeout, gossip_timeout, info)
+        bridge = None
+        if ros2_domain is not None:
+            from agents import ros2
+
+            bridge = ros2.Bridge(session, agent_id, ros2_domain, scenario.dim, scenario.bound, ros2_pose)
+        return LockstepDriver(session, core, run_id, barrier_timeout, gossip_timeout, info, bridge)
 
     return serve(zconfig, connect, scenario, agent_id, run_id, barrier_timeout, make_driver, own)
 
@@ -198,9 +214,9 @@ class LockstepDriver:
     """The loop of one lock-step agent process (see the module docstring), over a :class:`Transport`."""
 
     def __init__(self, session: zenoh.Session, core: AgentCore, run: str, barrier_timeout: float,
-                 gossip_timeout: float, setup_info: dict[str, Any]) -> None:
+                 gossip_timeout: float, setup_info: dict[str, Any], bridge: Any = None) -> None:
         self.core, self.run_id = core, run
-        self.io = Transport(session, core, run, core.sc)
+        self.io = Transport(session, core, run, core.sc, bridge)
         self.setup_info = setup_info
         self.me = core.id
         self.sc = core.sc
@@ -224,6 +240,8 @@ class LockstepDriver:
     # -- the run ----------------------------------------------------------------------------
 
     def run(self) -> int:
+        if not self.first_pose():
+            return EXIT_FAILED
         self.io.declare()
         heavy = [m for m in HEAVY_MODULES if m in sys.modules]
         log.info("agent %d: declared on run %s (setup %s, digest %s; heavy imports: %s); waiting for "
@@ -297,6 +315,7 @@ class LockstepDriver:
         for j in sorted(self.loss_after_step):
             self.lose(j)
         self.loss_after_step.clear()
+        self.measure()
         self.send(self.core.start_step(time.monotonic()))
         t = self.core.t
         # over, or rejected: the core will not answer (with rounds, step t's later rounds are still to come)
@@ -313,6 +332,34 @@ class LockstepDriver:
         explained = feasibility.event(self.core.plan, self.me, record.t)   # why an infeasible step had no plan
         if explained is not None:
             self.io.publish_event(explained)
+
+    # -- a robot's pose (--ros2-pose) ---------------------------------------------------------
+
+    def first_pose(self) -> bool:
+        """With a pose topic: wait (at most ``barrier_timeout``) for the robot's first valid pose,
+        before this agent shows up alive; False (logged): none came."""
+        bridge = self.io.bridge
+        if bridge is None or bridge.pose_topic is None:
+            return True
+        log.info("agent %d: waiting for the robot's pose on %s (ROS domain %d)", self.me, bridge.pose_topic,
+                 bridge.domain)
+        if bridge.wait_for_pose(self.barrier_timeout):
+            return True
+        for reason, key in bridge.take_rejected():
+            log.error("agent %d: rejected a pose on %s: %s", self.me, key, reason)
+        log.error("agent %d: no valid pose on %s (ROS domain %d) within %.1f s; giving up", self.me,
+                  bridge.pose_topic, bridge.domain, self.barrier_timeout)
+        return False
+
+    def measure(self) -> None:
+        """With a pose topic: the latest valid pose replaces the simulated state s_i[t] of the step
+        about to start; refused pose samples become ``bad_message`` events (kind ``ros2_pose``)."""
+        bridge = self.io.bridge
+        if bridge is None or bridge.pose_topic is None:
+            return
+        for reason, key in bridge.take_rejected():
+            self.io.reject(reason, "ros2_pose", key)
+        self.core.measure(bridge.pose())
 
     # -- deadlines ----------------------------------------------------------------------------
 

@@ -49,7 +49,8 @@ def run(scenario: str | os.PathLike[str] | Scenario, *, transport: str = "zenoh"
     Zenoh); ``steps``, ``seed``: override the scenario's; ``out``: the directory that receives the
     run directory (default ``runs``); ``values``: scenario keys to set, as ``--set`` does
     (``{"graph.rounds": 4}``). ``options``: the other flags of ``python launch.py`` by name:
-    ``spawn``, ``listen``, ``connect``, ``secure``, ``start_in``, ``remote_timeout``. A bad
+    ``spawn``, ``listen``, ``connect``, ``secure``, ``start_in``, ``remote_timeout``, ``ros2_bridge``
+    (a ROS domain id) and ``ros2_pose`` ((agent, topic) pairs). A bad
     scenario or value raises ValueError naming the key, before anything starts.
     """
     from agents.runlog import read_run

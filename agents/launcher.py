@@ -105,6 +105,17 @@ def _parse_spawn(value: str) -> str | frozenset[int]:
     return ids
 
 
+def _parse_pose(value: str) -> tuple[int, str]:
+    """``--ros2-pose I=TOPIC``: the agent id and the topic (checked once the scenario is known)."""
+    agent, sep, topic = value.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return int(agent), topic
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AGENT=TOPIC like 1=/robot1/pose; got {value!r}") from None
+
+
 def _count(lo: int):
     """An integer flag's type: >= ``lo``."""
     def check(text: str) -> int:
@@ -212,7 +223,35 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--remote-timeout", type=_seconds(positive=True), metavar="S",
                    help="with --spawn: how long to wait for the agents started on other hosts to connect "
                         f"before giving up with exit status 1 (default {DEFAULT_REMOTE_TIMEOUT_S:g})")
+    p.add_argument("--ros2-bridge", type=_count(0), nargs="?", const=0, metavar="DOMAIN",
+                   help="also publish each agent's output as a ROS 2 topic, /dpmtl/agent_<i>/output "
+                        "(geometry_msgs/PointStamped, rmw_zenoh's format) in ROS domain DOMAIN (default 0); "
+                        "needs the ros2 extra")
+    p.add_argument("--ros2-pose", type=_parse_pose, action="append", default=[], metavar="I=TOPIC",
+                   help="with --ros2-bridge: agent I is a robot: its state at every step is the latest pose "
+                        "on the ROS 2 topic TOPIC (geometry_msgs/PoseStamped or PointStamped) (repeatable)")
     return p
+
+
+def _check_ros2(args: argparse.Namespace, sc: Scenario) -> str | None:
+    """What is wrong with the ROS 2 flags for scenario ``sc`` (one line), or None."""
+    if args.ros2_pose and args.ros2_bridge is None:
+        return "--ros2-pose: only with --ros2-bridge [DOMAIN]"
+    if args.ros2_bridge is None:
+        return None
+    if args.transport != "zenoh" or args.clock != "lockstep":
+        return "--ros2-bridge: only with lock-step agent processes over Zenoh (--transport zenoh --clock lockstep)"
+    if args.secure:
+        return "--ros2-bridge: not with --secure (the secure profile's access rules admit dpmtl keys only)"
+    agents = [i for i, _ in args.ros2_pose]
+    for i in agents:
+        if not 1 <= i <= sc.n:
+            return f"--ros2-pose: no agent {i} in {sc.name} (ids 1..{sc.n})"
+        if agents.count(i) > 1:
+            return f"--ros2-pose: agent {i} is given twice"
+    from agents import ros2
+
+    return ros2.flag_problem(args.ros2_bridge, sc.dim, [topic for _, topic in args.ros2_pose])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -283,9 +322,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         unknown = sorted(args.spawn - {a.id for a in sc.agents})
         if unknown:
             parser.error(f"--spawn: no agent {', '.join(map(str, unknown))} in {sc.name} (ids 1..{sc.n})")
+    problem = _check_ros2(args, sc)
+    if problem:
+        parser.error(problem)
     opts = RunOptions(scenario=args.scenario, transport=args.transport, clock=args.clock, out=args.out,
                       spawn=args.spawn, listen=args.listen, connect=args.connect, secure=args.secure,
-                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes))
+                      start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
+                      ros2_bridge=args.ros2_bridge, ros2_pose=tuple(args.ros2_pose))
     return execute(sc, opts)[0]
 
 
@@ -295,8 +338,8 @@ class RunOptions:
     flags and :func:`agents.run` from its arguments (README, "The command line").
 
     ``scenario``: the name or path the agent processes load (a path to the resolved scenario when
-    it was changed: ``changes``); ``spawn``: ``"all"``, ``"none"`` or the ids started here; the
-    rest as the flags of the same names."""
+    it was changed: ``changes``); ``spawn``: ``"all"``, ``"none"`` or the ids started here;
+    ``ros2_pose``: (agent, topic) pairs; the rest as the flags of the same names."""
 
     scenario: str
     transport: str = "zenoh"
@@ -309,6 +352,8 @@ class RunOptions:
     start_in: float | None = None
     remote_timeout: float | None = None
     changes: bool = False
+    ros2_bridge: int | None = None
+    ros2_pose: tuple[tuple[int, str], ...] = ()
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -464,11 +509,13 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "loc
 def agent_command(agent: int, scenario_arg: str, run_id: str, connect: str, steps: int | None = None,
                   seed: int | None = None, python: str = sys.executable,
                   credentials: str | os.PathLike[str] | None = None,
-                  wall: tuple[float, float, str | os.PathLike[str]] | None = None) -> list[str]:
+                  wall: tuple[float, float, str | os.PathLike[str]] | None = None,
+                  ros2: tuple[int, str | None] | None = None) -> list[str]:
     """The command line of one agent process (``python -m agents``, :mod:`agents.__main__`): the one
     builder of it, for the launcher, the bench and the tests. ``steps``, ``seed``: the run's (left
     to the scenario if None); ``credentials``: its credential file, secure profile; ``wall``:
-    (T0, period, plant file) of a free-running agent, ``--clock wall``. More options (e.g.
+    (T0, period, plant file) of a free-running agent, ``--clock wall``; ``ros2``: (ROS domain,
+    pose topic or None) with ``--ros2-bridge``. More options (e.g.
     ``--barrier-timeout``) are appended by the caller."""
     cmd = [python, "-m", "agents", "--id", str(agent), "--scenario", str(scenario_arg), "--run-id", run_id,
            "--connect", connect]
@@ -477,6 +524,8 @@ def agent_command(agent: int, scenario_arg: str, run_id: str, connect: str, step
     if wall is not None:
         start_at, period, plant = wall
         cmd += ["--clock", "wall", "--start-at", repr(start_at), "--period", repr(period), "--plant", str(plant)]
+    if ros2 is not None:
+        cmd += ["--ros2-bridge", str(ros2[0])] + (["--ros2-pose", ros2[1]] if ros2[1] is not None else [])
     return cmd + (["--credentials", str(credentials)] if credentials is not None else [])
 
 
@@ -529,6 +578,12 @@ class _ZenohRun:
             self.start_at = round(time.time() + start_in, 3)
         plant = self.run_dir / f"plant-{agent}.json" if here else f"plant-{self.run_id}-{agent}.json"
         return self.start_at, self.sc.period_s, str(plant)
+
+    def ros2(self, agent: int) -> tuple[int, str | None] | None:
+        """The ROS 2 flags of ``agent`` (None without ``--ros2-bridge``)."""
+        if self.args.ros2_bridge is None:
+            return None
+        return self.args.ros2_bridge, dict(self.args.ros2_pose).get(agent)
 
     def __post_init__(self) -> None:
         self.children = Children(self.signals)
@@ -605,7 +660,8 @@ class _ZenohRun:
         for i in remote:
             cred = secure.agent_credentials(i) if secure else None
             cmd = agent_command(i, scenario_arg, self.run_id, reach, self.sc.steps, self.sc.seed,
-                                python="python", credentials=cred, wall=self.wall(i, here=False))
+                                python="python", credentials=cred, wall=self.wall(i, here=False),
+                                ros2=self.ros2(i))
             err(f"  agent {i}: {_quote(cmd)}")
             if self.args.changes:
                 err(f"    (copy {self.run_dir / SET_SCENARIO} to that host first, into its working directory)")
@@ -631,7 +687,7 @@ class _ZenohRun:
         for i in spawn:
             cmd = agent_command(i, scenario_arg, self.run_id, local, self.sc.steps, self.sc.seed,
                                 credentials=self.secure.agent_credentials(i) if self.secure else None,
-                                wall=self.wall(i))
+                                wall=self.wall(i), ros2=self.ros2(i))
             with self.signals.held():  # a started process is always in `children`, to be stopped
                 self.children.start(i, cmd, self.run_dir / f"agent-{i}.log")
             self.started_agents = True

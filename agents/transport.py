@@ -12,7 +12,7 @@ inherits the other; both hold a :class:`Transport`, which does the Zenoh part:
 * **decode**: what arrives is checked by :mod:`agents.protocol`; a
   :class:`~agents.protocol.ProtocolError` becomes ``core.reject(reason, ...)`` (a ``bad_message``
   event, a logged line, a count), never an exception, and a malformed query is refused;
-* **publish**: outputs, the truth stream (step records and events, logged as they go), a gossip
+* **publish**: outputs (with a ROS 2 bridge, :mod:`agents.ros2`, also as a ROS 2 topic), the truth stream (step records and events, logged as they go), a gossip
   request as a ``get``, a reply on its query; **refuse** a query with an error reply;
 * :func:`obtain_setup` and :func:`serve`: the run's setup from the recorder, and the life of the
   session around a driver.
@@ -109,8 +109,10 @@ class SetupConflict(Exception):
 class Transport:
     """Agent ``core.id``'s declarations on ``session`` for run ``run_id``, and what goes through them."""
 
-    def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario) -> None:
+    def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario,
+                 bridge: Any = None) -> None:
         self.session, self.core, self.run_id = session, core, run_id
+        self.bridge = bridge   # agents.ros2.Bridge with --ros2-bridge: outputs also go out as a ROS 2 topic
         self.me = core.id
         self.ctx = ProtocolContext.for_scenario(scenario)
         self.neighbours = set(core.neighbours)
@@ -208,6 +210,8 @@ class Transport:
 
     def put_output(self, msg: Output) -> None:
         self.y_pub.put(P.encode(msg, self.ctx))
+        if self.bridge is not None:
+            self.bridge.publish(msg.t, msg.y)
 
     def answer(self, query: zenoh.Query, msg: GossipReply) -> None:
         """Reply to ``query`` with ``msg`` on this agent's gossip key, and finalize the query."""

@@ -172,6 +172,17 @@ class AgentCore(AgentBase):
             out.append(self._answer(request))
         return out
 
+    def measure(self, s: Any) -> None:
+        """A measured plant state (a robot's pose) for the next step: it replaces the simulated
+        s_i[t+1] = a s + b u, so ``start_step`` privatizes it (ỹ = c s + v) and the step plans
+        from it. Only between steps; ValueError for a state of the wrong shape or not finite."""
+        if self.t >= 0 and not self._finished:
+            raise RuntimeError(f"agent {self.id}: a measured state replaces the plant's between steps only")
+        s = np.array(s, dtype=float)
+        if s.shape != (self.sc.dim,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"agent {self.id}: a measured state has {self.sc.dim} finite coordinates, got {s!r}")
+        self.s = s
+
     def receive(self, msg: Message, now: float = 0.0) -> Received:
         """Take a message from a neighbour at time ``now``: what to send in answer (maybe
         nothing), and why it was refused, if it was."""
