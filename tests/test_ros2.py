@@ -181,6 +181,23 @@ def test_bad_ros2_flags_exit_2_with_one_line_before_anything_starts(argv, messag
 
 
 @pytest.mark.core
+def test_the_launcher_hands_each_agent_its_ros2_flags(tmp_path):
+    from agents import __main__ as agent_cli
+    from agents.supervise import Signals
+
+    opts = launcher.RunOptions(scenario="case_study", ros2_bridge=4, ros2_pose=((2, "/robot2/pose"),))
+    run = launcher._ZenohRun(scenario.load("case_study"), opts, "r1", tmp_path / "r1", Signals())
+    assert (run.ros2(1), run.ros2(2)) == ((4, None), (4, "/robot2/pose"))
+    for agent in (1, 2):
+        cmd = launcher.agent_command(agent, "case_study", "r1", "tcp/127.0.0.1:7447", ros2=run.ros2(agent))
+        args = agent_cli.parser().parse_args(cmd[3:])
+        assert (args.ros2_bridge, args.ros2_pose) == run.ros2(agent)
+    plain = launcher._ZenohRun(scenario.load("case_study"), launcher.RunOptions(scenario="case_study"), "r1",
+                               tmp_path / "r1", Signals())
+    assert plain.ros2(1) is None and "--ros2-bridge" not in launcher.agent_command(1, "s", "r1", "tcp/h:1")
+
+
+@pytest.mark.core
 def test_a_measured_state_replaces_the_plant_and_is_privatized_with_the_seeded_noise():
     sc = scenario.load("case_study").with_run(steps=3)
     core = AgentCore(sc, 2, Setup.of(sc))
@@ -201,6 +218,30 @@ def test_a_measured_state_replaces_the_plant_and_is_privatized_with_the_seeded_n
 
 ROBOT_PERIOD_S = 0.02
 ROBOT_POSE = (12.5, -3.0, 0.75)
+
+
+@pytest.mark.zenoh
+def test_a_bridge_sends_each_step_once_and_keeps_the_latest_valid_pose(router):
+    """On a real session: a step's output repeated (a heartbeat) is not sent again, sequence
+    numbers count what was sent; a pose outside the scenario's bound is refused with its reason
+    and the latest valid one is kept."""
+    got: queue.Queue = queue.Queue()
+    with zenoh.open(zenoh_io.client_config(router)) as agent, zenoh.open(zenoh_io.client_config(router)) as robot:
+        robot.declare_subscriber(f"5/{ros2.output_topic(3).strip('/')}/**",
+                                 lambda s: got.put(s.attachment.to_bytes()))
+        bridge = ros2.Bridge(agent, 3, 5, 2, 100.0, "/robot3/pose")
+        assert [bridge.publish(t, (1.0, 2.0)) for t in (0, 0, 1, 0, 2)] == [True, False, True, False, True]
+        assert [struct.unpack("<q", got.get(timeout=TIMEOUT_S)[:8])[0] for _ in range(3)] == [1, 2, 3]
+        key, gid = ros2.topic_key(5, "/robot3/pose", ros2.POINT), bytes(16)
+        for seq, xyz in enumerate(((1.0, 2.0, 0.0), (150.0, 0.0, 0.0), (-4.0, 7.5, 9.0)), start=1):
+            robot.put(key, ros2.encode_point(xyz, 1), attachment=ros2.Attachment(seq, 1, gid).pack())
+        deadline = time.monotonic() + TIMEOUT_S
+        while not np.array_equal(bridge.pose(), [-4.0, 7.5]):   # the three arrive in order
+            assert time.monotonic() < deadline, bridge.pose()
+            time.sleep(0.01)
+        assert bridge.take_rejected() == [("position (150.0, 0.0) is outside the scenario's bound |s_d| <= 100",
+                                           key)]
+        assert bridge.take_rejected() == []
 
 
 def play_robot(session: zenoh.Session, stop: threading.Event) -> None:
