@@ -135,6 +135,7 @@ from agents import zenoh_io
 from agents.transport import (EXIT_FAILED, EXIT_OK, EXIT_USAGE, HEAVY_MODULES, LOSS_GRACE_S, MAX_REASON, InboxEvent,
                               Transport, dispatch, serve)
 from agents.protocol import KeyKind
+from agents.ros2 import Bridge
 from dpmtl_core import feasibility
 from dpmtl_core.agent_core import AgentCore, Timeouts
 from dpmtl_core.messages import Event, GossipReply, GossipRequest, Message, Output
@@ -193,9 +194,7 @@ def run_agent(scenario: Scenario, agent_id: int, run_id: str, connect: str, *,
         core = AgentCore(scenario, agent_id, setup, timeouts=timeouts, strategy=strategy)
         bridge = None
         if ros2_domain is not None:
-            from agents import ros2
-
-            bridge = ros2.Bridge(session, agent_id, ros2_domain, scenario.dim, scenario.bound, ros2_pose)
+            bridge = Bridge(session, agent_id, ros2_domain, scenario.dim, scenario.bound, ros2_pose)
         return LockstepDriver(session, core, run_id, barrier_timeout, gossip_timeout, info, bridge)
 
     return serve(zconfig, connect, scenario, agent_id, run_id, barrier_timeout, make_driver, own)
@@ -214,7 +213,7 @@ class LockstepDriver:
     """The loop of one lock-step agent process (see the module docstring), over a :class:`Transport`."""
 
     def __init__(self, session: zenoh.Session, core: AgentCore, run: str, barrier_timeout: float,
-                 gossip_timeout: float, setup_info: dict[str, Any], bridge: Any = None) -> None:
+                 gossip_timeout: float, setup_info: dict[str, Any], bridge: Bridge | None = None) -> None:
         self.core, self.run_id = core, run
         self.io = Transport(session, core, run, core.sc, bridge)
         self.setup_info = setup_info

@@ -243,11 +243,11 @@ def _check_ros2(args: argparse.Namespace, sc: Scenario) -> str | None:
         return "--ros2-bridge: only with lock-step agent processes over Zenoh (--transport zenoh --clock lockstep)"
     if args.secure:
         return "--ros2-bridge: not with --secure (the secure profile's access rules admit dpmtl keys only)"
-    agents = [i for i, _ in args.ros2_pose]
-    for i in agents:
+    ids = [i for i, _ in args.ros2_pose]
+    for i in ids:
         if not 1 <= i <= sc.n:
             return f"--ros2-pose: no agent {i} in {sc.name} (ids 1..{sc.n})"
-        if agents.count(i) > 1:
+        if ids.count(i) > 1:
             return f"--ros2-pose: agent {i} is given twice"
     from agents import ros2
 

@@ -16,8 +16,8 @@ ROS 2 publisher onto a Zenoh publisher. What a ROS 2 node on the same Zenoh netw
   ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<NN|MP|MS>/<enclave>/<namespace>/<node>``, with
   ``/<topic>/<type>/<hash>/<qos>`` after it for a publisher (MP) or subscription (MS); a ``/``
   inside a field is written ``%``. The GID of an entity is the XXH3-128 hash of its token's key
-  (low 64 bits first, little endian), as rmw_zenoh computes it, so the GID in a sample's
-  attachment is the one ``ros2 topic info -v`` shows.
+  (low 64 bits first, little endian), as rmw_zenoh computes it, so that the GID a sample carries
+  is the one a ROS 2 node derives from the publisher's token.
 
 Agent i is the node ``/dpmtl/agent_<i>`` (namespace :data:`NAMESPACE`) and publishes its output
 ỹ_i[t] on :func:`output_topic` as a ``geometry_msgs/msg/PointStamped`` (x, y, z: the first three

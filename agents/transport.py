@@ -12,7 +12,8 @@ inherits the other; both hold a :class:`Transport`, which does the Zenoh part:
 * **decode**: what arrives is checked by :mod:`agents.protocol`; a
   :class:`~agents.protocol.ProtocolError` becomes ``core.reject(reason, ...)`` (a ``bad_message``
   event, a logged line, a count), never an exception, and a malformed query is refused;
-* **publish**: outputs (with a ROS 2 bridge, :mod:`agents.ros2`, also as a ROS 2 topic), the truth stream (step records and events, logged as they go), a gossip
+* **publish**: outputs (with a ROS 2 bridge, :mod:`agents.ros2`, also as a ROS 2 topic), the
+  truth stream (step records and events, logged as they go), a gossip
   request as a ``get``, a reply on its query; **refuse** a query with an error reply;
 * :func:`obtain_setup` and :func:`serve`: the run's setup from the recorder, and the life of the
   session around a driver.
@@ -40,6 +41,7 @@ import zenoh
 from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # exit statuses of an agent process
 from agents import protocol as P
 from agents.protocol import KeyKind, ProtocolContext, ProtocolError
+from agents.ros2 import Bridge
 from dpmtl_core import feasibility
 from dpmtl_core.agent_base import AgentContract
 from dpmtl_core.messages import Event, GossipReply, GossipRequest, Output, StepRecord
@@ -110,7 +112,7 @@ class Transport:
     """Agent ``core.id``'s declarations on ``session`` for run ``run_id``, and what goes through them."""
 
     def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario,
-                 bridge: Any = None) -> None:
+                 bridge: Bridge | None = None) -> None:
         self.session, self.core, self.run_id = session, core, run_id
         self.bridge = bridge   # agents.ros2.Bridge with --ros2-bridge: outputs also go out as a ROS 2 topic
         self.me = core.id
