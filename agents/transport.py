@@ -13,7 +13,8 @@ inherits the other; both hold a :class:`Transport`, which does the Zenoh part:
   :class:`~agents.protocol.Codec` (a message of the other protocol is malformed here); a
   :class:`~agents.protocol.ProtocolError` becomes ``core.reject(reason, ...)`` (a ``bad_message``
   event, a logged line, a count), never an exception, and a malformed query is refused;
-* **publish**: outputs, the truth stream (step records and events, logged as they go), a gossip
+* **publish**: outputs (with a ROS 2 bridge, :mod:`agents.ros2`, also as a ROS 2 topic), the
+  truth stream (step records and events, logged as they go), a gossip
   request as a ``get``, a reply on its query; **refuse** a query with an error reply;
 * :func:`obtain_setup` and :func:`serve`: the run's setup from the recorder, and the life of the
   session around a driver.
@@ -42,6 +43,7 @@ from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # noqa: F401  (exit s
 from agents import protocol as P
 from agents import zenoh_io
 from agents.protocol import Codec, KeyKind, ProtocolContext, ProtocolError
+from agents.ros2 import Bridge
 from dpmtl_core import feasibility
 from dpmtl_core.agent_base import AgentContract
 from dpmtl_core.messages import Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest, Output, StepRecord
@@ -113,8 +115,9 @@ class Transport:
     them; incoming messages are decoded with ``codec``, the core's protocol's."""
 
     def __init__(self, session: zenoh.Session, core: AgentContract, run_id: str, scenario: Scenario,
-                 codec: Codec) -> None:
+                 codec: Codec, bridge: Bridge | None = None) -> None:
         self.session, self.core, self.run_id, self.codec = session, core, run_id, codec
+        self.bridge = bridge   # agents.ros2.Bridge with --ros2-bridge: outputs also go out as a ROS 2 topic
         self.me = core.id
         self.ctx = ProtocolContext.for_scenario(scenario)
         self.neighbours = set(core.neighbours)
@@ -212,6 +215,8 @@ class Transport:
 
     def put_output(self, msg: Output | FreeOutput) -> None:
         self.y_pub.put(P.encode(msg, self.ctx))
+        if self.bridge is not None:
+            self.bridge.publish(msg.t, msg.y)
 
     def answer(self, query: zenoh.Query, msg: GossipReply | FreeReply) -> None:
         """Reply to ``query`` with ``msg`` on this agent's gossip key, and finalize the query."""
