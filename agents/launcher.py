@@ -48,12 +48,12 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, NoReturn, Sequence
+from typing import Any, Sequence
 
 from agents import report
 from agents.exits import EPILOG, EXIT_FAILED, EXIT_USAGE
 from agents.report import Progress, finish
-from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, err
+from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, _count, _Parser, err
 from dpmtl_core.feasibility import initial_warnings
 from dpmtl_core import __version__
 from dpmtl_core.scenario import Scenario
@@ -105,19 +105,6 @@ def _parse_spawn(value: str) -> str | frozenset[int]:
     return ids
 
 
-def _count(lo: int):
-    """An integer flag's type: >= ``lo``."""
-    def check(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if value < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
-        return value
-    return check
-
-
 def _seconds(positive: bool):
     """A flag of seconds: a finite number, > 0 if ``positive`` else >= 0 (never nan or inf)."""
     def check(text: str) -> float:
@@ -130,16 +117,6 @@ def _seconds(positive: bool):
                 f"must be a finite number of seconds {'> 0' if positive else '>= 0'}, got {text}")
         return value
     return check
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a bad command line is one line on stderr (``dpmtl: error: --steps: must be
-    >= 1, got 0``) and exit status 2, without the usage block."""
-
-    def error(self, message: str) -> NoReturn:
-        message = re.sub(r"^argument ([^:]+): ", lambda m: m[1].split("/")[-1] + ": ", message)
-        err(f"error: {message} (see {self.prog} --help)")
-        sys.exit(EXIT_USAGE)
 
 
 #: ``--spawn`` with agents elsewhere: how long the run waits for them to connect (``--remote-timeout``).
@@ -168,7 +145,8 @@ def _parser() -> argparse.ArgumentParser:
                     f"'{PROG} bench [--quick] [--out FILE]' measures speed and scale; "
                     f"'{PROG} audit [--help]' audits the privacy claim empirically; "
                     f"'{PROG} sweep [--help]' runs parameter sweeps; "
-                    f"'{PROG} export DIR' writes a run's records as one table.",
+                    f"'{PROG} export DIR' writes a run's records as one table; "
+                    f"'{PROG} new swarm --n N --out FILE.toml' writes a generated scenario.",
         epilog=EPILOG)
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     p.add_argument("--scenario", default="case_study", metavar="NAME|PATH",
@@ -234,6 +212,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from agents import export
 
         return export.main(argv[1:])
+    if argv and argv[0] == "new":
+        from agents import new
+
+        return new.main(argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     if args.listen and args.connect:

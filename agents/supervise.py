@@ -8,15 +8,17 @@ holds only the results table.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, NoReturn
 
 from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401  (re-exported)
 
@@ -42,6 +44,30 @@ class Stopped(BaseException):
 def err(message: str) -> None:
     """One line on stderr, prefixed with the program's name."""
     print(f"{PROG}: {message}", file=sys.stderr, flush=True)
+
+
+def _count(lo: int):
+    """An integer flag's type: >= ``lo``."""
+    def check(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
+        return value
+    return check
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad command line is one line on stderr (``dpmtl: error: --steps: must be
+    >= 1, got 0``) and exit status 2, without the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        message = re.sub(r"^argument ([^:]+): ", lambda m: m[1].split("/")[-1] + ": ", message)
+        err(f"error: {message} (see {self.prog} --help)")
+        sys.exit(EXIT_USAGE)
+
 
 
 class Signals:

@@ -41,6 +41,7 @@ from dpmtl_core.seeding import generator
 #: the structured interior-point method of this module (no cvxpy); the others go through cvxpy.
 SDP_SOLVERS: dict[str, dict[str, float]] = {
     "IPM": {"tol": 1e-10, "max_iters": 100},
+    "SUBGRADIENT": {"iters": 300, "step": 2.0},
     "SCS": {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iters": 100_000},
     "CLARABEL": {},
 }
@@ -53,6 +54,11 @@ SDP_SOLVERS: dict[str, dict[str, float]] = {
 #: 0.15 s of it is cvxpy's canonicalisation, the rest the solve, so calling SCS without cvxpy
 #: would not help), Clarabel 6-11 s.
 DEFAULT_SOLVER = "IPM"
+
+#: Above this many agents the default is ``"SUBGRADIENT"`` (:func:`_subgradient`): IPM's dense
+#: (n−1)² matrices and its arcs × arcs Newton system make it cubic in n (28 s of CPU at n = 256,
+#: beyond half an hour at n = 1,000), where a first-order step costs one sparse eigenvector.
+FIRST_ORDER_ABOVE = 100
 
 #: The largest proven λ2 − λ2* IPM may return (the proof is :func:`_lambda2_lower_bound`).
 _GAP_TOL = 1e-8
@@ -208,11 +214,11 @@ def uniform_gossip(adjacency: object, labels: Sequence[object] | None = None) ->
     return _design(P, "uniform", "none", time.perf_counter() - start)
 
 
-def _sdp_solver(solver: str | None) -> str:
-    name = DEFAULT_SOLVER if solver is None else solver
+def _sdp_solver(solver: str | None, n: int = 0) -> str:
+    name = (DEFAULT_SOLVER if n <= FIRST_ORDER_ABOVE else "SUBGRADIENT") if solver is None else solver
     if name not in SDP_SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SDP_SOLVERS)} (or None), got {solver!r}")
-    if name != "IPM":
+    if name not in ("IPM", "SUBGRADIENT"):
         import cvxpy as cp
 
         if name not in cp.installed_solvers():
@@ -376,6 +382,72 @@ def _lambda2_lower_bound(adj: np.ndarray, X: np.ndarray) -> float:
     return 1.0 - float(nu.sum()) / (2 * n)
 
 
+def _fiedler(L: object, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenvalues of the Laplacian ``L`` (dense or sparse, n × n) off its
+    eigenvector 1, and unit eigenvectors ⊥ 1 (columns): dense ``eigh`` up to 300 nodes, else
+    shift-invert Lanczos (a sparse LU of L + 10⁻⁶ I)."""
+    import scipy.sparse as sps
+
+    n = L.shape[0]
+    if n <= 300 or k + 1 >= n - 1:
+        w, v = np.linalg.eigh(L.toarray() if sps.issparse(L) else np.asarray(L))
+        w, v = w[1:k + 1], v[:, 1:k + 1]
+    else:
+        from scipy.sparse.linalg import eigsh
+
+        w, v = eigsh(sps.csc_matrix(L), k=k + 1, sigma=-1e-6, which="LM", v0=np.linspace(1.0, 2.0, n))
+        order = np.argsort(w)[1:]
+        w, v = w[order], v[:, order]
+    v = v - v.mean(axis=0)
+    return w, v / np.linalg.norm(v, axis=0)
+
+
+def _row_simplex(p: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """The Euclidean projection of the arc values ``p`` onto Π_i {P_i· ≥ 0, Σ_j P_ij = 1}: each
+    tail's arcs onto a simplex (sort, then the threshold of Duchi et al.), all rows at once;
+    ``slots`` (n, Δ) holds the arc indices of each tail, −1 where a row has fewer."""
+    x = np.where(slots >= 0, p[slots], -np.inf)
+    u = -np.sort(-x, axis=1)
+    css = np.cumsum(np.where(np.isfinite(u), u, 0.0), axis=1) - 1.0
+    ks = np.arange(1, slots.shape[1] + 1)
+    r = np.sum((u - css / ks > 0) & np.isfinite(u), axis=1) - 1
+    theta = css[np.arange(len(r)), r] / (r + 1)
+    out = np.empty_like(p)
+    ok = slots >= 0
+    out[slots[ok]] = np.maximum(x - theta[:, None], 0.0)[ok]
+    return out
+
+
+def _subgradient(adj: np.ndarray, iters: int, step: float) -> np.ndarray:
+    """p (one entry per arc, np.nonzero order) by projected supergradient ascent on λ2(L(w)),
+    w_ij = P_ij + P_ji, from the uniform design (Boyd et al., "Randomized gossip algorithms",
+    §V: the subgradient of λ2 is (v_i − v_j)² with v the unit Fiedler vector). The step is
+    ``step`` · λ2 / ‖g‖ / √k at iteration k; the best iterate is returned. Each iteration costs
+    one sparse eigenvector, so the design is O(iters · |E|) besides the eigen-solves."""
+    import scipy.sparse as sps
+
+    n = adj.shape[0]
+    tails, heads = np.nonzero(adj)
+    deg = adj.sum(axis=1).astype(np.int64)
+    p = 1.0 / deg[tails]
+    slots = np.full((n, int(deg.max())), -1, dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(deg)[:-1]])
+    slots[tails, np.arange(len(tails)) - first[tails]] = np.arange(len(tails))
+    both = np.concatenate([tails, heads])
+
+    best, best_p = -math.inf, p
+    for k in range(1, iters + 1):
+        w = sps.csr_matrix((np.concatenate([p, p]), (both, np.concatenate([heads, tails]))), shape=(n, n))
+        L = sps.diags(np.asarray(w.sum(axis=1)).ravel()) - w
+        (lam,), v = _fiedler(L)
+        if lam > best:
+            best, best_p = lam, p
+        g = (v[tails, 0] - v[heads, 0]) ** 2
+        p = _row_simplex(p + step * best / (np.linalg.norm(g) * math.sqrt(k)) * g, slots)
+
+    return best_p
+
+
 def _cvxpy_sdp(adj: np.ndarray, name: str) -> np.ndarray:
     """p (one entry per arc, in np.nonzero order) from the SDP in P, built and solved by cvxpy."""
     import cvxpy as cp
@@ -420,13 +492,15 @@ def optimal_gossip(
     The optimal P need not be unique (V depends on P only through P + Pᵀ); the one returned is
     the solver's, the same on every call with the same solver and inputs.
     """
-    name = _sdp_solver(solver)
+    name = _sdp_solver(solver, np.shape(adjacency)[0] if np.ndim(adjacency) == 2 else 0)
     start = time.perf_counter()
     adj = check_adjacency(adjacency, labels)
     n = adj.shape[0]
     rows, cols = np.nonzero(adj)
     if name == "IPM":
         p, X = _ipm(adj, **SDP_SOLVERS[name])
+    elif name == "SUBGRADIENT":
+        p = _subgradient(adj, **SDP_SOLVERS[name])
     else:
         p = _cvxpy_sdp(adj, name)
     P_opt = np.zeros((n, n))

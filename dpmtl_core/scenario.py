@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
@@ -713,4 +714,45 @@ def choices(path: str) -> tuple[str, ...]:
     raise ValueError(f"{path}: no such scenario key")
 
 
-__all__ = ["AgentSpec", "Scenario", "ScenarioError", "choices", "from_mapping", "load", "shipped"]
+def to_toml(data: Mapping[str, Any], header: str = "") -> str:
+    """A scenario mapping (the file's layout, e.g. :attr:`Scenario.raw`) as the text of a TOML
+    file that :func:`load` reads back to the same scenario: a table per section, a list of
+    tables (``agents``) as ``[[agents]]``, nested tables (regions) inline; ``header`` lines
+    become comments at the top. Floats keep every digit (``repr``); ±inf are TOML's ``inf``."""
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, np.integer)):
+            return str(int(v))
+        if isinstance(v, (float, np.floating)):
+            f = float(v)
+            return ("inf" if f > 0 else "-inf") if math.isinf(f) else "nan" if math.isnan(f) else repr(f)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+        if isinstance(v, Mapping):
+            return "{" + ", ".join(f"{_toml_key(k)} = {value(x)}" for k, x in v.items()) + "}"
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    def table(name: str, body: Mapping[str, Any], brackets: str) -> list[str]:
+        return [f"{brackets[0]}{name}{brackets[1]}"] + [f"{_toml_key(k)} = {value(v)}" for k, v in body.items()] + [""]
+
+    lines = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
+    for name, section in data.items():
+        if isinstance(section, Mapping):
+            lines += table(name, section, "[]")
+        elif isinstance(section, (list, tuple)) and section and all(isinstance(x, Mapping) for x in section):
+            for item in section:
+                lines += table(name, item, ("[[", "]]"))
+        else:
+            raise TypeError(f"section {name!r} must be a table or a list of tables")
+    return "\n".join(lines)
+
+
+def _toml_key(k: object) -> str:
+    k = str(k)
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else '"' + k.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+__all__ = ["AgentSpec", "Scenario", "ScenarioError", "choices", "from_mapping", "load", "shipped", "to_toml"]

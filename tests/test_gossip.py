@@ -430,7 +430,7 @@ def test_bad_adjacency(adjacency, labels, message):
 @pytest.mark.parametrize(
     ("call", "message"),
     [
-        (lambda: optimal_gossip(C4, solver="MOSEK"), r"solver must be one of IPM, SCS, CLARABEL \(or None\), got 'MOSEK'"),
+        (lambda: optimal_gossip(C4, solver="MOSEK"), r"solver must be one of IPM, SUBGRADIENT, SCS, CLARABEL \(or None\), got 'MOSEK'"),
         (lambda: expected_W(np.ones(3)), r"P must be a square matrix with n >= 2, got shape \(3,\)"),
         (lambda: expected_W(-C4 / 2), r"P must have finite, non-negative entries"),
         (lambda: expected_W(C4 / 2 + np.eye(4) / 2), r"P must be zero on the diagonal"),
@@ -458,3 +458,15 @@ def test_bad_adjacency(adjacency, labels, message):
 def test_other_bad_input(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+@pytest.mark.core
+@pytest.mark.parametrize("adj", [grid(4, 4), cycle(10), grid(3, 5)], ids=["grid4x4", "ring10", "grid3x5"])
+def test_first_order_design_is_within_its_gap_of_the_sdp_optimum(adj: np.ndarray) -> None:
+    """The first-order design (the default above FIRST_ORDER_ABOVE agents) is a valid P whose
+    spectral gap 1 − λ2 is at least 95 % of the SDP optimum's, and no worse than the uniform P's."""
+    fo, sdp, uni = optimal_gossip(adj, solver="SUBGRADIENT"), optimal_gossip(adj, solver="IPM"), uniform_gossip(adj)
+    np.testing.assert_allclose(fo.P.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(fo.P[adj == 0] == 0) and fo.solver == "SUBGRADIENT"
+    assert sdp.lambda2 - 1e-12 <= fo.lambda2 <= uni.lambda2   # on a ring the uniform P is optimal
+    assert (1 - fo.lambda2) / (1 - sdp.lambda2) >= 0.95
