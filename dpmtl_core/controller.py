@@ -164,6 +164,50 @@ def make_controller(scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarr
     return cls(scenario, agent, V, rho, strategy, exact)
 
 
+#: The run's public prediction data, shared by every agent of a process (docs/design.md D5):
+#: V^k and the unforced gains G are the same for all agents, and (2H + 2) n × n matrices per
+#: agent were what made an agent's memory grow with n². Keyed by the V array's identity (the
+#: entry holds V, so the key stays valid); the last few runs' entries are kept.
+_SHARED: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_SHARED_MAX = 8
+
+
+def _shared(key: tuple, V: np.ndarray, make: Callable[[], np.ndarray]) -> np.ndarray:
+    """``make()`` once per ``key`` (which includes ``id(V)``), read-only."""
+    hit = _SHARED.get(key)
+    if hit is not None and hit[0] is V:
+        return hit[1]
+    value = make()
+    value.setflags(write=False)
+    if len(_SHARED) >= _SHARED_MAX:
+        _SHARED.pop(next(iter(_SHARED)))
+    _SHARED[key] = (V, value)
+    return value
+
+
+def _v_powers(V: np.ndarray, K: int) -> np.ndarray:
+    """V^k for k = 0 … K + 1, (K + 2, n, n), shared (:func:`_shared`)."""
+    def make() -> np.ndarray:
+        n = V.shape[0]
+        Vp = np.empty((K + 2, n, n))
+        Vp[0] = np.eye(n)
+        for k in range(1, K + 2):
+            Vp[k] = Vp[k - 1] @ V
+        return Vp
+    return _shared(("Vp", id(V), K), V, make)
+
+
+def _unforced_gain(Vp: np.ndarray, powers: np.ndarray, lag: int) -> np.ndarray:
+    """G[k] = Σ_{q=1..k} V^{k−q+lag} diag(a^q − a^{q−1}), (K + 1, n, n): the unforced ζ̂'s
+    response to ŝ[0] (:meth:`Controller._reach_maps`)."""
+    K, n = powers.shape[0] - 1, powers.shape[1]
+    step = powers[1:] - powers[:-1]                                    # q = 1..K
+    G = np.zeros((K + 1, n, n))
+    for k in range(1, K + 1):
+        G[k] = sum(Vp[k - q + lag] * step[q - 1][None, :] for q in range(1, k + 1))
+    return G
+
+
 class _Twin:
     """The MILP and its LP relaxation as two HiGHS models that every change goes to."""
 
@@ -292,15 +336,9 @@ class Controller:
         G[k]_ml = Σ_{q=1..k} (V^{k−q})_ml (a_l^q − a_l^{q−1}); the radius that the planned inputs
         add is the sum of their impulse responses' magnitudes times u_max (Rs, Rz: (n, K+1))."""
         n, K, lag = self.sc.n, self.K, self.lag
-        Vp = np.empty((K + 2, n, n))
-        Vp[0] = np.eye(n)
-        for k in range(1, K + 2):
-            Vp[k] = Vp[k - 1] @ self.V
+        Vp = _v_powers(self.V, K)
         powers = self.a[None, :] ** np.arange(K + 1)[:, None]            # (K+1, n): a_l^k
-        step = powers[1:] - powers[:-1]                                    # q = 1..K
-        G = np.zeros((K + 1, n, n))
-        for k in range(1, K + 1):
-            G[k] = sum(Vp[k - q + lag] * step[q - 1][None, :] for q in range(1, k + 1))
+        G = _shared(("G", id(self.V), K, lag, self.a.tobytes()), self.V, lambda: _unforced_gain(Vp, powers, lag))
         Vp = Vp[:K + 1]
         # The plant is time-invariant, so u_l[j]'s response is u_l[0]'s delayed by j, and the
         # radius at k sums the magnitudes of u_l[0]'s response at 1..k.
@@ -764,10 +802,7 @@ class OwnController(Controller):
         m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
         # V^j for j = 0..K+1; p[j] = (V^j)_ii; increments pass V ``lag`` more times
         lag = self.lag
-        Vp = np.empty((K + 2, n, n))
-        Vp[0] = np.eye(n)
-        for j in range(1, K + 2):
-            Vp[j] = Vp[j - 1] @ self.V
+        Vp = _v_powers(self.V, K)
         p = Vp[:, i, i]
         rows, cols, vals = [], [], []
         r = 0

@@ -397,7 +397,7 @@ class ConsensusCopy:
         if not np.allclose(v.sum(axis=1), 1.0, rtol=0.0, atol=1e-9):
             raise ValueError(f"V must be row-stochastic (rows sum to 1), got row sums {v.sum(axis=1)}")
         self._agent = agent
-        self._V = v.copy()
+        self._V = v if not v.flags.writeable else v.copy()   # a read-only V (the run's) is shared, not copied
         self._s_hat = _rows("s_hat0", s0, n, d)
         self._zeta = np.broadcast_to(self._s_hat.mean(axis=0), (n, d)).copy()
         self._zeta[agent] = finite_vector("own_z0", own_z0, d)

@@ -681,38 +681,98 @@ def matching_mean(n: int, classes: Sequence[Sequence[tuple[int, int]]], pi: obje
     return W
 
 
-def optimal_matching(adjacency: object, labels: Sequence[object] | None = None) -> MatchingDesign:
+#: Solvers of :func:`optimal_matching`'s class probabilities: ``"CUTS"`` (cutting planes) and
+#: the SDP through cvxpy and SCS (an n × n LMI: cubic in n per SCS iteration).
+MATCHING_SOLVERS = ("CUTS", "SCS")
+
+
+def optimal_matching(adjacency: object, labels: Sequence[object] | None = None,
+                     solver: str | None = None) -> MatchingDesign:
     """The matching rounds of the greedy edge colouring with the π that minimises λ2(E[W_M]).
 
-    λ2(I − ½L(w)) = 1 − ½ λ2(L(w)), and λ2(L(w)) is concave in w, so the optimum is an SDP in
-    the class probabilities: maximise s subject to L(Σ_c π_c L_c) ⪰ s (I − 11ᵀ/n), π in the
-    simplex (cvxpy and SCS; one class needs no solve). π is cleaned (clipped at 0 and
-    renormalised), kept only if it beats the uniform π, and W, λ2 are recomputed exactly from it.
+    λ2(I − ½L(w)) = 1 − ½ λ2(L(w)), and λ2(L(w)) is concave in w, so the optimum maximises the
+    concave λ2(Σ_c π_c L_c) over π in the simplex: C ≤ 2Δ − 1 variables, one per colour class.
+    ``"CUTS"`` (the default above :data:`FIRST_ORDER_ABOVE` agents) solves it by Kelley's cutting
+    planes: every unit v ⊥ 1 gives
+    λ2(L(π)) ≤ Σ_c π_c vᵀL_c v for every π, so the bottom eigenvectors at each iterate are cuts
+    of a small LP (HiGHS) whose optimum bounds λ2* from above; it stops when the best iterate is
+    within 1e-7 (relative) of that bound, or after 60 iterations. Each iteration costs a few sparse eigenvectors (:func:`_fiedler`),
+    so the design stays cheap at n = 1,000. ``"SCS"`` (the default up to :data:`FIRST_ORDER_ABOVE`
+    agents, where it is faster) solves the n × n SDP through cvxpy (one class needs no solve). π is cleaned (clipped at 0 and renormalised), kept only if it beats
+    the uniform π, and W, λ2 are recomputed exactly from it.
     """
+    if solver is None:
+        solver = "SCS" if np.shape(adjacency)[0] <= FIRST_ORDER_ABOVE else "CUTS"
+    if solver not in MATCHING_SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(MATCHING_SOLVERS)}, got {solver!r}")
     start = time.perf_counter()
     adj = check_adjacency(adjacency, labels)
     n = adj.shape[0]
     classes = edge_colouring(adj)
+    uniform = np.full(len(classes), 1.0 / len(classes))
     if len(classes) == 1:
         pi = np.ones(1)
     else:
-        import cvxpy as cp
-
-        laplacians = [2.0 * (np.eye(n) - matching_matrix(n, m)) for m in classes]
-        p = cp.Variable(len(classes), nonneg=True)
-        s = cp.Variable()
-        L = sum(p[c] * laplacians[c] for c in range(len(classes)))
-        proj = np.eye(n) - np.full((n, n), 1.0 / n)
-        problem = cp.Problem(cp.Maximize(s), [cp.sum(p) == 1, (L + L.T) / 2 - s * proj >> 0])
-        problem.solve(solver="SCS", eps_abs=1e-9, eps_rel=1e-9, max_iters=200_000)
-        uniform = np.full(len(classes), 1.0 / len(classes))
+        solved = _matching_cuts(n, classes) if solver == "CUTS" else _matching_scs(n, classes)
         pi = uniform
-        if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and p.value is not None:
-            solved = np.maximum(np.asarray(p.value, dtype=float), 0.0)
+        if solved is not None:
+            solved = np.maximum(np.asarray(solved, dtype=float), 0.0)
             solved = solved / solved.sum()
             if _lambda2_of(n, classes, solved) < _lambda2_of(n, classes, uniform):
                 pi = solved
     return matching_design(n, classes, pi, time.perf_counter() - start)
+
+
+def _matching_scs(n: int, classes: Sequence[Sequence[tuple[int, int]]]) -> np.ndarray | None:
+    """π from the SDP over the classes with cvxpy and SCS (None if it did not solve)."""
+    import cvxpy as cp
+
+    laplacians = [2.0 * (np.eye(n) - matching_matrix(n, m)) for m in classes]
+    p = cp.Variable(len(classes), nonneg=True)
+    s = cp.Variable()
+    L = sum(p[c] * laplacians[c] for c in range(len(classes)))
+    proj = np.eye(n) - np.full((n, n), 1.0 / n)
+    problem = cp.Problem(cp.Maximize(s), [cp.sum(p) == 1, (L + L.T) / 2 - s * proj >> 0])
+    problem.solve(solver="SCS", eps_abs=1e-9, eps_rel=1e-9, max_iters=200_000)
+    if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and p.value is not None:
+        return np.asarray(p.value, dtype=float)
+    return None
+
+
+def _matching_cuts(n: int, classes: Sequence[Sequence[tuple[int, int]]], tol: float = 1e-7,
+                   max_iters: int = 60, vectors: int = 4) -> np.ndarray:
+    """π maximising λ2(Σ_c π_c L_c) over the simplex by Kelley's cutting planes (see
+    :func:`optimal_matching`): the best iterate once the LP's bound is within ``tol`` of it."""
+    import scipy.sparse as sps
+    from scipy.optimize import linprog
+
+    C = len(classes)
+    lap = []
+    for m in classes:
+        i, j = np.array(m, dtype=np.int64).T
+        rows = np.arange(len(i))
+        B = sps.csr_matrix((np.r_[np.ones(len(i)), -np.ones(len(i))], (np.r_[rows, rows], np.r_[i, j])), shape=(len(i), n))
+        lap.append((B.T @ B).tocsr())
+    pi = np.full(C, 1.0 / C)
+    best, best_pi, cuts = -math.inf, pi, []
+    k = min(vectors, n - 2)
+    for _ in range(max_iters):
+        L = sum(pi[c] * lap[c] for c in range(C))
+        lam, v = _fiedler(L, k)
+        if lam[0] > best:
+            best, best_pi = float(lam[0]), pi
+        cuts += [[float(v[:, q] @ (lap[c] @ v[:, q])) for c in range(C)] for q in range(v.shape[1])]
+        # max s  s.t.  s ≤ g·π for every cut, Σ π = 1, π ≥ 0   (variables π, s)
+        res = linprog(np.r_[np.zeros(C), -1.0], A_ub=np.c_[-np.array(cuts), np.ones(len(cuts))],
+                      b_ub=np.zeros(len(cuts)), A_eq=np.r_[np.ones(C), 0.0][None, :], b_eq=[1.0],
+                      bounds=[(0, None)] * C + [(None, None)], method="highs")
+        if res.status != 0:
+            break
+        pi, bound = np.maximum(res.x[:C], 0.0), -res.fun
+        pi = pi / pi.sum()
+        if bound - best <= tol * max(1.0, abs(bound)):
+            break
+    return best_pi
 
 
 def _lambda2_of(n: int, classes: Sequence[Sequence[tuple[int, int]]], pi: np.ndarray) -> float:

@@ -13,6 +13,7 @@ simulators, the wire codec and the recorder take it from here.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 from typing import Any
@@ -85,10 +86,15 @@ class Setup:
         """The mean matrix of one gossip round: V = E[W] (pairwise) or E[W_M] (matching)."""
         return self.design.V if self.matching is None else self.matching.W
 
-    @property
+    @functools.cached_property
     def step_V(self) -> np.ndarray:
-        """The mean matrix of one control step, round_V^R (round_V itself when R = 1)."""
-        return self.round_V if self.rounds == 1 else np.linalg.matrix_power(self.round_V, self.rounds)
+        """The mean matrix of one control step, round_V^R (round_V itself when R = 1), read-only.
+        Computed once per setup: every agent of an in-process run shares this one array."""
+        if self.rounds == 1:
+            return self.round_V
+        V = np.linalg.matrix_power(self.round_V, self.rounds)
+        V.setflags(write=False)
+        return V
 
     @property
     def round_lambda2(self) -> float:

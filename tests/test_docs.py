@@ -185,6 +185,7 @@ def _parsers() -> dict[str, object]:
            "python -m agents": _parser_of(agent_cli.main, [])}
     for sub in ("report", "audit", "sweep", "export"):
         out[f"python launch.py {sub}"] = _parser_of(launcher.main, [sub])
+    out["python launch.py new swarm"] = _parser_of(launcher.main, ["new", "swarm"])
     return out
 
 
@@ -195,7 +196,7 @@ def _readme_usage() -> dict[str, str]:
     for block in re.findall(r"```text\n(.*?)```", _section("The command line"), flags=re.S):
         current = None
         for line in block.splitlines():
-            m = re.match(r"(python launch\.py|python -m agents)( (?:report|bench|audit|sweep|export)\b)?(.*)", line)
+            m = re.match(r"(python launch\.py|python -m agents)( (?:report|bench|audit|sweep|export|new swarm)\b)?(.*)", line)
             if m:
                 current = m[1] + (m[2] or "")
                 out[current] = out.get(current, "") + " " + m[3]

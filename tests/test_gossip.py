@@ -470,3 +470,17 @@ def test_first_order_design_is_within_its_gap_of_the_sdp_optimum(adj: np.ndarray
     assert np.all(fo.P[adj == 0] == 0) and fo.solver == "SUBGRADIENT"
     assert sdp.lambda2 - 1e-12 <= fo.lambda2 <= uni.lambda2   # on a ring the uniform P is optimal
     assert (1 - fo.lambda2) / (1 - sdp.lambda2) >= 0.95
+
+
+@pytest.mark.core
+@pytest.mark.parametrize("adj", [cycle(9), grid(3, 4)], ids=["ring9", "grid3x4"])
+def test_matching_cutting_planes_reach_the_sdp_optimum(adj: np.ndarray) -> None:
+    """The cutting-plane π of the matching design (the default above FIRST_ORDER_ABOVE agents)
+    has the λ2 of the SCS SDP's within 1e-6, and is a probability vector over the classes."""
+    from dpmtl_core.gossip import optimal_matching
+
+    cuts, sdp = optimal_matching(adj, solver="CUTS"), optimal_matching(adj, solver="SCS")
+    assert np.all(cuts.pi >= 0) and cuts.pi.sum() == pytest.approx(1.0, abs=1e-12)
+    assert abs(cuts.lambda2 - sdp.lambda2) <= 1e-6
+    with pytest.raises(ValueError, match="solver must be one of CUTS, SCS"):
+        optimal_matching(adj, solver="IPM")
