@@ -384,12 +384,12 @@ def _lambda2_lower_bound(adj: np.ndarray, X: np.ndarray) -> float:
 
 def _fiedler(L: object, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenvalues of the Laplacian ``L`` (dense or sparse, n × n) off its
-    eigenvector 1, and unit eigenvectors ⊥ 1 (columns): dense ``eigh`` up to 300 nodes, else
+    eigenvector 1, and unit eigenvectors ⊥ 1 (columns): dense ``eigh`` up to 64 nodes, else
     shift-invert Lanczos (a sparse LU of L + 10⁻⁶ I)."""
     import scipy.sparse as sps
 
     n = L.shape[0]
-    if n <= 300 or k + 1 >= n - 1:
+    if n <= 64 or k + 1 >= n - 1:
         w, v = np.linalg.eigh(L.toarray() if sps.issparse(L) else np.asarray(L))
         w, v = w[1:k + 1], v[:, 1:k + 1]
     else:
