@@ -41,6 +41,7 @@ from dpmtl_core.seeding import generator
 #: the structured interior-point method of this module (no cvxpy); the others go through cvxpy.
 SDP_SOLVERS: dict[str, dict[str, float]] = {
     "IPM": {"tol": 1e-10, "max_iters": 100},
+    "SUBGRADIENT": {"iters": 300, "step": 2.0},
     "SCS": {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iters": 100_000},
     "CLARABEL": {},
 }
@@ -53,6 +54,11 @@ SDP_SOLVERS: dict[str, dict[str, float]] = {
 #: 0.15 s of it is cvxpy's canonicalisation, the rest the solve, so calling SCS without cvxpy
 #: would not help), Clarabel 6-11 s.
 DEFAULT_SOLVER = "IPM"
+
+#: Above this many agents the default is ``"SUBGRADIENT"`` (:func:`_subgradient`): IPM's dense
+#: (n−1)² matrices and its arcs × arcs Newton system make it cubic in n (28 s of CPU at n = 256,
+#: beyond half an hour at n = 1,000), where a first-order step costs one sparse eigenvector.
+FIRST_ORDER_ABOVE = 100
 
 #: The largest proven λ2 − λ2* IPM may return (the proof is :func:`_lambda2_lower_bound`).
 _GAP_TOL = 1e-8
@@ -208,11 +214,11 @@ def uniform_gossip(adjacency: object, labels: Sequence[object] | None = None) ->
     return _design(P, "uniform", "none", time.perf_counter() - start)
 
 
-def _sdp_solver(solver: str | None) -> str:
-    name = DEFAULT_SOLVER if solver is None else solver
+def _sdp_solver(solver: str | None, n: int = 0) -> str:
+    name = (DEFAULT_SOLVER if n <= FIRST_ORDER_ABOVE else "SUBGRADIENT") if solver is None else solver
     if name not in SDP_SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SDP_SOLVERS)} (or None), got {solver!r}")
-    if name != "IPM":
+    if name not in ("IPM", "SUBGRADIENT"):
         import cvxpy as cp
 
         if name not in cp.installed_solvers():
@@ -376,6 +382,72 @@ def _lambda2_lower_bound(adj: np.ndarray, X: np.ndarray) -> float:
     return 1.0 - float(nu.sum()) / (2 * n)
 
 
+def _fiedler(L: object, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenvalues of the Laplacian ``L`` (dense or sparse, n × n) off its
+    eigenvector 1, and unit eigenvectors ⊥ 1 (columns): dense ``eigh`` up to 64 nodes, else
+    shift-invert Lanczos (a sparse LU of L + 10⁻⁶ I)."""
+    import scipy.sparse as sps
+
+    n = L.shape[0]
+    if n <= 64 or k + 1 >= n - 1:
+        w, v = np.linalg.eigh(L.toarray() if sps.issparse(L) else np.asarray(L))
+        w, v = w[1:k + 1], v[:, 1:k + 1]
+    else:
+        from scipy.sparse.linalg import eigsh
+
+        w, v = eigsh(sps.csc_matrix(L), k=k + 1, sigma=-1e-6, which="LM", v0=np.linspace(1.0, 2.0, n))
+        order = np.argsort(w)[1:]
+        w, v = w[order], v[:, order]
+    v = v - v.mean(axis=0)
+    return w, v / np.linalg.norm(v, axis=0)
+
+
+def _row_simplex(p: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """The Euclidean projection of the arc values ``p`` onto Π_i {P_i· ≥ 0, Σ_j P_ij = 1}: each
+    tail's arcs onto a simplex (sort, then the threshold of Duchi et al.), all rows at once;
+    ``slots`` (n, Δ) holds the arc indices of each tail, −1 where a row has fewer."""
+    x = np.where(slots >= 0, p[slots], -np.inf)
+    u = -np.sort(-x, axis=1)
+    css = np.cumsum(np.where(np.isfinite(u), u, 0.0), axis=1) - 1.0
+    ks = np.arange(1, slots.shape[1] + 1)
+    r = np.sum((u - css / ks > 0) & np.isfinite(u), axis=1) - 1
+    theta = css[np.arange(len(r)), r] / (r + 1)
+    out = np.empty_like(p)
+    ok = slots >= 0
+    out[slots[ok]] = np.maximum(x - theta[:, None], 0.0)[ok]
+    return out
+
+
+def _subgradient(adj: np.ndarray, iters: int, step: float) -> np.ndarray:
+    """p (one entry per arc, np.nonzero order) by projected supergradient ascent on λ2(L(w)),
+    w_ij = P_ij + P_ji, from the uniform design (Boyd et al., "Randomized gossip algorithms",
+    §V: the subgradient of λ2 is (v_i − v_j)² with v the unit Fiedler vector). The step is
+    ``step`` · λ2 / ‖g‖ / √k at iteration k; the best iterate is returned. Each iteration costs
+    one sparse eigenvector, so the design is O(iters · |E|) besides the eigen-solves."""
+    import scipy.sparse as sps
+
+    n = adj.shape[0]
+    tails, heads = np.nonzero(adj)
+    deg = adj.sum(axis=1).astype(np.int64)
+    p = 1.0 / deg[tails]
+    slots = np.full((n, int(deg.max())), -1, dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(deg)[:-1]])
+    slots[tails, np.arange(len(tails)) - first[tails]] = np.arange(len(tails))
+    both = np.concatenate([tails, heads])
+
+    best, best_p = -math.inf, p
+    for k in range(1, iters + 1):
+        w = sps.csr_matrix((np.concatenate([p, p]), (both, np.concatenate([heads, tails]))), shape=(n, n))
+        L = sps.diags(np.asarray(w.sum(axis=1)).ravel()) - w
+        (lam,), v = _fiedler(L)
+        if lam > best:
+            best, best_p = lam, p
+        g = (v[tails, 0] - v[heads, 0]) ** 2
+        p = _row_simplex(p + step * best / (np.linalg.norm(g) * math.sqrt(k)) * g, slots)
+
+    return best_p
+
+
 def _cvxpy_sdp(adj: np.ndarray, name: str) -> np.ndarray:
     """p (one entry per arc, in np.nonzero order) from the SDP in P, built and solved by cvxpy."""
     import cvxpy as cp
@@ -420,13 +492,15 @@ def optimal_gossip(
     The optimal P need not be unique (V depends on P only through P + Pᵀ); the one returned is
     the solver's, the same on every call with the same solver and inputs.
     """
-    name = _sdp_solver(solver)
+    name = _sdp_solver(solver, np.shape(adjacency)[0] if np.ndim(adjacency) == 2 else 0)
     start = time.perf_counter()
     adj = check_adjacency(adjacency, labels)
     n = adj.shape[0]
     rows, cols = np.nonzero(adj)
     if name == "IPM":
         p, X = _ipm(adj, **SDP_SOLVERS[name])
+    elif name == "SUBGRADIENT":
+        p = _subgradient(adj, **SDP_SOLVERS[name])
     else:
         p = _cvxpy_sdp(adj, name)
     P_opt = np.zeros((n, n))
@@ -607,38 +681,98 @@ def matching_mean(n: int, classes: Sequence[Sequence[tuple[int, int]]], pi: obje
     return W
 
 
-def optimal_matching(adjacency: object, labels: Sequence[object] | None = None) -> MatchingDesign:
+#: Solvers of :func:`optimal_matching`'s class probabilities: ``"CUTS"`` (cutting planes) and
+#: the SDP through cvxpy and SCS (an n × n LMI: cubic in n per SCS iteration).
+MATCHING_SOLVERS = ("CUTS", "SCS")
+
+
+def optimal_matching(adjacency: object, labels: Sequence[object] | None = None,
+                     solver: str | None = None) -> MatchingDesign:
     """The matching rounds of the greedy edge colouring with the π that minimises λ2(E[W_M]).
 
-    λ2(I − ½L(w)) = 1 − ½ λ2(L(w)), and λ2(L(w)) is concave in w, so the optimum is an SDP in
-    the class probabilities: maximise s subject to L(Σ_c π_c L_c) ⪰ s (I − 11ᵀ/n), π in the
-    simplex (cvxpy and SCS; one class needs no solve). π is cleaned (clipped at 0 and
-    renormalised), kept only if it beats the uniform π, and W, λ2 are recomputed exactly from it.
+    λ2(I − ½L(w)) = 1 − ½ λ2(L(w)), and λ2(L(w)) is concave in w, so the optimum maximises the
+    concave λ2(Σ_c π_c L_c) over π in the simplex: C ≤ 2Δ − 1 variables, one per colour class.
+    ``"CUTS"`` (the default above :data:`FIRST_ORDER_ABOVE` agents) solves it by Kelley's cutting
+    planes: every unit v ⊥ 1 gives
+    λ2(L(π)) ≤ Σ_c π_c vᵀL_c v for every π, so the bottom eigenvectors at each iterate are cuts
+    of a small LP (HiGHS) whose optimum bounds λ2* from above; it stops when the best iterate is
+    within 1e-7 (relative) of that bound, or after 60 iterations. Each iteration costs a few sparse eigenvectors (:func:`_fiedler`),
+    so the design stays cheap at n = 1,000. ``"SCS"`` (the default up to :data:`FIRST_ORDER_ABOVE`
+    agents, where it is faster) solves the n × n SDP through cvxpy (one class needs no solve). π is cleaned (clipped at 0 and renormalised), kept only if it beats
+    the uniform π, and W, λ2 are recomputed exactly from it.
     """
+    if solver is None:
+        solver = "SCS" if np.shape(adjacency)[0] <= FIRST_ORDER_ABOVE else "CUTS"
+    if solver not in MATCHING_SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(MATCHING_SOLVERS)}, got {solver!r}")
     start = time.perf_counter()
     adj = check_adjacency(adjacency, labels)
     n = adj.shape[0]
     classes = edge_colouring(adj)
+    uniform = np.full(len(classes), 1.0 / len(classes))
     if len(classes) == 1:
         pi = np.ones(1)
     else:
-        import cvxpy as cp
-
-        laplacians = [2.0 * (np.eye(n) - matching_matrix(n, m)) for m in classes]
-        p = cp.Variable(len(classes), nonneg=True)
-        s = cp.Variable()
-        L = sum(p[c] * laplacians[c] for c in range(len(classes)))
-        proj = np.eye(n) - np.full((n, n), 1.0 / n)
-        problem = cp.Problem(cp.Maximize(s), [cp.sum(p) == 1, (L + L.T) / 2 - s * proj >> 0])
-        problem.solve(solver="SCS", eps_abs=1e-9, eps_rel=1e-9, max_iters=200_000)
-        uniform = np.full(len(classes), 1.0 / len(classes))
+        solved = _matching_cuts(n, classes) if solver == "CUTS" else _matching_scs(n, classes)
         pi = uniform
-        if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and p.value is not None:
-            solved = np.maximum(np.asarray(p.value, dtype=float), 0.0)
+        if solved is not None:
+            solved = np.maximum(np.asarray(solved, dtype=float), 0.0)
             solved = solved / solved.sum()
             if _lambda2_of(n, classes, solved) < _lambda2_of(n, classes, uniform):
                 pi = solved
     return matching_design(n, classes, pi, time.perf_counter() - start)
+
+
+def _matching_scs(n: int, classes: Sequence[Sequence[tuple[int, int]]]) -> np.ndarray | None:
+    """π from the SDP over the classes with cvxpy and SCS (None if it did not solve)."""
+    import cvxpy as cp
+
+    laplacians = [2.0 * (np.eye(n) - matching_matrix(n, m)) for m in classes]
+    p = cp.Variable(len(classes), nonneg=True)
+    s = cp.Variable()
+    L = sum(p[c] * laplacians[c] for c in range(len(classes)))
+    proj = np.eye(n) - np.full((n, n), 1.0 / n)
+    problem = cp.Problem(cp.Maximize(s), [cp.sum(p) == 1, (L + L.T) / 2 - s * proj >> 0])
+    problem.solve(solver="SCS", eps_abs=1e-9, eps_rel=1e-9, max_iters=200_000)
+    if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and p.value is not None:
+        return np.asarray(p.value, dtype=float)
+    return None
+
+
+def _matching_cuts(n: int, classes: Sequence[Sequence[tuple[int, int]]], tol: float = 1e-7,
+                   max_iters: int = 60, vectors: int = 4) -> np.ndarray:
+    """π maximising λ2(Σ_c π_c L_c) over the simplex by Kelley's cutting planes (see
+    :func:`optimal_matching`): the best iterate once the LP's bound is within ``tol`` of it."""
+    import scipy.sparse as sps
+    from scipy.optimize import linprog
+
+    C = len(classes)
+    lap = []
+    for m in classes:
+        i, j = np.array(m, dtype=np.int64).T
+        rows = np.arange(len(i))
+        B = sps.csr_matrix((np.r_[np.ones(len(i)), -np.ones(len(i))], (np.r_[rows, rows], np.r_[i, j])), shape=(len(i), n))
+        lap.append((B.T @ B).tocsr())
+    pi = np.full(C, 1.0 / C)
+    best, best_pi, cuts = -math.inf, pi, []
+    k = min(vectors, n - 2)
+    for _ in range(max_iters):
+        L = sum(pi[c] * lap[c] for c in range(C))
+        lam, v = _fiedler(L, k)
+        if lam[0] > best:
+            best, best_pi = float(lam[0]), pi
+        cuts += [[float(v[:, q] @ (lap[c] @ v[:, q])) for c in range(C)] for q in range(v.shape[1])]
+        # max s  s.t.  s ≤ g·π for every cut, Σ π = 1, π ≥ 0   (variables π, s)
+        res = linprog(np.r_[np.zeros(C), -1.0], A_ub=np.c_[-np.array(cuts), np.ones(len(cuts))],
+                      b_ub=np.zeros(len(cuts)), A_eq=np.r_[np.ones(C), 0.0][None, :], b_eq=[1.0],
+                      bounds=[(0, None)] * C + [(None, None)], method="highs")
+        if res.status != 0:
+            break
+        pi, bound = np.maximum(res.x[:C], 0.0), -res.fun
+        pi = pi / pi.sum()
+        if bound - best <= tol * max(1.0, abs(bound)):
+            break
+    return best_pi
 
 
 def _lambda2_of(n: int, classes: Sequence[Sequence[tuple[int, int]]], pi: np.ndarray) -> float:
