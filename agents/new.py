@@ -14,6 +14,7 @@ from typing import Sequence
 
 from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from agents.supervise import PROG, _count, _Parser, err
+from dpmtl_core import swarm
 
 
 def _parser() -> _Parser:
@@ -22,7 +23,7 @@ def _parser() -> _Parser:
                             "its own goal, the centroid visiting the centre) to a TOML file you can edit and run "
                             f"with '{PROG} --scenario FILE'.")
     p.add_argument("--n", type=_count(2), required=True, metavar="N", help="number of agents (>= 2)")
-    p.add_argument("--graph", choices=("ring", "grid"), default="ring", help="the gossip graph (default: ring)")
+    p.add_argument("--graph", choices=swarm.GRAPHS, default=swarm.GRAPHS[0], help="the gossip graph (default: ring)")
     p.add_argument("--rows", type=_count(1), metavar="R",
                    help="grid only: R rows of N / R agents (default: a square grid, N a square)")
     p.add_argument("--steps", type=_count(1), default=50, metavar="T", help="run.steps (default: 50)")

@@ -34,6 +34,10 @@ _SWARM = {"start": 40.0, "goal": 20.0, "goal_half": 4.0, "centre_half": 30.0, "w
           "u_max": 3.0, "bound": 50.0}
 
 
+#: The graphs a generated swarm can gossip on, the default first.
+GRAPHS = ("ring", "grid")
+
+
 def swarm(n: int, graph: str = "ring", *, steps: int = 50, seed: int = 0, rows: int | None = None,
           others: str | None = None, rounds: int | None = None, exchange: str | None = None,
           order: str | None = None) -> Scenario:
@@ -83,7 +87,7 @@ def swarm(n: int, graph: str = "ring", *, steps: int = 50, seed: int = 0, rows: 
         edges = [[r * cols + c + 1, r * cols + c + 2] for r in range(rows) for c in range(cols - 1)]
         edges += [[r * cols + c + 1, (r + 1) * cols + c + 1] for r in range(rows - 1) for c in range(cols)]
     else:
-        raise ValueError(f"graph must be 'ring' or 'grid', got {graph!r}")
+        raise ValueError(f"graph must be one of {', '.join(map(repr, GRAPHS))}, got {graph!r}")
     if others is None:
         others = "cooperative" if n <= SWARM_COOPERATIVE_MAX else "zero"
     large = n > SWARM_COOPERATIVE_MAX
