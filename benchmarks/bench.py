@@ -73,6 +73,10 @@ Sections (the JSON keys):
     0 where the error is exactly 0); ``coverage`` (the mean over the runs of
     :func:`dpmtl_core.metrics.rho_coverage`) and ``wall_s``.
 
+``milp``
+    The swarm's approach MILP by big-M source and encoding, side by side, and planning problems
+    with many binaries under each encoding, with a time limit per solve (:mod:`benchmarks.bench_milp`).
+
 Messages per step: ``outputs`` published (one per agent), ``deliveries`` of outputs to
 subscribed neighbours (2|E|), ``gossip`` exchanges (a query and its reply), ``truth`` records
 to the recorder (one per agent), and ``total`` = outputs + deliveries + 2·gossip + truth.
@@ -104,7 +108,7 @@ import numpy as np
 
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
-from benchmarks import baseline_cvxpy
+from benchmarks import baseline_cvxpy, bench_milp
 from dpmtl_core.controller import STRATEGIES
 from dpmtl_core.metrics import spread
 from dpmtl_core.swarm import swarm
@@ -810,6 +814,8 @@ def table(res: dict[str, Any]) -> list[str]:
                        [[r["rounds"], r["steps"], r["exchanges_per_step"], r["messages_per_step"],
                          r["zenoh_ms_per_step"], r["records_identical"], r.get("certified_from_step", "never")]
                         for r in res["rounds"]])
+    if res.get("milp"):
+        lines += [""] + bench_milp.table(res["milp"], _grid)
     return lines
 
 
@@ -888,6 +894,9 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     with StdoutToStderr():
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
+    _log("the approach MILP and planning problems, by encoding")
+    with StdoutToStderr():
+        milp = bench_milp.section(quick=sizes is QUICK)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -895,7 +904,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
                     "platform": platform.platform(), "versions": _versions()},
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
-        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds,
+        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "milp": milp,
         "wall_s": time.perf_counter() - start,
     }
 

@@ -34,8 +34,13 @@ The bench and the cvxpy baseline read the same problem.
 
 The model is built once (HiGHS, threads = 1) and updated in place every step: the initial
 values are column bounds, the offsets are row bounds and big-M coefficients. Column bounds of
-the later states are the reachable sets from the environment bound, so every big-M is valid
-for every step. On infeasibility or a time-out without an incumbent the shifted previous plan
+the later states are this step's reachable sets, and (``bounds = "reach"``, the default) every
+big-M and the predicates' indicators are taken from them each step
+(:meth:`FormulaEncoding.set_bounds`), and cost bounds say what meeting each disjunction of the
+own formula's predicates costs at least (:meth:`Controller._add_cost_bounds`, docs/theory.md
+§7): on the swarm's approach the relaxation is then as costly as the MILP, where with big-M from
+the environment bound (``bounds = "environment"``, kept for the bench) it cost 0. The
+disjunctions' encoding is ``controller.encoding``. On infeasibility or a time-out without an incumbent the shifted previous plan
 is applied (then the safe default u = 0) and the reason is returned. An infeasible step is
 also explained (``Plan.explanation``, :mod:`dpmtl_core.feasibility`): which predicate of which
 formula cannot hold, when, and by how much, from the current state if that decides it, else from
@@ -82,6 +87,10 @@ from dpmtl_core.scenario import Scenario
 
 #: How a step is solved (module docstring).
 STRATEGIES = ("lp-first", "baseline")
+
+#: Where big-M comes from (module docstring): this step's reachable set, taken every step, or
+#: the environment bound's reachable set, taken once at build (the model before, kept for the bench).
+BIG_M_BOUNDS = ("reach", "environment")
 
 #: A relaxation's binary counts as integral within this distance of 0 or 1 (simplex vertices
 #: are exactly 0 or 1; this only absorbs round-off).
@@ -156,12 +165,12 @@ def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> 
 
 
 def make_controller(scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
-                    strategy: str = "lp-first", exact: bool = False) -> "Controller":
+                    strategy: str = "lp-first", exact: bool = False, bounds: str = "reach") -> "Controller":
     """The controller of agent ``agent`` (1..n): :class:`OwnController` when the scenario's
     ``controller.others`` is ``"zero"``, else :class:`CooperativeController` (arguments as
     :class:`Controller`)."""
     cls = OwnController if scenario.others == "zero" else CooperativeController
-    return cls(scenario, agent, V, rho, strategy, exact)
+    return cls(scenario, agent, V, rho, strategy, exact, bounds)
 
 
 class _Twin:
@@ -191,12 +200,16 @@ class Controller:
     """
 
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
-                 strategy: str = "lp-first", exact: bool = False) -> None:
+                 strategy: str = "lp-first", exact: bool = False, bounds: str = "reach") -> None:
         """``V`` = E[W] (n×n); ``rho`` (T, d): the error bound ρ_d[t] for every absolute step t;
         ``strategy``: one of :data:`STRATEGIES`; ``exact``: the reference model for tests, with
-        every tangent cut of the grid from the start and a MIP gap of 0 (slow)."""
+        every tangent cut of the grid from the start and a MIP gap of 0 (slow); ``bounds``: one
+        of :data:`BIG_M_BOUNDS`, where big-M and the indicators' bounds come from."""
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        if bounds not in BIG_M_BOUNDS:
+            raise ValueError(f"bounds must be one of {BIG_M_BOUNDS}, got {bounds!r}")
+        self.bounds = bounds
         self.exact = exact
         self.sc, self.i, self.V = scenario, agent - 1, np.asarray(V, dtype=float)
         # The prediction's update order (docs/theory.md §12): "paper" ζ̂[k+1] = Vζ̂[k] + Δŝ[k+1];
@@ -259,9 +272,11 @@ class Controller:
         self.past_s = m.add_vars(P * d, -S0, S0).reshape(P, d)
         self.past_z = m.add_vars(P * d, -self.bz[0], self.bz[0]).reshape(P, d)
         starts = range(P + self.H)   # signal index j ↔ absolute start t − P + j
-        self._own = encoding.encode(m, self.phi, np.vstack([self.past_s, own_s]), starts, sc.r_min)
+        self._own = encoding.encode(m, self.phi, np.vstack([self.past_s, own_s]), starts, sc.r_min, sc.encoding)
         self._sys = encoding.encode(m, self.phi_s, np.vstack([self.past_z, own_z]), starts,
-                                    self._margin(0, self._certifiable(0)))
+                                    self._margin(0, self._certifiable(0)), sc.encoding)
+        self._add_cost_bounds(m)
+        self._col_lb, self._col_ub = m.lb.copy(), m.ub.copy()   # the columns' bounds, as last set
         self._own_s, self._own_z = own_s, own_z
         self._binaries = np.flatnonzero(m.integer)
         pairs = [(col, enc.leaf_columns[leaf, j + 1]) for enc in (self._own, self._sys)
@@ -279,6 +294,103 @@ class Controller:
         self._mip_rel_gap = float(milp.getOptionValue("mip_rel_gap")[1])   # what HiGHS calls optimal
         self._mip_abs_gap = float(milp.getOptionValue("mip_abs_gap")[1])
         return _Twin(milp, m.build(time_limit=limit, options=gap, relaxed=True))
+
+    def _add_cost_bounds(self, m: encoding.MILP) -> None:
+        """Rows that bound the cost below by what meeting a disjunction of the own formula's
+        predicates costs (docs/theory.md §7): for each such disjunction, with operands the
+        predicates p_k at plan steps k, private copies w_k ≤ z(p_k), Σ_k w_k ≥ z, and
+
+            Σ (own tangent-cut columns) ≥ Σ_k c_k w_k,
+
+        where c_k ≤ the least tangent-cut cost of any own inputs that make p_k hold at step k
+        from this step's state (:meth:`_reach_costs`, set every step). Every plan meets these rows
+        with w on one operand that holds, so they cut off no plan and keep the optimum; in the
+        relaxation they bound the cost by the cheapest operand's c_k where the big-M rows alone
+        bound it by 0. Only with the quadratic cost and ``bounds = "reach"``."""
+        self._cost_bound = None
+        if self._cuts is None or self.bounds != "reach":
+            return
+        enc, P, K, d = self._own, self.H - 1, self.K, self.sc.dim
+        faces = {}
+        for leaf, node in enumerate(enc.leaves):
+            if isinstance(node, mtl.Predicate):
+                a = np.zeros(d)
+                a[:len(node.a)] = node.a
+                faces[leaf] = [(a, node.b)]
+            elif isinstance(node, mtl.InRegion) and not node.negated and node.region.halfplanes():
+                faces[leaf] = node.region.halfplanes()
+        leaf_of = {col: key for key, col in enc.leaf_columns.items()}
+        rows, cols, vals, entries, r = [], [], [], [], 0
+        own = list(np.flatnonzero(self.planned)).index(self.i)
+        own_w = self._cuts.w.reshape(-1, K, d)[own].ravel()
+        for z, operands in enc.disjunctions:
+            keys = [leaf_of.get(c) for c in operands]
+            if any(key is None or key[0] not in faces for key in keys):
+                continue
+            w = m.add_vars(len(operands), 0.0, 1.0)
+            for wk, c in zip(w, operands):             # w_k − z(p_k) <= 0
+                rows += [r, r]; cols += [int(wk), int(c)]; vals += [1.0, -1.0]; r += 1
+            rows += [r] * (1 + len(w)); cols += [int(z)] + list(w); vals += [1.0] + [-1.0] * len(w); r += 1
+            cost_row = r                                 # Σ own w − Σ c_k w_k >= 0
+            rows += [r] * len(own_w); cols += list(own_w); vals += [1.0] * len(own_w); r += 1
+            entries += [(cost_row, int(wk), key[0], key[1] - P) for wk, key in zip(w, keys)]
+        if not entries:
+            return
+        lower = np.full(r, -math.inf)
+        upper = np.zeros(r)
+        cost_rows = sorted({e[0] for e in entries})
+        lower[cost_rows], upper[cost_rows] = 0.0, math.inf
+        base = m.add_rows(lower, upper, sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        e = np.array(entries, dtype=np.int64)
+        # per entry: (model row, copy column, leaf, plan step k); the coefficient −c_k goes in later
+        self._cost_bound = (base[e[:, 0]].astype(np.int32), e[:, 1].astype(np.int32), e[:, 2], e[:, 3],
+                            faces, np.zeros(len(e)))
+
+    def _reach_costs(self, s: np.ndarray) -> None:
+        """Set the coefficients c_k of :meth:`_add_cost_bounds`' rows from the own state ``s``:
+        s[k] = a^k s + Σ_m a^(k−1−m) b u[m], so by Cauchy–Schwarz Σ‖u‖² ≥ dist(a^k s, P)² / Σ_m
+        (a^(k−1−m) b)² for the predicate's set P (shrunk by r_min; the distance is exact for an
+        axis-aligned box, else the largest face's), less the tangent cuts' shortfall H²/4 per
+        scalar (H the widest gap of the cuts in place; cuts added later only raise the cost)."""
+        rows, copies, leaves, ks, faces, sent = self._cost_bound
+        a, b, K, d, r_min = self.me.a, self.me.b, self.K, self.sc.dim, self.sc.r_min
+        k_all = np.arange(K + 1)
+        free = (a ** k_all)[:, None] * s[None, :]                                  # (K+1, d)
+        gain = np.concatenate([[0.0], np.cumsum(b * b * a ** (2 * np.arange(K)))])   # Σ g² at k
+        own = list(np.flatnonzero(self.planned)).index(self.i)
+        present = self._cuts.present.reshape(-1, K * d, self._cuts.g.size)[own]
+        common = self._cuts.g[present.all(axis=0)]         # the cuts every own scalar has
+        gap = float(np.max(np.diff(common)))
+        # the tangent-cut cost of |v|, the largest of the common cuts (a lower bound on every scalar's)
+        phi = lambda v: np.max(2 * common[:, None] * np.abs(v)[None, :] - common[:, None] ** 2, axis=0)
+        table = {}
+        for leaf, fs in faces.items():
+            viol = np.array([np.maximum(free @ fa - (fb - r_min * np.linalg.norm(fa)), 0.0) / np.linalg.norm(fa)
+                             for fa, fb in fs])                                    # (faces, K+1)
+            axes = [np.flatnonzero(fa) for fa, _ in fs]
+            axis_aligned = all(ax.size == 1 for ax in axes)
+            per_axis = ([np.max(viol[[f for f, ax in enumerate(axes) if ax[0] == c]], axis=0)
+                         for c in sorted({int(ax[0]) for ax in axes})] if axis_aligned else [])
+            dist2 = sum(v ** 2 for v in per_axis) if axis_aligned else np.max(viol, axis=0) ** 2
+            steps = np.maximum(k_all, 1)
+            if axis_aligned and abs(a) == 1.0:
+                # every |gain| is |b|: by Jensen the k inputs of an axis cost at least k φ(dist/(k|b|))
+                c = sum(k_all * phi(v / (steps * abs(b))) for v in per_axis)
+            else:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    c = np.where(gain > 0, dist2 / np.where(gain > 0, gain, 1.0), 0.0) - k_all * d * gap * gap / 4
+            table[leaf] = np.maximum(c, 0.0)
+        coef = np.array([table[leaf][k] if 0 < k <= K else 0.0 for leaf, k in zip(leaves, ks)])
+        coef[coef < 1e-6] = 0.0         # dropped, rather than a tiny entry HiGHS would warn about
+        for j in np.flatnonzero(coef != sent).tolist():
+            if self.highs.changeCoeff(int(rows[j]), int(copies[j]), -float(coef[j])) == highspy.HighsStatus.kError:
+                raise RuntimeError("HiGHS rejected a cost-bound coefficient")
+        sent[:] = coef
+
+    @property
+    def cost_bound_rows(self) -> np.ndarray:
+        """The rows of :meth:`_add_cost_bounds` that bound the cost (none without them)."""
+        return np.zeros(0, np.int32) if self._cost_bound is None else np.unique(self._cost_bound[0])
 
     @property
     def rows_now(self) -> int:
@@ -345,6 +457,13 @@ class Controller:
         """Put the step's initial values (clipped to the model's bounds) into the model, and
         bound the later states by :meth:`_reach_box`."""
         raise NotImplementedError
+
+    def _set_cols(self, cols: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Change the bounds of signal columns in the model, and remember them for big-M."""
+        cols = np.asarray(cols, dtype=np.int32)
+        self._col_lb[cols], self._col_ub[cols] = lo, hi
+        if self.highs.changeColsBounds(len(cols), cols, lo, hi) != highspy.HighsStatus.kOk:
+            raise RuntimeError("HiGHS rejected the step's column bounds")
 
     def _margin(self, t: int, certifiable: bool) -> Callable[[int, int], float]:
         """margin(leaf, j) of the system spec at absolute step t.
@@ -464,7 +583,12 @@ class Controller:
             pz = np.clip(problem.past_z, -self.bz[0], self.bz[0]).ravel()
             cols = np.concatenate([self.past_s.ravel(), self.past_z.ravel()]).astype(np.int32)
             vals = np.concatenate([ps, pz])
-            h.changeColsBounds(len(cols), cols, vals, vals)
+            self._set_cols(cols, vals, vals)
+        if self.bounds == "reach":
+            for enc in (self._own, self._sys):
+                enc.set_bounds(h, self._col_lb, self._col_ub)
+        if self._cost_bound is not None:
+            self._reach_costs(s)
 
         t0 = time.perf_counter()
         solves = 0
@@ -731,7 +855,7 @@ class CooperativeController(Controller):
         lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
         cols = np.concatenate([self._SH.ravel(), self._Z.ravel()]).astype(np.int32)
         lo, hi = np.concatenate([lo_s.ravel(), lo_z.ravel()]), np.concatenate([hi_s.ravel(), hi_z.ravel()])
-        self.highs.changeColsBounds(len(cols), cols, lo, hi)
+        self._set_cols(cols, lo, hi)
 
 
 class OwnController(Controller):
@@ -795,8 +919,8 @@ class OwnController(Controller):
         zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
         lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
         cols = np.concatenate([self._own_s.ravel(), self._own_z.ravel()]).astype(np.int32)
-        h.changeColsBounds(len(cols), cols, np.concatenate([lo_s[i].ravel(), lo_z[i].ravel()]),
-                           np.concatenate([hi_s[i].ravel(), hi_z[i].ravel()]))
+        self._set_cols(cols, np.concatenate([lo_s[i].ravel(), lo_z[i].ravel()]),
+                       np.concatenate([hi_s[i].ravel(), hi_z[i].ravel()]))
         Vz, G = self._zero_maps
         rhs = (Vz @ zeta0 + G @ shat0).ravel()                                 # (K, d), k-major like the rows
         rows = self._zero_rows.astype(np.int32)

@@ -50,6 +50,16 @@ time) is valid because margins depend on (leaf, absolute time) only. A margin of
 relying on a huge M. :meth:`FormulaEncoding.set_margin` changes all margins of a built
 ``highspy.Highs`` in place (row bounds, big-M coefficients, pruned leaves' bounds).
 
+*The logarithmic disjunction* (``encoding = "log"``, docs/theory.md §7, Kurtz & Lin 2022). A
+disjunction of k operands gets private copies w_i ≤ z_i (the operands' z are shared by the
+disjunctions of several starts), z ≤ Σ w_i, and ⌈log2 k⌉ binaries that let at most one copy be
+nonzero (:meth:`_Encoder.choose_one`); the faces of a ``notin(Box)`` get the same choice without
+copies. Sound and complete like the standard encoding, with no binary operands.
+
+**Bounds from a box.** :meth:`FormulaEncoding.set_bounds` takes M from the box the columns are
+bounded by now (the controller: the step's reachable set) and fixes to 0 the indicators whose
+face cannot hold anywhere in it, and to 1 a predicate's z whose faces hold throughout it.
+
 **Big-M.** Each predicate row gets its own M from the bounds of its columns, taken when
 :func:`encode` runs: ``M = max(max_box(a·x) − (b − r‖a‖), 1)`` (the floor of 1 keeps the
 coefficient in the matrix; any M at least the bound is valid). If a needed bound is infinite, M
@@ -90,6 +100,7 @@ from .mtl import (
 
 __all__ = [
     "BIG_M_FALLBACK",
+    "ENCODINGS",
     "MILP",
     "SolveResult",
     "solve",
@@ -103,6 +114,13 @@ __all__ = [
 
 #: M used for a predicate row when a bound it needs is infinite (module docstring).
 BIG_M_FALLBACK = 1e4
+
+#: A face counts as unable to hold in a box only if min a·x exceeds b − r‖a‖ by more than this
+#: (:meth:`FormulaEncoding.set_bounds`; below HiGHS' feasibility tolerance it could still be met).
+_HOLD_TOL = 1e-7
+
+#: The encodings of a disjunction (module docstring): one binary per operand, or ⌈log2 k⌉.
+ENCODINGS = ("standard", "log")
 
 #: Options set on every model: deterministic and silent (docs/design.md D2).
 BASE_OPTIONS: Mapping[str, object] = {"output_flag": False, "threads": 1, "random_seed": 0}
@@ -386,14 +404,28 @@ class _FaceRows:
     cols: np.ndarray  # (rows, w) the signal columns of a, padded with column 0
     coef: np.ndarray  # (rows, w) their coefficients, padded with 0
 
-    def coefficients(self, margins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(M, row upper bound) of every row, given the margin of every (leaf, time).
+    def rhs(self, margins: np.ndarray) -> np.ndarray:
+        """b − r‖a‖ of every row (r = 0 where the margin is +inf)."""
+        r = margins[self.leaf]
+        return self.b - np.where(np.isinf(r), 0.0, r) * self.norm
+
+    def extent(self, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) of a·x of every row over the box lb <= x <= ub (full-length column arrays)."""
+        lo, hi = self.coef * lb[self.cols], self.coef * ub[self.cols]
+        with np.errstate(invalid="ignore"):   # 0 · inf in the padding
+            low = np.where(self.coef == 0, 0.0, np.minimum(lo, hi)).sum(axis=1)
+            high = np.where(self.coef == 0, 0.0, np.maximum(lo, hi)).sum(axis=1)
+        return low, high
+
+    def coefficients(self, margins: np.ndarray, xmax: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(M, row upper bound) of every row, given the margin of every (leaf, time) and the max
+        of a·x over the columns' bounds (default: the bounds at :func:`encode`).
 
         A margin of +inf frees the row (its leaf's z is fixed to 0; M is then irrelevant, 1)."""
-        r = margins[self.leaf]
-        pruned = np.isinf(r)
-        rhs = self.b - np.where(pruned, 0.0, r) * self.norm
-        big_m = np.where(np.isfinite(self.xmax), np.maximum(self.xmax - rhs, 1.0), BIG_M_FALLBACK)
+        xmax = self.xmax if xmax is None else xmax
+        pruned = np.isinf(margins[self.leaf])
+        rhs = self.rhs(margins)
+        big_m = np.where(np.isfinite(xmax), np.maximum(xmax - rhs, 1.0), BIG_M_FALLBACK)
         big_m = np.where(pruned, 1.0, big_m)
         return big_m, np.where(pruned, math.inf, rhs + big_m)
 
@@ -419,6 +451,23 @@ class FormulaEncoding:
     _faces: _FaceRows = field(repr=False)
     _margins: np.ndarray = field(repr=False)  # per entry of leaf_columns, in its order
     root_rows: dict[int, int] = field(default_factory=dict)  # start -> its row "root z >= 1"
+    encoding: str = "standard"
+    disjunctions: tuple[tuple[int, tuple[int, ...]], ...] = ()   # (z, its live operands) of every disjunction
+    # (min, max) of a·x per predicate row over the box of the last set_bounds (None: not called)
+    _extent: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # what the model holds: M and upper bound per predicate row, bounds per indicator column
+    _sent: tuple = field(default=(), repr=False)
+    # the indicator columns (leaf z and face indicators), where the leaves and the faces' z are among them
+    _indicators: tuple = field(default=(), repr=False)
+
+    def __post_init__(self) -> None:
+        leaf_cols = np.fromiter(self.leaf_columns.values(), dtype=np.int64, count=len(self.leaf_columns))
+        cols = np.unique(np.concatenate([leaf_cols, self._faces.z.astype(np.int64)]))
+        self._indicators = (cols.astype(np.int32), np.searchsorted(cols, leaf_cols),
+                            np.searchsorted(cols, self._faces.z))
+        big_m, upper = self._faces.coefficients(self._margins)
+        _, lo, hi = self._indicator_bounds(tight=False)
+        self._sent = (big_m, upper, lo, hi)
 
     @property
     def num_binaries(self) -> int:
@@ -437,7 +486,7 @@ class FormulaEncoding:
     @property
     def big_m(self) -> np.ndarray:
         """The current M of every predicate row, in the order of :attr:`face_rows`."""
-        return self._faces.coefficients(self._margins)[0]
+        return self._sent[0].copy()
 
     def set_starts(self, highs: highspy.Highs, enforced: Iterable[int]) -> None:
         """Enforce the formula at the starts in ``enforced`` only (of those given to :func:`encode`);
@@ -459,25 +508,67 @@ class FormulaEncoding:
         from the margins in the model is sent to HiGHS."""
         fn = _margin_function(margin)
         margins = np.array([fn(leaf, k) for leaf, k in self.leaf_columns], dtype=float)
-        changed = margins != self._margins
-        if not changed.any():
-            return
-        faces = self._faces
-        big_m, upper = faces.coefficients(margins)
-        ok = highspy.HighsStatus.kOk
-        sel = np.flatnonzero(changed[faces.leaf])
-        rows = faces.rows[sel]
-        if rows.size and highs.changeRowsBounds(rows.size, rows, np.full(rows.size, -math.inf), upper[sel]) != ok:
+        if not np.array_equal(margins, self._margins):
+            self._margins = margins
+            self._send(highs)
+
+    def set_bounds(self, highs: highspy.Highs, lb: np.ndarray, ub: np.ndarray) -> None:
+        """Take big-M and the indicators' bounds from the box ``lb <= x <= ub`` (every column of
+        the model, as it now bounds them in ``highs``): M = max_box(a·x) − (b − r‖a‖) per row,
+        an indicator whose face cannot hold anywhere in the box fixed to 0, and one whose faces
+        all hold throughout it fixed to 1 (every row is monotone in the indicators, so this
+        removes no plan). Exact for that box: the optimum is the model's. Call it whenever the
+        columns' bounds change (the controller: every step, from the reachable set); later
+        :meth:`set_margin` calls keep using it."""
+        self._extent = self._faces.extent(np.asarray(lb, dtype=float), np.asarray(ub, dtype=float))
+        self._send(highs)
+
+    def loose_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(columns, lower, upper) of the indicators without :meth:`set_bounds`' fixings: what a
+        copy of the model that relaxes the predicates (:mod:`dpmtl_core.feasibility`) restores."""
+        cols, lo, hi = self._indicator_bounds(tight=False)
+        return cols.copy(), lo, hi
+
+    def _indicator_bounds(self, tight: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cols, leaf_at, face_at = self._indicators
+        lo, hi = np.zeros(cols.size), np.ones(cols.size)
+        hi[leaf_at] = np.where(np.isinf(self._margins), 0.0, self._leaf_upper)
+        if tight and self._extent is not None:
+            f = self._faces
+            rhs = f.rhs(self._margins)
+            pruned = np.isinf(self._margins[f.leaf])
+            xmin, xmax = self._extent
+            never = pruned | (xmin > rhs + _HOLD_TOL)
+            always = ~pruned & (xmax <= rhs)
+            np.minimum.at(hi, face_at, np.where(never, 0.0, 1.0))
+            always_z = np.ones(cols.size)
+            np.minimum.at(always_z, face_at, always.astype(float))
+            # only a leaf's z (the rows over it are monotone in it; the face indicators of a
+            # logarithmic notin are not: at most one of them may be nonzero)
+            has_face = np.zeros(cols.size, bool)
+            has_face[face_at] = True
+            is_leaf = np.zeros(cols.size, bool)
+            is_leaf[leaf_at] = True
+            lo = np.where(has_face & is_leaf & (always_z > 0), 1.0, 0.0)
+        return cols, np.minimum(lo, hi), hi
+
+    def _send(self, highs: highspy.Highs) -> None:
+        """Send the M, row bounds and indicator bounds that differ from those in ``highs``."""
+        f, ok = self._faces, highspy.HighsStatus.kOk
+        xmax = None if self._extent is None else self._extent[1]
+        big_m, upper = f.coefficients(self._margins, xmax)
+        sent_m, sent_upper, sent_lo, sent_hi = self._sent
+        sel = np.flatnonzero(upper != sent_upper)
+        if sel.size and highs.changeRowsBounds(sel.size, f.rows[sel], np.full(sel.size, -math.inf), upper[sel]) != ok:
             raise RuntimeError("HiGHS rejected the new row bounds")
-        for row, col, m in zip(rows.tolist(), faces.z[sel].tolist(), big_m[sel].tolist()):
-            if highs.changeCoeff(row, col, m) != ok:
-                raise RuntimeError(f"HiGHS rejected the coefficient at ({row}, {col})")
-        entries = np.flatnonzero(changed)
-        cols = np.fromiter(self.leaf_columns.values(), dtype=np.int32, count=len(self.leaf_columns))[entries]
-        ub = np.where(np.isinf(margins[entries]), 0.0, self._leaf_upper[entries])
-        if cols.size and highs.changeColsBounds(cols.size, cols, np.zeros(cols.size), ub) != ok:
+        for k in np.flatnonzero(big_m != sent_m).tolist():
+            if highs.changeCoeff(int(f.rows[k]), int(f.z[k]), float(big_m[k])) != ok:
+                raise RuntimeError(f"HiGHS rejected the coefficient at ({f.rows[k]}, {f.z[k]})")
+        cols, lo, hi = self._indicator_bounds()
+        sel = np.flatnonzero((lo != sent_lo) | (hi != sent_hi))
+        if sel.size and highs.changeColsBounds(sel.size, cols[sel], lo[sel], hi[sel]) != ok:
             raise RuntimeError("HiGHS rejected the new column bounds")
-        self._margins = margins
+        self._sent = (big_m, upper, lo, hi)
 
     def predicate_rows(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """What a relaxed copy of the model needs (:func:`dpmtl_core.feasibility.relax`): the
@@ -509,9 +600,11 @@ class _Encoder:
     """One pass of :func:`encode`: memoised (node position, absolute time) → column."""
 
     def __init__(
-        self, milp: MILP, nnf: Formula, signal: np.ndarray, margin: Callable[[int, int], float]
+        self, milp: MILP, nnf: Formula, signal: np.ndarray, margin: Callable[[int, int], float],
+        mode: str = "standard",
     ) -> None:
         self.milp, self.signal, self.margin = milp, signal, margin
+        self.log = mode == "log"
         self.col_lb, self.col_ub = milp.lb.copy(), milp.ub.copy()  # for big-M, taken now
         # Positions in pre-order; a position, not node equality, identifies a subformula.
         self.nodes: list[Formula] = []
@@ -528,6 +621,7 @@ class _Encoder:
         self.row_lower: list[float] = []
         self.row_upper: list[float] = []
         self.consts: dict[bool, int] = {}
+        self.disjunctions: list[tuple[int, tuple[int, ...]]] = []   # (z, live operands)
         self.leaf_columns: dict[tuple[int, int], int] = {}
         self.leaf_upper: list[float] = []
         self.leaf_margin: list[float] = []
@@ -590,10 +684,29 @@ class _Encoder:
         if len(live) == 1:
             return live[0]
         z = self.var()
-        for c in live:
-            self.binary[c] = None
+        self.disjunctions.append((z, tuple(live)))
+        if self.log:   # private copies w_i <= c_i carry the choice: the operands may be shared
+            copies = [self.var() for _ in live]
+            for w, c in zip(copies, live):
+                self.row([(w, 1.0), (c, -1.0)], -math.inf, 0.0)
+            self.choose_one(copies)
+            live = copies
+        else:
+            for c in live:
+                self.binary[c] = None
         self.row([(z, 1.0)] + [(c, -1.0) for c in live], -math.inf, 0.0)
         return z
+
+    def choose_one(self, cols: list[int]) -> None:
+        """At most one of the continuous ``cols`` is nonzero, by ⌈log2 k⌉ binaries y_l (the
+        logarithmic disjunction): Σ_{i: bit l of i is 1} c_i <= y_l and Σ_{bit l is 0} c_i <= 1 − y_l."""
+        for bit in range(max(1, math.ceil(math.log2(len(cols))))):
+            y = self.var()
+            self.binary[y] = None
+            ones = [c for i, c in enumerate(cols) if (i >> bit) & 1]
+            zeros = [c for i, c in enumerate(cols) if not (i >> bit) & 1]
+            self.row([(c, 1.0) for c in ones] + [(y, -1.0)], -math.inf, 0.0)
+            self.row([(c, 1.0) for c in zeros] + [(y, 1.0)], -math.inf, 1.0)
 
     # -- the recursion --
     def z(self, pos: int, k: int) -> int:
@@ -648,7 +761,10 @@ class _Encoder:
         choose = isinstance(node, InRegion) and node.negated and len(faces) > 1
         indicators = [self.var() for _ in faces] if choose else [z] * len(faces)
         if choose:
-            self.binary.update(dict.fromkeys(indicators))
+            if self.log:
+                self.choose_one(indicators)
+            else:
+                self.binary.update(dict.fromkeys(indicators))
             self.row([(z, 1.0)] + [(y, -1.0) for y in indicators], -math.inf, 0.0)
         for (a, b), y in zip(faces, indicators):
             nz = np.flatnonzero(a)
@@ -704,14 +820,18 @@ class _Encoder:
             _leaf_upper=np.array(self.leaf_upper, dtype=float),
             _faces=faces,
             _margins=margins,
+            encoding="log" if self.log else "standard",
+            disjunctions=tuple(self.disjunctions),
         )
 
 
 def encode(
-    milp: MILP, formula: Formula, signal: np.ndarray, starts: Iterable[int], margin: Margin
+    milp: MILP, formula: Formula, signal: np.ndarray, starts: Iterable[int], margin: Margin,
+    encoding: str = "standard",
 ) -> FormulaEncoding:
     """Add to ``milp`` the constraints ``robustness(formula, signal, j) >= margin`` for every
-    start ``j`` (lower-bound encoding; module docstring).
+    start ``j`` (lower-bound encoding; module docstring), its disjunctions by ``encoding``, one
+    of :data:`ENCODINGS`.
 
     ``signal`` is an integer array (T, d) of column indices: the state at time k, coordinate i,
     is column ``signal[k, i]``. ``margin`` is a float or ``margin(leaf_index, abs_time)``.
@@ -739,7 +859,9 @@ def encode(
     for leaf in formula.leaves():
         leaf.check_dim(sig.shape[1])
     nnf = formula.nnf()
-    enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin))
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+    enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin), encoding)
     roots = {j: enc.z(0, j) for j in starts}
     root_rows = {}
     for j, col in roots.items():
@@ -850,16 +972,17 @@ def l1_cost(milp: MILP, cols: np.ndarray) -> np.ndarray:
 _EXACT = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
 
 
-def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int | Iterable[int] = 0) -> bool:
+def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int | Iterable[int] = 0,
+                   encoding: str = "standard") -> bool:
     """Whether the encoding of ``formula`` at start ``t`` (or at every start of a sequence, all
     in one model) is feasible on the fixed float signal (T, d): the signal is imposed as column
-    bounds and HiGHS decides."""
+    bounds and HiGHS decides. ``encoding``: one of :data:`ENCODINGS`."""
     sig = np.asarray(signal, dtype=float)
     if sig.ndim != 2 or not np.isfinite(sig).all():
         raise ValueError(f"signal must be a finite array of shape (T, d), got shape {sig.shape}")
     milp = MILP()
     cols = milp.add_vars(sig.size, sig.ravel(), sig.ravel()).reshape(sig.shape)
-    encode(milp, formula, cols, [t] if isinstance(t, int) else list(t), margin)
+    encode(milp, formula, cols, [t] if isinstance(t, int) else list(t), margin, encoding)
     result = milp.solve(options=_EXACT)
     if result.status in ("optimal", "infeasible"):
         return result.status == "optimal"

@@ -434,6 +434,13 @@ def relax(controller: "Controller", problem: "StepProblem", started: float | Non
     lp = model.getLp()
     lp.col_cost_ = TIE_BREAK * np.asarray(lp.col_cost_, dtype=float)   # the plan's cost only breaks ties
     lp.offset_ = 0.0
+    lower, upper = np.array(lp.col_lower_, dtype=float), np.array(lp.col_upper_, dtype=float)
+    for enc in (c._own, c._sys):   # undo the indicators' fixings from the box: a slack may choose them
+        cols, lower[cols], upper[cols] = enc.loose_bounds()
+    lp.col_lower_, lp.col_upper_ = lower, upper
+    row_lower = np.array(lp.row_lower_, dtype=float)
+    row_lower[c.cost_bound_rows] = -math.inf      # they assume the predicates hold unrelaxed
+    lp.row_lower_ = row_lower
     h = highspy.Highs()
     limit = min(TIME_LIMIT_S, c.sc.time_limit_s)
     for name, value in {**encoding.BASE_OPTIONS, "time_limit": float(limit)}.items():

@@ -26,7 +26,8 @@ defaults below; unknown keys are errors, so a typo never silently becomes a defa
                   order = "paper" | "increment-first" (ζ[t] = Wζ[t−1] + Δz[t], or W(ζ[t−1] + Δz[t])),
                   prior_variance (Σ0 per coordinate), lipschitz = [L1, L2]
     [controller]  horizon (H; 0 = the longest formula's), r_min, cost = "quadratic" | "l1",
-                  cost_grid, time_limit_s, others = "cooperative" | "zero"
+                  cost_grid, time_limit_s, others = "cooperative" | "zero",
+                  encoding = "standard" | "log"
     [network]     free-running runs only (``dpmtl_core.freerun``, ``freesim``): latency_s, jitter_s
                   (a message takes latency_s + jitter_s·U[0, 1) s), loss (probability a message is
                   lost), drift (each clock's rate error is uniform in ±drift), offset_s (each
@@ -57,6 +58,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from dpmtl_core import mtl
+from dpmtl_core.encoding import ENCODINGS
 
 SHIPPED = "dpmtl_core.scenarios"
 
@@ -302,6 +304,7 @@ class Scenario:
     cost_grid: int = _key("controller.cost_grid", _integer(3), 33)
     time_limit_s: float = _key("controller.time_limit_s", _number(0, lo_open=True), 5.0)
     others: str = _key("controller.others", _choice("cooperative", "zero"), "cooperative")
+    encoding: str = _key("controller.encoding", _choice(*ENCODINGS), ENCODINGS[0])
     period_s: float = _key("run.period_s", _number(0, lo_open=True), 1.0)
     latency_s: float = _key("network.latency_s", _number(0), 0.0)
     jitter_s: float = _key("network.jitter_s", _number(0), 0.0)

@@ -128,12 +128,17 @@ def test_certificate_is_recorded_only_once_reachable():
     assert late.certified and late.confidence >= sc.gamma_min
 
 
-def _run_problems(name: str, steps: int, agent: int):
+def _run_problems(name: str, steps: int, agent: int, kind: str = "standard"):
     """The plans (with their problems) of ``agent`` over ``steps`` steps of a shipped scenario
-    (or ``swarm8``: the generated 2×4 grid, whose approach steps need MILP solves and whose
-    agents at rest plan free moves that only the shifted previous plan closes by LPs)."""
+    (or ``swarm8``: the generated 2×4 grid, whose approach steps needed MILP solves in the model
+    with big-M from the environment bound and whose agents at rest plan free moves that only the
+    shifted previous plan closes by LPs), with the disjunctions' encoding ``kind``."""
     plans = []
     sc = swarm.swarm(8, "grid", rows=2) if name == "swarm8" else scenario.load(name)
+    if kind != sc.encoding:
+        raw = sc.resolved()
+        raw["controller"]["encoding"] = kind
+        sc = scenario.from_mapping(raw, sc.source, short_run_ok=True)
     result = sim.simulate(sc, steps=steps,
                           on_core=lambda core: plans.append(core.plan) if core.id == agent else None)
     return result, plans
@@ -190,7 +195,9 @@ def test_plans_are_optimal_for_the_exact_milp(name, agent):
     sc = result.scenario
     setup = Setup.of(sc)
     exact = make_controller(sc, agent, setup.step_V, setup.rho, exact=True)
-    independent = make_controller(sc, agent, setup.step_V, setup.rho, strategy="baseline", exact=True)
+    # the old model (big-M from the environment bound, no cost bounds), branch and bound from scratch
+    independent = make_controller(sc, agent, setup.step_V, setup.rho, strategy="baseline", exact=True,
+                                  bounds="environment")
     me = sc.agents[agent - 1]
     h = 2 * me.u_max / (sc.cost_grid - 1)
     planned = sc.n if sc.others == "cooperative" else 1
@@ -203,9 +210,8 @@ def test_plans_are_optimal_for_the_exact_milp(name, agent):
         assert 0 < onset < steps
     if agent == 4:             # a certified attempt that is infeasible, so the next one stands
         assert any(pl.attempt == 1 for pl in plans)
-    if name == "swarm8":       # the approach needs the MILP, the rest is closed by LPs
-        assert any(pl.milp_solves for pl in plans[:10])
-        assert not any(pl.milp_solves for pl in plans[10:])
+    if name == "swarm8":       # the approach is closed by LPs too: the cost bounds meet its optimum
+        assert not any(pl.milp_solves for pl in plans)
     sample = _sample(plans, onset)
     for k, plan in enumerate(plans):
         ref = exact.solve(plan.problem)
@@ -218,6 +224,35 @@ def test_plans_are_optimal_for_the_exact_milp(name, agent):
             assert other.attempt == ref.attempt and abs(other.objective - ref.objective) <= gap, (t, other.objective, ref.objective)
         assert ref.objective - cut_bound - gap <= plan.objective <= ref.objective + gap, (t, plan.objective, ref.objective)
         assert not _meets_constraints(sc, agent, plan), (t, _meets_constraints(sc, agent, plan))
+
+
+@pytest.mark.parametrize("kind", ["standard", "log"])
+def test_approach_plans_are_optimal_for_the_old_exact_milp(kind):
+    """The swarm's approach (the 2×4 grid's first five steps, agent 2, where the agents
+    are still far from their goals): with either encoding, the plans of the model with big-M and
+    the indicators from the reachable set and the cost bounds cost what the old model (big-M from
+    the environment bound, no cost bounds, every tangent cut, MIP gap 0, branch and bound from
+    scratch) proves optimal, within N h²/4 plus the MIP gap, with the same attempt; and with the
+    standard encoding the new model closes them without a MILP solve (the logarithmic one has no
+    indicator binaries for the LP guesses to fix)."""
+    for agent in (2,):
+        result, plans = _run_problems("swarm8", 5, agent, kind)
+        sc = result.scenario
+        assert sc.encoding == kind
+        setup = Setup.of(sc)
+        old = make_controller(sc, agent, setup.step_V, setup.rho, strategy="baseline", exact=True,
+                              bounds="environment")
+        h = 2 * sc.agents[agent - 1].u_max / (sc.cost_grid - 1)
+        cut_bound = 2 * sc.horizon * sc.dim * h * h / 4
+        for plan in plans:
+            ref = old.solve(plan.problem)
+            gap = max(1e-6, 1e-4 * abs(ref.objective))
+            assert ref.status == plan.status == "optimal", plan.problem.t
+            assert plan.attempt == ref.attempt and plan.certified == ref.certified
+            assert ref.objective - cut_bound - gap <= plan.objective <= ref.objective + gap, (agent, plan.problem.t)
+            assert not _meets_constraints(sc, agent, plan)
+        assert plans[0].objective > 10.0                    # the approach: a long way to go
+        assert any(pl.milp_solves for pl in plans) == (kind == "log")
 
 
 def test_reach_box_holds_every_trajectory_and_is_attained():

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from dpmtl_core.encoding import (
     BIG_M_FALLBACK,
+    ENCODINGS,
     MILP,
     check_feasible,
     encode,
@@ -143,12 +144,14 @@ def _solution(x: np.ndarray) -> highspy.HighsSolution:
 
 
 @settings(max_examples=300, deadline=None)
-@given(formula_and_signal(with_regions=False), st.integers(-30, 30).map(lambda v: v / 10))
-def test_feasible_iff_robustness_at_least_margin(case, margin):
+@given(formula_and_signal(with_regions=False), st.integers(-30, 30).map(lambda v: v / 10),
+       st.sampled_from(ENCODINGS))
+def test_feasible_iff_robustness_at_least_margin(case, margin, kind):
+    """Sound and complete, with either encoding of the disjunctions."""
     formula, signal, t = case
     rho = formula.robustness(signal, t)
     assume(abs(rho - margin) > 1e-6)
-    assert check_feasible(formula, signal, margin, t) == (rho >= margin)
+    assert check_feasible(formula, signal, margin, t, kind) == (rho >= margin)
 
 
 def test_several_starts_are_feasible_iff_each_is():
@@ -161,9 +164,12 @@ def test_several_starts_are_feasible_iff_each_is():
 
 
 @settings(max_examples=150, deadline=None)
-@given(formula_and_signal(with_regions=False))
-def test_feasible_iff_robustness_with_loose_bounds(case):
-    """Same, with the signal pinned by rows inside bounds [-10, 10]: big-M comes from the bounds."""
+@given(formula_and_signal(with_regions=False), st.sampled_from(ENCODINGS),
+       st.one_of(st.none(), st.lists(st.integers(0, 20), min_size=2, max_size=2)))
+def test_feasible_iff_robustness_with_loose_bounds(case, kind, widths):
+    """Same, with the signal pinned by rows inside bounds [-10, 10]: big-M comes from the bounds;
+    with ``widths``, set_bounds then takes M and fixes indicators from a box around the signal,
+    and nothing the signal needs is cut."""
     formula, signal, t = case
     rho = formula.robustness(signal, t)
     assume(abs(rho - 0.5) > 1e-6)
@@ -171,8 +177,17 @@ def test_feasible_iff_robustness_with_loose_bounds(case):
     cols = milp.add_vars(signal.size, -10.0, 10.0).reshape(signal.shape)
     pin = (np.arange(signal.size), cols.ravel(), np.ones(signal.size))
     milp.add_rows(signal.ravel(), signal.ravel(), pin)
-    encode(milp, formula, cols, [t], 0.5)
-    result = milp.solve(options=TIGHT)
+    enc = encode(milp, formula, cols, [t], 0.5, kind)
+    highs = milp.build(options=TIGHT)
+    if widths is not None:
+        flat = cols.ravel()
+        lb, ub = np.array(milp.lb), np.array(milp.ub)
+        lb[flat] = np.maximum(signal.ravel() - widths[0] / 4, -10.0)
+        ub[flat] = np.minimum(signal.ravel() + widths[1] / 4, 10.0)
+        highs.changeColsBounds(flat.size, flat.astype(np.int32), lb[flat], ub[flat])
+        enc.set_bounds(highs, lb, ub)
+        assert np.all(enc.big_m <= BIG_M_FALLBACK)
+    result = solve(highs)
     assert result.status in ("optimal", "infeasible")
     assert (result.status == "optimal") == (rho >= 0.5)
 
@@ -437,3 +452,78 @@ def test_set_starts_relaxes_and_restores_starts_in_place():
     assert not enc_mod.solve(highs).has_solution
     with pytest.raises(ValueError, match="not encoded"):
         encoded.set_starts(highs, [3])
+
+
+# --------------------------------------------------------------------------------------------
+# The logarithmic disjunction and the bounds from a box
+# --------------------------------------------------------------------------------------------
+
+
+def test_bounds_from_a_box_fix_the_indicators_and_tighten_m():
+    """x(k) ∈ [k − 1, k + 1] at k = 0..4 and F[0,5) x >= 2.5: the faces that cannot hold (k < 2)
+    fix their indicator to 0, those that hold throughout (k = 4) to 1, and M = max − (b − r)."""
+    milp = MILP()
+    x = milp.add_vars(5, -10.0, 10.0).reshape(5, 1)
+    enc = encode(milp, parse("F[0,5) x >= 2"), x, [0], 0.5)
+    highs = milp.build()
+    lb, ub = np.array(milp.lb), np.array(milp.ub)
+    k = np.arange(5.0)
+    lb[x.ravel()], ub[x.ravel()] = k - 1, k + 1
+    highs.changeColsBounds(5, x.ravel().astype(np.int32), k - 1, k + 1)
+    assert enc.big_m == pytest.approx([10 - (-2.5)] * 5)       # −x <= −2.5 over [−10, 10]
+    enc.set_bounds(highs, lb, ub)
+    # −x <= −2.5: max of −x over [k − 1, k + 1] is 1 − k, so M = 1 − k + 2.5, floored at 1
+    assert enc.big_m == pytest.approx(np.maximum(3.5 - k, 1.0))
+    z = [enc.leaf_columns[(0, int(t))] for t in k]
+    lp = highs.getLp()
+    lower, upper = np.array(lp.col_lower_)[z], np.array(lp.col_upper_)[z]
+    assert upper.tolist() == [0.0, 0.0, 1.0, 1.0, 1.0]   # x(0) <= 1, x(1) <= 2: never >= 2.5
+    assert lower.tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]   # x(4) >= 3 throughout
+    cols, lo, hi = enc.loose_bounds()
+    assert set(cols.tolist()) >= set(z) and np.all(lo == 0) and np.all(hi == 1)
+
+
+def _known_answer(formula: str, bounds, encoding: str, fixed=None, step=None, regions=None):
+    """min Σ|x| over a signal with the given per-sample bounds (fixed samples, |x[k+1] − x[k]| <=
+    step) subject to ``formula`` at start 0 with margin 0: the result and the signal."""
+    lo, hi = (np.array(b, dtype=float) for b in bounds)
+    milp = MILP()
+    x = milp.add_vars(lo.size, lo.ravel(), hi.ravel()).reshape(lo.shape)
+    for k, v in (fixed or {}).items():
+        milp.set_bounds(x[k], v, v)
+    if step is not None:
+        n = x.shape[0] - 1
+        r = np.repeat(np.arange(n), 2)
+        cols = np.column_stack([x[1:, 0], x[:-1, 0]]).ravel()
+        milp.add_rows(-step, step, (r, cols, np.tile([1.0, -1.0], n)))
+    enc = encode(milp, parse(formula, regions or {}, dim=x.shape[1]), x, [0], 0.0, encoding)
+    l1_cost(milp, x.ravel())
+    result = milp.solve(options={"mip_rel_gap": 0.0, "mip_abs_gap": 0.0})
+    return result, result.x[x] if result.has_solution else None, enc
+
+
+#: Small problems with a known optimum (formula, per-sample bounds, extra, optimum, binaries
+#: standard / log), in the manner of a solver's known-answer tests.
+KNOWN = [
+    ("x <= -3 | x >= 2", ([[-10.0]], [[10.0]]), {}, 2.0, (2, 1)),
+    ("F[0,4) x >= 5", ([[-10.0]] * 4, [[10.0]] * 4), {}, 5.0, (4, 2)),
+    ("G[0,3) (x <= -1 | x >= 1)", ([[-10.0]] * 3, [[10.0]] * 3), {}, 3.0, (6, 3)),
+    # until with |x[k+1] − x[k]| <= 1 from x(0) = 0: right at t' = 3 (0, 0, 1, 2) beats t' = 2 (0, 1, 2, 1)
+    ("(x <= 1) U[0,4) (x >= 2)", ([[-10.0]] * 4, [[10.0]] * 4), {"fixed": {0: 0.0}, "step": 1.0}, 3.0, None),
+    # leave the box [−1.5, 3] × [−2, 1.25] from the origin: the nearest face is y = 1.25
+    ("notin(B)", ([[-10.0, -10.0]], [[10.0, 10.0]]), {"regions": {"B": Box([-1.5, -2.0], [3.0, 1.25])}},
+     1.25, (4, 2)),
+]
+
+
+@pytest.mark.parametrize("encoding", ["standard", "log"])
+@pytest.mark.parametrize("formula, bounds, extra, optimum, binaries", KNOWN, ids=[k[0] for k in KNOWN])
+def test_known_answers_for_each_encoding(formula, bounds, extra, optimum, binaries, encoding):
+    result, x, enc = _known_answer(formula, bounds, encoding, **extra)
+    assert result.status == "optimal"
+    assert result.objective == pytest.approx(optimum, abs=1e-5)     # HiGHS' feasibility tolerance
+    assert np.sum(np.abs(x)) == pytest.approx(optimum, abs=1e-5)
+    assert parse(formula, extra.get("regions", {}), dim=x.shape[1]).robustness(x, 0) >= -1e-5
+    if binaries is not None:
+        assert enc.num_binaries == binaries[encoding == "log"]
+        assert enc.encoding == encoding

@@ -47,7 +47,8 @@ def test_a_scenario_keys_choices_are_its_declarations():
 
     declared = {f.metadata["path"]: f.metadata["default"] for f in fields(scenario.Scenario) if "path" in f.metadata}
     for path in ("graph.gossip", "graph.exchange", "privacy.mechanism", "privacy.noise", "estimator.consensus_input",
-                 "estimator.bound", "estimator.order", "controller.cost", "controller.others"):
+                 "estimator.bound", "estimator.order", "controller.cost", "controller.others",
+                 "controller.encoding"):
         options = scenario.choices(path)
         assert len(options) >= 2 and options[0] == declared[path], path   # the default first
         section, key = path.split(".")

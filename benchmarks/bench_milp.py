@@ -1,0 +1,213 @@
+"""The approach MILP and planning problems with thousands of binaries, under each encoding.
+
+    python -m benchmarks.bench_milp [--quick] [--only approach|planning]   (figures as JSON)
+
+1. ``approach``: the generated swarm ``swarm(8, "grid", rows=2)`` in process for its first
+   ``approach_steps`` steps (the approach: the agents have not reached their goals, and the old
+   model needs a MILP every step), every agent's recorded step problems solved by three fresh
+   controllers one after the other on each step (same steps, same load): the old model (big-M
+   from the environment bound, ``bounds = "environment"``), and the new one (big-M and the
+   indicators from this step's reachable set, and the cost bounds; ``bounds = "reach"``) with
+   the standard and the logarithmic disjunction. Per path: step ms (``Controller.solve``, the
+   in-place updates included) median / p95 / max over every agent and step, MILP solves, and
+   the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
+   tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may differ by it).
+2. ``planning``: three open-loop planning problems (a 2-D single integrator, |u_d| <= 1, Σ|u|,
+   the formula at start 0 only): a door-and-key puzzle (two nested untils, 30 steps), a patrol
+   (several disjunctions: a goal in each of three corners within the horizon, always in one of
+   two corridors, 28 steps) and a relay (an until whose options nest an always and an
+   eventually, 26 steps). Each is solved with the standard and the logarithmic disjunction,
+   with big-M from the environment bound (the old model) and from the reachable set of the
+   start state (|s[k] − s[0]|_∞ <= k u_max, :meth:`FormulaEncoding.set_bounds`), under a time
+   limit per solve: binaries, rows, status, seconds to the proven optimum (or the limit), the
+   objective and the proven bound.
+
+This is section ``milp`` of ``python launch.py bench`` (:mod:`benchmarks.bench`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from dpmtl_core import encoding, mtl, sim
+from dpmtl_core.controller import make_controller
+from dpmtl_core.setup import Setup
+from dpmtl_core.swarm import swarm
+
+#: The approach paths: (name, big-M bounds, encoding).
+PATHS = (("old: environment M, standard", "environment", "standard"),
+         ("reach M + cost bounds, standard", "reach", "standard"),
+         ("reach M + cost bounds, log", "reach", "log"))
+
+
+def _with_encoding(sc, kind: str):
+    from dpmtl_core.scenario import from_mapping
+
+    raw = sc.resolved()
+    raw["controller"]["encoding"] = kind
+    return from_mapping(raw, sc.source, short_run_ok=True)
+
+
+def approach(steps: int) -> dict[str, Any]:
+    """Section ``approach`` (module docstring)."""
+    sc = swarm(8, "grid", rows=2)
+    problems: dict[int, list[Any]] = {}
+    sim.simulate(sc, steps=steps, on_core=lambda core: problems.setdefault(core.id, []).append(core.plan.problem))
+    setup = Setup.of(sc)
+    times = {name: [] for name, _, _ in PATHS}
+    milp = {name: 0 for name, _, _ in PATHS}
+    worst = {name: 0.0 for name, _, _ in PATHS}
+    same = {name: 0 for name, _, _ in PATHS}
+    h = 2 * sc.agents[0].u_max / (sc.cost_grid - 1)
+    tol = 2 * sc.horizon * sc.dim * h * h / 4
+    count = 0
+    for agent, probs in sorted(problems.items()):
+        ctrls = {name: make_controller(_with_encoding(sc, kind), agent, setup.step_V, setup.rho, bounds=bounds)
+                 for name, bounds, kind in PATHS}
+        for problem in probs:
+            got = {}
+            for name, c in ctrls.items():
+                t0 = time.perf_counter()
+                got[name] = c.solve(problem)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                milp[name] += got[name].milp_solves
+            ref = got[PATHS[0][0]].objective
+            count += 1
+            for name, plan in got.items():
+                diff = abs(plan.objective - ref)
+                worst[name] = max(worst[name], diff)
+                same[name] += int(diff <= tol + 2e-4 * abs(ref) + 2e-6)
+    old = float(np.median(times[PATHS[0][0]]))
+    paths = [{"path": name, "bounds": bounds, "encoding": kind,
+              "step_ms": {"median": float(np.median(times[name])), "p95": float(np.percentile(times[name], 95)),
+                          "max": float(np.max(times[name]))},
+              "milp_solves": milp[name], "max_objective_diff": worst[name], "same_optimum": same[name],
+              "speedup_median": old / float(np.median(times[name]))} for name, bounds, kind in PATHS]
+    return {"scenario": "swarm(8, grid 2x4)", "steps": steps, "agents": sc.n, "problems": count,
+            "tolerance": tol, "paths": paths}
+
+
+# ---------------------------------------------------------------------------- planning problems
+
+def _box(lo, hi) -> mtl.Box:
+    return mtl.Box(lo, hi)
+
+
+#: name: (formula, regions, starts, state at start 0, environment bound): the formula is imposed
+#: at every start 0..starts − 1, as the receding horizon imposes a task at every start of a plan.
+PLANNING = {
+    # a door that may be crossed only after its key, then a second door and key inside the first
+    "door-and-key": (
+        "(notin(D1) U[0,25) (in(K1) & (notin(D2) U[0,15) in(K2)))) & F[0,25) in(Goal)",
+        {"D1": _box([4, -3], [6, 3]), "K1": _box([-3, 3], [-1, 5]), "D2": _box([-6, -2], [-4, 2]),
+         "K2": _box([1, 6], [3, 8]), "Goal": _box([8, -1], [10, 1])},
+        4, (0.0, 0.0), 20.0),
+    # several disjunctions: three corners within every window, always in one of two corridors
+    "patrol": (
+        "F[0,25) in(A) & F[0,25) in(B) & F[0,25) in(C) & G[0,25) (in(H) | in(V)) & G[0,25) notin(Obs)",
+        {"A": _box([4, -1], [6, 1]), "B": _box([-1, 4], [1, 6]), "C": _box([-6, -1], [-4, 1]),
+         "H": _box([-10, -1.5], [10, 1.5]), "V": _box([-1.5, -10], [1.5, 10]), "Obs": _box([2, -0.5], [3, 0.5])},
+        8, (0.0, 0.0), 15.0),
+    # an until whose options nest an always and an eventually, and a way home
+    "relay": (
+        "(notin(Obs) U[0,20) (G[0,3) in(P) & F[0,6) in(Q))) & F[0,26) in(Home)",
+        {"Obs": _box([2, -3], [4, 3]), "P": _box([6, -2], [8, 2]), "Q": _box([6, 4], [8, 6]),
+         "Home": _box([-1, -1], [1, 1])},
+        6, (0.0, -4.0), 15.0),
+}
+
+
+def planning_model(name: str, kind: str, bounds: str) -> tuple[encoding.MILP, encoding.FormulaEncoding, Any]:
+    """The MILP of a planning problem (s[k+1] = s[k] + u[k], |u_d| <= 1, min Σ|u|); with
+    ``bounds = "reach"`` the states are bounded by the start's reachable box."""
+    text, regions, starts, start, env = PLANNING[name]
+    f = mtl.parse(text, regions, dim=2)
+    m = encoding.MILP()
+    n = f.horizon + starts - 1
+    s = m.add_vars(n * 2, -env, env).reshape(n, 2)
+    u = m.add_vars((n - 1) * 2, -1.0, 1.0).reshape(n - 1, 2)
+    m.set_bounds(s[0], start, start)
+    rows = (n - 1) * 2
+    cols = np.column_stack([s[1:].ravel(), s[:-1].ravel(), u.ravel()]).ravel()
+    m.add_rows(0.0, 0.0, (np.repeat(np.arange(rows), 3), cols, np.tile([1.0, -1.0, -1.0], rows)))
+    if bounds == "reach":
+        k = np.arange(n, dtype=float)[:, None]
+        m.set_bounds(s.ravel(), np.maximum(np.array(start) - k, -env).ravel(),
+                     np.minimum(np.array(start) + k, env).ravel())
+    enc = encoding.encode(m, f, s, range(starts), 0.05, kind)
+    encoding.l1_cost(m, u.ravel())
+    return m, enc, s
+
+
+def planning_row(name: str, kind: str, bounds: str, time_limit: float) -> dict[str, Any]:
+    m, enc, s = planning_model(name, kind, bounds)
+    t0 = time.perf_counter()
+    highs = m.build(time_limit=time_limit)
+    if bounds == "reach":
+        enc.set_bounds(highs, m.lb, m.ub)
+    result = encoding.solve(highs)
+    wall = time.perf_counter() - t0
+    row = {"problem": name, "encoding": kind, "bounds": bounds, "binaries": int(m.integer.sum()),
+           "rows": m.num_rows, "cols": m.num_cols, "status": result.status, "seconds": wall,
+           "proven": result.status == "optimal", "time_limit_s": time_limit,
+           "objective": result.objective if result.has_solution else -1.0,
+           "bound": result.bound if result.bound is not None else float(highs.getInfo().mip_dual_bound)}
+    if not math.isfinite(row["bound"]):
+        row["bound"] = -1.0
+    if result.has_solution:
+        f = enc.formula
+        row["meets_formula"] = bool(all(f.robustness(result.x[s], j) >= -1e-5 for j in range(PLANNING[name][2])))
+    return row
+
+
+def planning(time_limit: float) -> list[dict[str, Any]]:
+    return [planning_row(name, kind, bounds, time_limit) for name in PLANNING
+            for bounds in ("environment", "reach") for kind in encoding.ENCODINGS]
+
+
+def section(quick: bool) -> dict[str, Any]:
+    """Section ``milp`` of the bench."""
+    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0)}
+
+
+def table(res: dict[str, Any], _grid) -> list[str]:
+    """The printed lines of section ``milp``, laid out by the bench's ``_grid``."""
+    a = res["approach"]
+    lines = [f"7a. The approach MILP: {a['scenario']}, steps 0..{a['steps'] - 1}, every agent's step problem "
+             f"({a['problems']}) solved by each path, one after the other"]
+    lines += _grid(["path", "step ms median", "p95", "max", "MILP solves", "old / this (median)",
+                    "max |obj - old|", "same optimum"],
+                   [[p["path"], p["step_ms"]["median"], p["step_ms"]["p95"], p["step_ms"]["max"], p["milp_solves"],
+                     p["speedup_median"], p["max_objective_diff"], f"{p['same_optimum']}/{a['problems']}"]
+                    for p in a["paths"]])
+    lines.append(f"same optimum: within HiGHS' MIP gap plus the lazy cuts' N h²/4 = {a['tolerance']:.3g}")
+    lines += ["", "7b. Planning problems (formula at start 0, Σ|u|), each encoding and big-M source, "
+                  "time limit per solve"]
+    lines += _grid(["problem", "M from", "encoding", "binaries", "rows", "status", "s", "objective", "bound"],
+                   [[r["problem"], r["bounds"], r["encoding"], r["binaries"], r["rows"], r["status"], r["seconds"],
+                     round(r["objective"], 4), round(r["bound"], 4)] for r in res["planning"]])
+    return lines
+
+
+def main() -> None:
+    """Print the section's figures as JSON (``python launch.py bench`` prints them as a table)."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="3 approach steps, 0.5 s per planning solve")
+    ap.add_argument("--only", choices=("approach", "planning"), help="one part only")
+    args = ap.parse_args()
+    res = {}
+    if args.only != "planning":
+        res["approach"] = approach(3 if args.quick else 7)
+    if args.only != "approach":
+        res["planning"] = planning(0.5 if args.quick else 60.0)
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
