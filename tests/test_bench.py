@@ -51,7 +51,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
     res, stdout = quick
     assert res["schema"] == bench.SCHEMA and res["mode"] == "quick"
     assert set(res) >= {"machine", "controller", "baseline", "end_to_end", "startup", "gossip", "controller_vs_n",
-                        "scale", "tightness", "rounds", "wall_s", "command"}
+                        "scale", "tightness", "rounds", "milp", "wall_s", "command"}
     assert res["strategy"] == "lp-first"
     assert 0 < res["startup"]["served_s"] and 0 < res["startup"]["compute_s"]
     assert res["gossip"]["same_lambda2"] and res["gossip"]["n"] == 9
@@ -110,10 +110,20 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
         assert r["records_identical"]
         assert r["exchanges_per_step"] == pytest.approx(2 * r["rounds"] * (r["steps"] - 1) / r["steps"])
         assert r["messages_per_step"] == pytest.approx(4 + 2 * r["exchanges_per_step"]) and r["zenoh_ms_per_step"] > 0
+    approach = {p["path"]: p for p in res["milp"]["approach"]["paths"]}   # the old model beside the new
+    old, new = approach["old: environment M, standard"], approach["reach M + cost bounds, standard"]
+    problems = res["milp"]["approach"]["problems"]
+    assert problems == 8 * 3 and old["milp_solves"] >= problems and new["milp_solves"] == 0
+    assert new["same_optimum"] == problems and new["max_objective_diff"] < 1e-6
+    planning = res["milp"]["planning"]
+    assert len(planning) == 3 * 2 * 2 and all(r["time_limit_s"] == 0.5 for r in planning)
+    for r in planning:   # the logarithmic disjunction has fewer binaries than the standard one
+        other = next(o for o in planning if o["problem"] == r["problem"] and o["encoding"] != r["encoding"])
+        assert (r["binaries"] < other["binaries"]) == (r["encoding"] == "log")
     for heading in ("1. Diff-MILP", "1b. The solve strategies", "2. Against the cvxpy baseline",
                     "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh", "5. Certificate tightness",
-                    "6. Gossip rounds over Zenoh"):
+                    "6. Gossip rounds over Zenoh", "7a. The approach MILP", "7b. Planning problems"):
         assert heading in stdout
 
 
