@@ -39,8 +39,8 @@ big-M and the predicates' indicators are taken from them each step
 (:meth:`FormulaEncoding.set_bounds`), and cost bounds say what meeting each disjunction of the
 own formula's predicates costs at least (:meth:`Controller._add_cost_bounds`, docs/theory.md
 §7): on the swarm's approach the relaxation is then as costly as the MILP, where with big-M from
-the environment bound (``bounds = "environment"``, kept for the bench) it cost 0. The
-disjunctions' encoding is ``controller.encoding``. On infeasibility or a time-out without an incumbent the shifted previous plan
+the environment bound (``bounds = "environment"``, kept for the bench and used with the Σ|u|
+cost) it cost 0. The disjunctions' encoding is ``controller.encoding``. On infeasibility or a time-out without an incumbent the shifted previous plan
 is applied (then the safe default u = 0) and the reason is returned. An infeasible step is
 also explained (``Plan.explanation``, :mod:`dpmtl_core.feasibility`): which predicate of which
 formula cannot hold, when, and by how much, from the current state if that decides it, else from
@@ -209,7 +209,10 @@ class Controller:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if bounds not in BIG_M_BOUNDS:
             raise ValueError(f"bounds must be one of {BIG_M_BOUNDS}, got {bounds!r}")
-        self.bounds = bounds
+        # With Σ|u| the optimum is tied almost everywhere and the plan chosen among ties decides
+        # later steps (the two-agent claim scenario certifies less often with other ties), and
+        # no cost bound applies: that cost keeps the model with big-M from the environment bound.
+        self.bounds = bounds if scenario.cost == "quadratic" else "environment"
         self.exact = exact
         self.sc, self.i, self.V = scenario, agent - 1, np.asarray(V, dtype=float)
         # The prediction's update order (docs/theory.md §12): "paper" ζ̂[k+1] = Vζ̂[k] + Δŝ[k+1];
