@@ -81,6 +81,10 @@ Sections (the JSON keys):
     start-up of each, their ratios (mesh / one router) and ``records_identical``. Also
     ``python -m benchmarks.bench_mesh [--n N] [--routers K] [--steps S]``.
 
+``milp``
+    The swarm's approach MILP by big-M source and encoding, side by side, and planning problems
+    with many binaries under each encoding, with a time limit per solve (:mod:`benchmarks.bench_milp`).
+
 Messages per step: ``outputs`` published (one per agent), ``deliveries`` of outputs to
 subscribed neighbours (2|E|), ``gossip`` exchanges (a query and its reply), ``truth`` records
 to the recorder (one per agent), and ``total`` = outputs + deliveries + 2·gossip + truth.
@@ -113,7 +117,7 @@ import numpy as np
 
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
-from benchmarks import baseline_cvxpy
+from benchmarks import baseline_cvxpy, bench_milp
 from dpmtl_core.controller import STRATEGIES
 from dpmtl_core.metrics import spread
 from dpmtl_core.swarm import swarm
@@ -944,6 +948,8 @@ def table(res: dict[str, Any]) -> list[str]:
         lines += ["", "7. A router mesh: " + mesh_lines(res["mesh"])[0]] + mesh_lines(res["mesh"])[1:]
     if res.get("live_view"):
         lines += ["", "8. The live view and the MCAP export"] + live_view_lines(res["live_view"])
+    if res.get("milp"):
+        lines += [""] + bench_milp.table(res["milp"], _grid)
     return lines
 
 
@@ -1025,6 +1031,9 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     mesh = mesh_section(*sizes.mesh, workdir)
     _log("live view and MCAP export")
     live = live_view_section(*sizes.view, workdir)
+    _log("the approach MILP and planning problems, by encoding")
+    with StdoutToStderr():
+        milp = bench_milp.section(quick=sizes is QUICK)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -1033,7 +1042,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
         "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "mesh": mesh,
-        "live_view": live,
+        "live_view": live, "milp": milp,
         "wall_s": time.perf_counter() - start,
     }
 
