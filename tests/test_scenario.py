@@ -490,7 +490,7 @@ def test_swarm_grid_needs_a_square(n):
 def test_swarm_rejects_bad_arguments():
     with pytest.raises(ValueError, match="n must be >= 2"):
         swarm(1)
-    with pytest.raises(ValueError, match="graph must be 'ring' or 'grid'"):
+    with pytest.raises(ValueError, match="graph must be one of 'ring', 'grid'"):
         swarm(4, "star")
     with pytest.raises(ScenarioError, match=r"run\.steps: the run \(5 steps\) is shorter than the horizon"):
         swarm(4, steps=5)
