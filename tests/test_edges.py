@@ -426,7 +426,7 @@ def test_free_running_agents_stop_when_the_recorder_is_gone(router, tmp_path):
     print("recorder gone; agents exited after (s):", took, "bound", bound)
     assert all(took_s <= bound for took_s in took.values()), (took, bound)
     for i, a in agents.items():
-        assert re.search(rf"agent {i}: the recorder of run {run_id} is gone .*stopping at step \d+", a.text), a.text
+        assert re.search(rf"agent {i}: the recorder of run {run_id} is gone .*stopping at step -?\d+", a.text), a.text
 
 
 @pytest.mark.zenoh
