@@ -182,6 +182,9 @@ def _check_ros2(args: argparse.Namespace, dim: int) -> None:
 
 
 def _sigterm(signum: int, frame: object) -> NoReturn:
+    # The parent-death signal (die_with_parent) comes once per thread that inherited it: ignore the
+    # later ones, or one arriving after the interpreter restored the default would end us with -15.
+    signal.signal(signum, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
 

@@ -6,22 +6,27 @@ The invariant: nothing is lost beyond the faulted agent's own steps (its records
 For the faults of the run's infrastructure (the router, the recorder, the disk) every agent's
 records up to the fault are readable and the run exits with its documented non-zero status
 (:mod:`agents.exits`). A log cut mid-write is read up to its last whole record; a corrupted one
-is reported in one line that names the file and the byte, never a traceback.
+is reported in one line that names the file and the byte, never a traceback. A killed launcher
+ends the agents it started (the kernel's SIGTERM: exit 143); agents started apart from it, as on
+other hosts (``--spawn none``), notice that its recorder is gone and stop by themselves (exit 1).
 
 Every run is the generated three-agent ring (:func:`dpmtl_core.swarm.swarm`), lock-step (8 steps)
-or free-running on the wall clock (16 steps of 0.25 s); the fault comes once step
+or free-running on the wall clock (16 steps of 0.25 s; the recorder row runs longer, so that its
+agents cannot reach their last step within the bound); the fault comes once step
 :data:`FAULT_AFTER` is recorded. The rows run :data:`WORKERS` at a time, so that the waits of one
 (a lease, a barrier time-out) overlap the start-up of another. The Zenoh lease is the one the
 configs declare (:data:`agents.zenoh_io.DEFAULT_LEASE_MS`).
 
 Per row (the JSON's ``rows``): ``fault``, ``clock``, ``agent`` (the faulted agent, or None),
 ``after_step`` (the last step every agent had recorded when the fault came), ``status`` (the
-run's exit status: the launcher's; ``report``'s for the log rows; for a killed recorder, which
-lives in the launcher, the statuses of the agents it left, in ``agent_status``), ``lost``
+run's exit status: the launcher's; ``report``'s for the log rows; for a killed launcher, the
+statuses of the agents, in ``agent_status``: those it started, or, for the recorder rows, those
+started apart from it as on other hosts), ``lost``
 (agent -> the steps missing from the records), ``log`` (``whole``, ``cut`` or the reader's
 error), ``records``, ``traceback`` (a Python traceback on the launcher's stderr), ``expected``
-(the invariant in words), ``held``, ``xfail`` (a row that states behaviour not built yet: why)
-and ``seconds``.
+(the invariant in words), ``held``, ``xfail`` (a row that states behaviour not built yet: why),
+``seconds``, and for a killed launcher ``ended_s`` (when the last of its agents had exited, s after
+the kill) and ``bound_s`` (the bound on it that follows from the code).
 """
 
 from __future__ import annotations
@@ -30,9 +35,11 @@ import argparse
 import contextlib
 import ctypes
 import json
+import math
 import os
 import queue
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -47,9 +54,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 from agents import zenoh_io
-from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK
+from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, EXIT_TERMINATED
 from agents.report import missing_records
 from agents.runlog import LOG_FILE, SUMMARY_FILE, RunLogError, read_run
+from agents.supervise import PARENT_ENV
+from agents.transport import LOSS_GRACE_S
 
 SCHEMA = "dpmtl-bench-faults/1"
 #: The checkout (``launch.py`` lives here).
@@ -67,6 +76,8 @@ FAULT_AFTER = 2
 BARRIER_S = 3.0
 #: ``--start-in`` of a free-running run with an agent started by the bench (``--spawn``).
 START_IN_S = 6.0
+#: What a process gets, past the deadline it acts on, to close its session and exit on a loaded machine.
+EXIT_SLACK_S = 2.0
 #: The wall-clock jump: from step JUMP_STEP on, the faulted agent's clock reads JUMP_S later.
 JUMP_STEP, JUMP_S = 6, 1.0
 #: The slow agent is stopped for this long: a quarter of the lease, well under it.
@@ -186,6 +197,8 @@ class Row:
     xfail: str | None = None
     seconds: float = 0.0
     note: str = ""
+    ended_s: float | None = None
+    bound_s: float | None = None
 
 
 def _signal(pid: int, signum: int) -> None:
@@ -223,6 +236,16 @@ def _reap(pids: Sequence[int], timeout: float) -> dict[int, int]:
     return out
 
 
+def _wait_all(procs: dict[int, subprocess.Popen[bytes]], timeout: float) -> dict[int, int]:
+    """Agent -> exit status of the processes ``procs`` that end within ``timeout``."""
+    deadline = time.monotonic() + timeout
+    out: dict[int, int] = {}
+    for i, proc in procs.items():
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            out[i] = proc.wait(max(deadline - time.monotonic(), 0.0))
+    return out
+
+
 def _read(row: Row, run_dir: Path, steps: int) -> None:
     """Fill ``row.log``, ``records`` and ``lost`` from the run log in ``run_dir``."""
     try:
@@ -249,12 +272,15 @@ class Matrix:
     """The rows, each a method returning its :class:`Row`, in a working directory."""
 
     def __init__(self, workdir: Path) -> None:
+        from dpmtl_core import scenario
         from dpmtl_core.swarm import swarm
 
         self.workdir = workdir
         self.scenario = workdir / "ring3.json"
         self.scenario.write_text(json.dumps(swarm(AGENTS, "ring", steps=WALL_STEPS).resolved()), encoding="utf-8")
         self.adopting = _adopt_orphans()
+        #: A solve's time limit (s, ``controller.time_limit_s``): how long a signal or a deadline may wait for it.
+        self.time_limit_s = float(scenario.load(str(self.scenario)).time_limit_s)
 
     def _args(self, clock: str, steps: int | None = None) -> list[str]:
         args = ["--scenario", str(self.scenario)]
@@ -402,44 +428,92 @@ class Matrix:
 
     def recorder_kill(self, clock: str) -> Row:
         """The launcher, the recorder's process, is SIGKILLed while the router (its own process,
-        ``--connect``) stays up; the agents it started are left alone and must stop by themselves:
-        a lock-step agent one barrier time-out after the recorder's token went, or at its last
-        step, exit 1; a free-running one, one lease after (not built yet)."""
-        steps = WALL_STEPS if clock == "wall" else LOCK_STEPS
-        bound = (BARRIER_S if clock == "lockstep" else 0.0) + 2 * LEASE_S + 5.0
+        ``--connect``) stays up. The agents run as on other hosts (``--spawn none``, started by the
+        bench, not the launcher's children): they must notice the recorder's token gone and stop by
+        themselves, exit 1 -- a lock-step agent one barrier time-out after it (or at its last step),
+        a free-running one :data:`~agents.transport.LOSS_GRACE_S` after it."""
+        # the token goes at once when the process dies (at most a lease, were it hung); the agent then
+        # waits out its grace, and checks it between solves (at most one solve's time limit)
+        grace = BARRIER_S if clock == "lockstep" else LOSS_GRACE_S
+        bound = LEASE_S + grace + self.time_limit_s + EXIT_SLACK_S
+        # free-running: enough steps after the fault that an agent that did not stop cannot end within the bound
+        steps = FAULT_AFTER + 2 + math.ceil(bound / PERIOD_S) if clock == "wall" else LOCK_STEPS
         row = Row("recorder SIGKILL", clock, None,
-                  f"records up to the fault readable; every agent exits {EXIT_FAILED} within {bound:g} s")
-        if clock == "wall":
-            row.xfail = (f"free-running agents do not stop when the recorder is gone yet: they run to their "
-                         f"last step; expected: they stop one lease ({LEASE_S:g} s) after, exit {EXIT_FAILED}")
-        pids: dict[int, int] = {}
+                  f"records up to the fault readable; every agent exits {EXIT_FAILED} within {bound:g} s", bound_s=bound)
+        agents: dict[int, subprocess.Popen[bytes]] = {}
         ended = 0.0
         with _router() as router:
-            run = Launched(*self._args(clock), "--connect", router.endpoint, "--barrier-timeout", repr(BARRIER_S),
-                           out=self._out("recorder"))
+            # step 0 is due the launcher's default --start-in after the commands are printed (its
+            # DEFAULT_REMOTE_START_IN_S): the bench starts all three agents at once, next to other rows
+            run = Launched(*self._args(clock, steps), "--connect", router.endpoint, "--barrier-timeout", repr(BARRIER_S),
+                           "--spawn", "none", "--remote-timeout", repr(ROW_TIMEOUT_S), out=self._out("recorder"))
             try:
                 _, run_dir = run.recording()
-                pids = run.agent_pids(AGENTS)
+                env = {k: v for k, v in os.environ.items() if k != PARENT_ENV}   # not the launcher's children
+                for _ in range(AGENTS):
+                    m = run.wait_for(r"\s\s+agent (\d+): (python .+)$")
+                    i, cmd = int(m[1]), shlex.split(m[2])
+                    cmd[0] = sys.executable
+                    if clock == "wall":
+                        cmd += ["--plant", str(run_dir / f"plant-{i}.json")]
+                    with open(run_dir / f"agent-{i}.log", "w") as out:
+                        agents[i] = subprocess.Popen(cmd, cwd=SOURCE_ROOT, env=env, stdin=subprocess.DEVNULL,
+                                                     stdout=out, stderr=subprocess.STDOUT)
                 row.after_step = run.wait_steps(FAULT_AFTER + 1, steps) - 1
                 run.signal(signal.SIGKILL)
                 killed = time.monotonic()
                 self._finish(row, run, run_dir, steps)
-                wait = bound if clock == "lockstep" else bound + steps * PERIOD_S
-                codes = _reap(list(pids.values()), wait)
-                ended = time.monotonic() - killed
-                row.agent_status = {i: codes[p] for i, p in pids.items() if p in codes}
+                row.agent_status = _wait_all(agents, 2 * bound)
+                ended = row.ended_s = time.monotonic() - killed
             finally:
                 run.finish(0)
-                for pid in pids.values():
-                    _signal(pid, signal.SIGKILL)
-                _reap(list(pids.values()), 5.0)
+                for proc in agents.values():
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+        row.note = f"agents ended {ended:.1f} s after the kill" if len(row.agent_status) == len(agents) \
+            else f"agents {sorted(set(agents) - set(row.agent_status))} still running {ended:.0f} s after the kill"
+        if clock == "wall":   # an agent up after step 0 was due catches up at once, and may end before the fault
+            spare = [float(m[1]) for i in agents if (m := re.search(r"step 0 at \S+ \(in (-?[\d.]+) s\)",
+                                                                    (run_dir / f"agent-{i}.log").read_text()))]
+            row.note += f"; the last agent was up {min(spare, default=float('nan')):.1f} s before step 0 was due"
+        row.held = row.log == "cut" and _up_to(row, row.after_step) and row.status == -signal.SIGKILL \
+            and row.agent_status == {i: EXIT_FAILED for i in range(1, AGENTS + 1)} and ended <= bound
+        return row
+
+    def launcher_kill(self) -> Row:
+        """The launcher is SIGKILLed (the router and the recorder are in it): the agents it started
+        end with it, at once (the kernel's SIGTERM, :func:`agents.supervise.die_with_parent`), exit
+        143 -- at most one solve's time limit later, as Python runs the handler between solves."""
+        bound = self.time_limit_s + EXIT_SLACK_S
+        row = Row("launcher SIGKILL", "lockstep", None,
+                  f"records up to the fault readable; every agent exits {EXIT_TERMINATED} within {bound:g} s",
+                  bound_s=bound)
+        pids: dict[int, int] = {}
+        ended = 0.0
+        run = Launched(*self._args("lockstep"), out=self._out("launcher"))
+        try:
+            _, run_dir = run.recording()
+            pids = run.agent_pids(AGENTS)
+            row.after_step = run.wait_steps(FAULT_AFTER + 1, LOCK_STEPS) - 1
+            run.signal(signal.SIGKILL)
+            killed = time.monotonic()
+            self._finish(row, run, run_dir, LOCK_STEPS)
+            codes = _reap(list(pids.values()), 2 * bound)
+            ended = row.ended_s = time.monotonic() - killed
+            row.agent_status = {i: codes[p] for i, p in pids.items() if p in codes}
+        finally:
+            run.finish(0)
+            for pid in pids.values():
+                _signal(pid, signal.SIGKILL)
+            _reap(list(pids.values()), 5.0)
         if not self.adopting:
             row.note = "the agents' statuses cannot be read here (no PR_SET_CHILD_SUBREAPER)"
         else:
             row.note = f"agents ended {ended:.1f} s after the kill" if len(row.agent_status) == AGENTS \
                 else f"agents {sorted(set(pids) - set(row.agent_status))} still running {ended:.0f} s after the kill"
         row.held = row.log == "cut" and _up_to(row, row.after_step) and row.status == -signal.SIGKILL \
-            and row.agent_status == {i: EXIT_FAILED for i in pids} and ended <= bound + 1.0
+            and row.agent_status == {i: EXIT_TERMINATED for i in pids} and ended <= bound
         return row
 
     def disk_full(self) -> Row:
@@ -589,7 +663,7 @@ def run(workdir: Path) -> list[Row]:
     jobs: list[Callable[[], Row]] = [
         lambda: m.agent_signal("lockstep", signal.SIGKILL), lambda: m.agent_signal("lockstep", signal.SIGSTOP),
         lambda: m.agent_signal("wall", signal.SIGKILL), lambda: m.agent_signal("wall", signal.SIGSTOP),
-        m.router_kill, lambda: m.recorder_kill("lockstep"), lambda: m.recorder_kill("wall"),
+        m.router_kill, lambda: m.recorder_kill("lockstep"), lambda: m.recorder_kill("wall"), m.launcher_kill,
         m.disk_full, m.flood, m.clock_jump, m.slow_agent,
     ]
     with ThreadPoolExecutor(WORKERS) as pool:

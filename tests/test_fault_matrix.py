@@ -19,7 +19,7 @@ import sys
 
 import pytest
 
-from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK
+from agents.exits import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, EXIT_TERMINATED
 from benchmarks.faults import AGENTS, VICTIM
 from tests.support import ROOT
 
@@ -78,17 +78,22 @@ def test_a_killed_router_keeps_the_records_up_to_it_and_fails(rows):
     assert row["status"] == EXIT_FAILED, row
 
 
-@pytest.mark.parametrize("clock", [
-    "lockstep",
-    pytest.param("wall", marks=pytest.mark.xfail(
-        reason="free-running agents run to their last step when the recorder is gone; they are to stop "
-               "one lease after it (exit 1)", strict=False)),
-])
-def test_a_killed_recorder_keeps_the_records_up_to_it_and_every_agent_stops_with_1(rows, clock):
+@pytest.mark.parametrize("clock", ["lockstep", "wall"])
+def test_a_killed_recorder_keeps_the_records_up_to_it_and_its_agents_elsewhere_stop_with_1(rows, clock):
+    """The agents are not the recorder's process's children (``--spawn none``): they stop by themselves."""
     row = rows[("recorder SIGKILL", clock)]
     _up_to_fault(row)
     assert row["log"] == "cut" and row["status"] == -signal.SIGKILL, row
     assert {int(a): c for a, c in row["agent_status"].items()} == {i: EXIT_FAILED for i in range(1, AGENTS + 1)}, row
+    assert row["ended_s"] <= row["bound_s"], row   # barrier time-out (lock-step) or loss grace, a lease, a solve
+
+
+def test_a_killed_launcher_ends_its_agents_with_143_and_keeps_the_records_up_to_it(rows):
+    row = rows[("launcher SIGKILL", "lockstep")]
+    _up_to_fault(row)
+    assert row["log"] == "cut" and row["status"] == -signal.SIGKILL, row
+    assert {int(a): c for a, c in row["agent_status"].items()} == {i: EXIT_TERMINATED for i in range(1, AGENTS + 1)}, row
+    assert row["ended_s"] <= row["bound_s"], row   # the kernel's SIGTERM at once, handled after a solve
 
 
 def test_a_full_disk_keeps_the_records_up_to_it_and_fails_in_one_line(rows):
