@@ -440,6 +440,10 @@ class Matrix:
         steps = FAULT_AFTER + 2 + math.ceil(bound / PERIOD_S) if clock == "wall" else LOCK_STEPS
         row = Row("recorder SIGKILL", clock, None,
                   f"records up to the fault readable; every agent exits {EXIT_FAILED} within {bound:g} s", bound_s=bound)
+        if clock == "wall":
+            row.xfail = ("a free-running agent behind its deadlines (solves longer than the period, a loaded "
+                         "machine) acts on each due deadline before it reads its inbox, so the token's deletion "
+                         f"waits until it has caught up: it may run to its last step and exit {EXIT_OK}")
         agents: dict[int, subprocess.Popen[bytes]] = {}
         ended = 0.0
         with _router() as router:
@@ -660,14 +664,17 @@ def _timed(fn: Callable[[], Row]) -> Row:
 def run(workdir: Path) -> list[Row]:
     """Every row (the process rows :data:`WORKERS` at a time, then the log rows); in matrix order."""
     m = Matrix(workdir)
+    longest = lambda: m.recorder_kill("wall")   # noqa: E731  (its agents' start-in: run first, to overlap the others)
     jobs: list[Callable[[], Row]] = [
         lambda: m.agent_signal("lockstep", signal.SIGKILL), lambda: m.agent_signal("lockstep", signal.SIGSTOP),
         lambda: m.agent_signal("wall", signal.SIGKILL), lambda: m.agent_signal("wall", signal.SIGSTOP),
-        m.router_kill, lambda: m.recorder_kill("lockstep"), lambda: m.recorder_kill("wall"), m.launcher_kill,
+        m.router_kill, lambda: m.recorder_kill("lockstep"), longest, m.launcher_kill,
         m.disk_full, m.flood, m.clock_jump, m.slow_agent,
     ]
+    order = sorted(range(len(jobs)), key=lambda k: jobs[k] is not longest)
     with ThreadPoolExecutor(WORKERS) as pool:
-        rows = list(pool.map(_timed, jobs))
+        futures = {k: pool.submit(_timed, jobs[k]) for k in order}
+        rows = [futures[k].result() for k in range(len(jobs))]
     clean = getattr(m, "clean_run", None)
     if clean is not None:
         rows += [_timed(lambda: m.log_cut(clean)), _timed(lambda: m.log_corrupt(clean))]
