@@ -136,6 +136,7 @@ class FreeDriver:
                  self.run_id, self.core.period, self.core.start, self.core.start - self.now())
         core = self.core
         while not core.done:
+            self.take_queued()
             now = self.now()
             due = min([core.next_deadline(), *self.loss_due.values(),
                        *([self.recorder_due] if self.recorder_due is not None else [])])
@@ -164,6 +165,19 @@ class FreeDriver:
         log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
                  ", ".join(f"{k} {v}" for k, v in core.stats().items() if k not in ("ages", "uncertified")))
         return EXIT_OK
+
+    def take_queued(self) -> None:
+        """Handle the events already in the inbox, before any deadline that is due: an agent behind
+        its deadlines (solves longer than the period) still hears, once per tick, what happened
+        meanwhile, such as the recorder's token going away. Only what is queued now, so a flood
+        cannot hold its deadlines up."""
+        for _ in range(self.io.inbox.qsize()):
+            try:
+                event = self.io.inbox.get_nowait()
+            except queue.Empty:
+                break
+            self.handle(event)
+        self.io.flush_events()
 
     def expire_losses(self, now: float) -> None:
         for j, due in sorted(self.loss_due.items()):

@@ -26,7 +26,10 @@ called from any thread.
 When is an agent done? When its ``end`` event arrived (it is published after its last record), or
 when it is *gone*: its liveliness token went away (or :meth:`Recorder.agent_exited` said its
 process ended) and nothing brought it back within ``grace_s``. The grace is there because Zenoh
-may deliver a token's deletion before the last messages its owner sent just before closing.
+may deliver a token's deletion before the last messages its owner sent just before closing. It is
+counted in arrival times: an agent is gone once something arrived ``grace_s`` after its token's
+deletion (or the queue is empty by then), so a backlog in the recorder's queue, such as a flood of
+malformed messages, cannot make it miss records that came in time.
 A step is complete when every agent that is not gone (or finished before that step) sent its
 record for it.
 """
@@ -96,8 +99,9 @@ class Recorder:
         self._zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
         self._connect, self._connect_timeout, self._connect_stop = connect, float(connect_timeout), connect_stop
         self._grace = float(grace_s)
+        self._arrived = 0.0   # the arrival time of the item the worker handles (see _put)
         self._fsync = fsync
-        self._inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
+        self._inbox: queue.Queue[tuple[float, tuple[Any, ...]]] = queue.Queue()
         self._lock = threading.Lock()
         self._done = threading.Event()
         self._records: dict[tuple[int, int], StepRecord] = {}
@@ -138,7 +142,7 @@ class Recorder:
         except BaseException:
             self._writer.close()
             raise
-        put = self._inbox.put
+        put = self._put
         session.declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.TRUTH),
                                    lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes())))
         session.liveliness().declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.ALIVE),
@@ -159,7 +163,7 @@ class Recorder:
     def agent_exited(self, agent: int) -> None:
         """Tell the recorder that agent ``agent``'s process ended (e.g. from the launcher): unless its
         ``end`` event arrives within the grace, it is gone."""
-        self._inbox.put(("exited", int(agent)))
+        self._put(("exited", int(agent)))
 
     def close(self) -> dict[str, Any]:
         """Stop, close the session and the log, write ``summary.json``; return the summary.
@@ -170,13 +174,13 @@ class Recorder:
         if self._summary is not None:
             return self._summary
         if self._thread is not None:
-            self._inbox.put(("stop",))
+            self._put(("stop",))
             self._thread.join()
         if self._session is not None:
             self._session.close()
         while True:  # what came in between the worker's stop and the session's close
             try:
-                item = self._inbox.get_nowait()
+                self._arrived, item = self._inbox.get_nowait()
             except queue.Empty:
                 break
             if item[0] != "stop":
@@ -243,21 +247,26 @@ class Recorder:
 
     # -- the worker ---------------------------------------------------------------------------------
 
+    def _put(self, item: tuple[Any, ...]) -> None:
+        """Enqueue ``item`` for the worker with its arrival time (the clock of the grace)."""
+        self._inbox.put((time.monotonic(), item))
+
     def _work(self) -> None:
         while True:
             with self._lock:
                 due = min(self._gone_due.values(), default=None)
             timeout = None if due is None else max(due - time.monotonic(), 0.0)
             try:
-                item = self._inbox.get(timeout=timeout)
+                self._arrived, item = self._inbox.get(timeout=timeout)
             except queue.Empty:
-                item = None
+                self._arrived, item = time.monotonic(), None
             if item is not None and item[0] == "stop":
                 return
             try:
                 if item is not None:
                     self._handle(item)
-                self._expire()
+                # what has arrived up to now: the item's arrival time while a backlog remains
+                self._expire(self._arrived if self._inbox.qsize() else time.monotonic())
                 self._advance()
             except OSError as e:  # the run log cannot be written (a full disk): said once, not per frame
                 if self._write_error is None:
@@ -278,7 +287,7 @@ class Recorder:
         elif kind == "exited":
             with self._lock:
                 if item[1] in self.agents and item[1] not in self._ends:
-                    self._gone_due.setdefault(item[1], time.monotonic() + self._grace)
+                    self._gone_due.setdefault(item[1], self._arrived + self._grace)
 
     def _serve_setup(self, query: zenoh.Query) -> None:
         try:
@@ -355,10 +364,10 @@ class Recorder:
             else:
                 self._alive.discard(agent)
                 if agent not in self._ends:
-                    self._gone_due.setdefault(agent, time.monotonic() + self._grace)
+                    self._gone_due.setdefault(agent, self._arrived + self._grace)
 
-    def _expire(self) -> None:
-        now = time.monotonic()
+    def _expire(self, now: float) -> None:
+        """Agents whose grace has passed by ``now`` (an arrival time, see the module docstring) are gone."""
         with self._lock:
             for agent, due in list(self._gone_due.items()):
                 if now >= due:

@@ -440,10 +440,6 @@ class Matrix:
         steps = FAULT_AFTER + 2 + math.ceil(bound / PERIOD_S) if clock == "wall" else LOCK_STEPS
         row = Row("recorder SIGKILL", clock, None,
                   f"records up to the fault readable; every agent exits {EXIT_FAILED} within {bound:g} s", bound_s=bound)
-        if clock == "wall":
-            row.xfail = ("a free-running agent behind its deadlines (solves longer than the period, a loaded "
-                         "machine) acts on each due deadline before it reads its inbox, so the token's deletion "
-                         f"waits until it has caught up: it may run to its last step and exit {EXIT_OK}")
         agents: dict[int, subprocess.Popen[bytes]] = {}
         ended = 0.0
         with _router() as router:

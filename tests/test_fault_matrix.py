@@ -78,12 +78,7 @@ def test_a_killed_router_keeps_the_records_up_to_it_and_fails(rows):
     assert row["status"] == EXIT_FAILED, row
 
 
-@pytest.mark.parametrize("clock", [
-    "lockstep",
-    pytest.param("wall", marks=pytest.mark.xfail(
-        reason="a free-running agent behind its deadlines (a loaded machine) reads the recorder token's deletion "
-               "only once it has caught up, and may run to its last step (exit 0)", strict=False)),
-])
+@pytest.mark.parametrize("clock", ["lockstep", "wall"])
 def test_a_killed_recorder_keeps_the_records_up_to_it_and_its_agents_elsewhere_stop_with_1(rows, clock):
     """The agents are not the recorder's process's children (``--spawn none``): they stop by themselves."""
     row = rows[("recorder SIGKILL", clock)]
