@@ -848,7 +848,7 @@ class _ZenohRun:
     def _note_exits(self, tell_recorder: bool) -> None:
         for i, status in self.children.exited().items():
             if tell_recorder:
-                self.rec.agent_exited(i)
+                self.rec.agent_exited(i, status)
             if status != 0:
                 self.failures[i] = status
 

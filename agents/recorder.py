@@ -99,6 +99,7 @@ class Recorder:
         self._zconfig = zenoh_io.client_config(connect, lease_ms, config=config, credentials=credentials)
         self._connect, self._connect_timeout, self._connect_stop = connect, float(connect_timeout), connect_stop
         self._grace = float(grace_s)
+        self._lease_s = lease_ms / 1000.0
         self._arrived = 0.0   # the arrival time of the item the worker handles (see _put)
         self._fsync = fsync
         self._inbox: queue.Queue[tuple[float, tuple[Any, ...]]] = queue.Queue()
@@ -160,10 +161,12 @@ class Recorder:
         """Block until every agent finished or is gone (True), or ``timeout`` seconds (False)."""
         return self._done.wait(timeout)
 
-    def agent_exited(self, agent: int) -> None:
+    def agent_exited(self, agent: int, status: int | None = None) -> None:
         """Tell the recorder that agent ``agent``'s process ended (e.g. from the launcher): unless its
-        ``end`` event arrives within the grace, it is gone."""
-        self._put(("exited", int(agent)))
+        ``end`` event arrives within the grace, it is gone. ``status`` 0: the agent published its
+        ``end`` event before it exited, so it is on the way; the recorder waits for it up to one
+        lease (its link's longest silence) instead of the grace."""
+        self._put(("exited", int(agent), status))
 
     def close(self) -> dict[str, Any]:
         """Stop, close the session and the log, write ``summary.json``; return the summary.
@@ -285,9 +288,11 @@ class Recorder:
         elif kind == "setup":
             self._serve_setup(item[1])
         elif kind == "exited":
+            agent, status = item[1], item[2]
             with self._lock:
-                if item[1] in self.agents and item[1] not in self._ends:
-                    self._gone_due.setdefault(item[1], self._arrived + self._grace)
+                if agent in self.agents and agent not in self._ends:
+                    due = self._arrived + (self._lease_s if status == 0 else self._grace)
+                    self._gone_due[agent] = max(self._gone_due.get(agent, due), due)
 
     def _serve_setup(self, query: zenoh.Query) -> None:
         try:

@@ -499,8 +499,8 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
         deadline = start + timeout_s
         while not finished and time.perf_counter() < deadline:
             finished = rec.wait(0.2)
-            for i in children.exited():
-                rec.agent_exited(i)
+            for i, status in children.exited().items():
+                rec.agent_exited(i, status)
         done = time.perf_counter()
         children.wait(30.0)
     finally:
