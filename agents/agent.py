@@ -133,7 +133,8 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.transport import (EXIT_FAILED, EXIT_OK, EXIT_USAGE, HEAVY_MODULES, LOSS_GRACE_S, MAX_REASON, InboxEvent,
+from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from agents.transport import (HEAVY_MODULES, LOSS_GRACE_S, MAX_REASON, InboxEvent,
                               Transport, dispatch, serve)
 from agents.protocol import KeyKind
 from agents.ros2 import Bridge

@@ -62,7 +62,8 @@ from agents import zenoh_io
 from agents.agent import DEFAULT_BARRIER_TIMEOUT_S
 from agents.protocol import KeyKind
 from agents.runlog import atomic
-from agents.transport import (EXIT_FAILED, EXIT_OK, HEAVY_MODULES, LOSS_GRACE_S, InboxEvent, Transport, dispatch,
+from agents.exits import EXIT_FAILED, EXIT_OK
+from agents.transport import (HEAVY_MODULES, LOSS_GRACE_S, InboxEvent, Transport, dispatch,
                               serve)
 from dpmtl_core.freerun import FreeCore, Plant
 from dpmtl_core.messages import Event, FreeMessage, FreeOutput, FreeRequest

@@ -54,7 +54,7 @@ from agents import report
 from agents.exits import EPILOG, EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from agents.live_view import DEFAULT_PORT
 from agents.report import Progress, finish
-from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, _count, _Parser, err
+from agents.supervise import GRACE_S, PROG, Children, Signals, StdoutToStderr, Stopped, int_flag, OneLineParser, err
 from dpmtl_core.feasibility import initial_warnings
 from dpmtl_core import __version__
 from dpmtl_core.scenario import Scenario
@@ -149,7 +149,7 @@ def clocks() -> tuple[str, ...]:
 
 def _parser() -> argparse.ArgumentParser:
     clock_choices = clocks()
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description="Run a dpmtl scenario (by default the paper's four-agent case study) with one "
                     "process per agent over Zenoh, record it and report. "
@@ -163,8 +163,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     p.add_argument("--scenario", default="case_study", metavar="NAME|PATH",
                    help="a shipped scenario name or a scenario file, .toml or .json (default: case_study)")
-    p.add_argument("--steps", type=_count(1), metavar="N", help="run N steps instead of the scenario's run.steps")
-    p.add_argument("--seed", type=_count(0), metavar="N", help="root seed instead of the scenario's run.seed")
+    p.add_argument("--steps", type=int_flag(1), metavar="N", help="run N steps instead of the scenario's run.steps")
+    p.add_argument("--seed", type=int_flag(0), metavar="N", help="root seed instead of the scenario's run.seed")
     p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR",
                    help="where the run directory <run-id>/ is created (default: runs/)")
     p.add_argument("--transport", choices=TRANSPORTS, default=TRANSPORTS[0],
@@ -223,7 +223,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, type=_port, metavar="PORT",
                    help="serve a live Foxglove WebSocket view of the run on 127.0.0.1:PORT (default "
                         f"{DEFAULT_PORT}; 0: a free port); needs the viz extra (agents/live_view.py)")
-    p.add_argument("--ros2-bridge", type=_count(0), nargs="?", const=0, metavar="DOMAIN",
+    p.add_argument("--ros2-bridge", type=int_flag(0), nargs="?", const=0, metavar="DOMAIN",
                    help="also publish each agent's output as a ROS 2 topic, /dpmtl/agent_<i>/output "
                         "(geometry_msgs/PointStamped, rmw_zenoh's format) in ROS domain DOMAIN (default 0); "
                         "needs the ros2 extra")

@@ -13,21 +13,21 @@ from pathlib import Path
 from typing import Sequence
 
 from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE
-from agents.supervise import PROG, _count, _Parser, err
+from agents.supervise import PROG, int_flag, OneLineParser, err
 from dpmtl_core import swarm
 
 
-def _parser() -> _Parser:
-    p = _Parser(prog=f"{PROG} new swarm",
+def _parser() -> OneLineParser:
+    p = OneLineParser(prog=f"{PROG} new swarm",
                 description="Write a generated swarm scenario (n agents on a ring or a 2-D grid, each visiting "
                             "its own goal, the centroid visiting the centre) to a TOML file you can edit and run "
                             f"with '{PROG} --scenario FILE'.")
-    p.add_argument("--n", type=_count(2), required=True, metavar="N", help="number of agents (>= 2)")
+    p.add_argument("--n", type=int_flag(2), required=True, metavar="N", help="number of agents (>= 2)")
     p.add_argument("--graph", choices=swarm.GRAPHS, default=swarm.GRAPHS[0], help="the gossip graph (default: ring)")
-    p.add_argument("--rows", type=_count(1), metavar="R",
+    p.add_argument("--rows", type=int_flag(1), metavar="R",
                    help="grid only: R rows of N / R agents (default: a square grid, N a square)")
-    p.add_argument("--steps", type=_count(1), default=50, metavar="T", help="run.steps (default: 50)")
-    p.add_argument("--seed", type=_count(0), default=0, metavar="S", help="run.seed (default: 0)")
+    p.add_argument("--steps", type=int_flag(1), default=50, metavar="T", help="run.steps (default: 50)")
+    p.add_argument("--seed", type=int_flag(0), default=0, metavar="S", help="run.seed (default: 0)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.toml", help="the scenario file to write")
     return p
 

@@ -93,7 +93,7 @@ def err(message: str) -> None:
     print(f"{PROG}: {message}", file=sys.stderr, flush=True)
 
 
-def _count(lo: int):
+def int_flag(lo: int):
     """An integer flag's type: >= ``lo``."""
     def check(text: str) -> int:
         try:
@@ -106,7 +106,7 @@ def _count(lo: int):
     return check
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
     """argparse, but a bad command line is one line on stderr (``dpmtl: error: --steps: must be
     >= 1, got 0``) and exit status 2, without the usage block."""
 

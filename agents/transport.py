@@ -39,7 +39,7 @@ from typing import Any, Callable, Protocol
 
 import zenoh
 
-from agents.exits import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # noqa: F401  (exit statuses of an agent process, re-exported)
+from agents.exits import EXIT_FAILED
 from agents import protocol as P
 from agents import zenoh_io
 from agents.protocol import Codec, KeyKind, ProtocolContext, ProtocolError
