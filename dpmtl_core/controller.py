@@ -76,6 +76,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 from dataclasses import dataclass
 
 import highspy
@@ -474,18 +475,20 @@ class Controller:
         self._unforced = (powers, Vp, G)
         self._radius = (Rs, Rz)
 
-    def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray):
-        """Per-step column bounds (lo_s, hi_s, lo_z, hi_z), each (n, K+1, d): the unforced
-        trajectory from this step's initial values ± the radius the planned inputs can add,
-        within the model's global bounds (so every big-M stays valid: bounds only tighten)."""
+    def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray, rows: Any = slice(None)):
+        """Per-step column bounds (lo_s, hi_s, lo_z, hi_z), each (r, K+1, d) for the agents
+        ``rows`` (default all n): the unforced trajectory from this step's initial values ± the
+        radius the planned inputs can add, within the model's global bounds (so every big-M
+        stays valid: bounds only tighten). A model that holds one agent's rows asks for that
+        row only, which costs O(K n d) instead of O(K n² d)."""
         sh = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1]).astype(float)
         sh[self.i] = s
         z = np.clip(zeta_hat, -self.bz[0], self.bz[0]).astype(float)
         powers, Vp, G = self._unforced
-        cs = powers.T[:, :, None] * sh[:, None, :]                                  # (n, K+1, d)
-        cz = np.einsum("knm,md->nkd", Vp, z) + np.einsum("knm,md->nkd", G, sh)
-        Rs, Rz = self._radius
-        gs, gz = self.bs[:, :, None], self.bz[None, :, None]
+        cs = powers.T[rows, :, None] * sh[rows, None, :]                            # (r, K+1, d)
+        cz = np.einsum("knm,md->nkd", Vp[:, rows], z) + np.einsum("knm,md->nkd", G[:, rows], sh)
+        Rs, Rz = (R[rows] for R in self._radius)
+        gs, gz = self.bs[rows, :, None], self.bz[None, :, None]
         return (np.maximum(cs - Rs[:, :, None], -gs), np.minimum(cs + Rs[:, :, None], gs),
                 np.maximum(cz - Rz[:, :, None], -gz), np.minimum(cz + Rz[:, :, None], gz))
 
@@ -955,10 +958,10 @@ class OwnController(Controller):
         h, i = self.highs, self.i
         shat0 = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1])
         zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
-        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
+        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat, [i])   # k = 0: the values themselves
         cols = np.concatenate([self._own_s.ravel(), self._own_z.ravel()]).astype(np.int32)
-        self._set_cols(cols, np.concatenate([lo_s[i].ravel(), lo_z[i].ravel()]),
-                       np.concatenate([hi_s[i].ravel(), hi_z[i].ravel()]))
+        self._set_cols(cols, np.concatenate([lo_s[0].ravel(), lo_z[0].ravel()]),
+                       np.concatenate([hi_s[0].ravel(), hi_z[0].ravel()]))
         Vz, G = self._zero_maps
         rhs = (Vz @ zeta0 + G @ shat0).ravel()                                 # (K, d), k-major like the rows
         rows = self._zero_rows.astype(np.int32)
