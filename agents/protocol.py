@@ -57,6 +57,7 @@ import msgpack
 import numpy as np
 
 from dpmtl_core.gossip import NO_AGENT
+from dpmtl_core.scenario import MAX_ROUNDS
 from dpmtl_core.messages import (EVENT_KINDS, Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest,
                                  Output, StepRecord)
 
@@ -67,8 +68,9 @@ if TYPE_CHECKING:  # the agent core is imported only where a setup is decoded
 VERSION = 1
 #: First chunk of every key.
 ROOT = "dpmtl"
-#: Largest payload accepted or produced. A step record in the plane is about 400 bytes.
-MAX_PAYLOAD_BYTES = 16 * 1024
+#: Largest payload accepted or produced. A step record in the plane is about 400 bytes; a
+#: lock-step output of MAX_ROUNDS gossip rounds at most 21 KB.
+MAX_PAYLOAD_BYTES = 32 * 1024
 #: Largest coordinate dimension d.
 MAX_DIM = 64
 #: Largest agent id and step number: they are printed into keys and ACL rules; 31 bits is plenty.
@@ -80,7 +82,8 @@ MAX_INT = 2**31 - 1
 MAX_ABS = 1e9
 #: Longest text field in characters (statuses, fallback reasons, event details).
 MAX_TEXT = 1024
-#: Most entries of an array or map (vectors have at most MAX_DIM).
+#: Most entries of an array or map (vectors have at most MAX_DIM), except an output's ``asked``:
+#: one entry per gossip round, at most MAX_ROUNDS.
 MAX_ITEMS = 64
 #: Deepest nesting of an event's ``detail``.
 MAX_DETAIL_DEPTH = 4
@@ -94,7 +97,7 @@ _UNPACK_OPTIONS: dict[str, Any] = dict(
     max_str_len=4 * MAX_TEXT,
     max_bin_len=0,
     max_ext_len=0,
-    max_array_len=MAX_ITEMS,
+    max_array_len=MAX_ROUNDS,      # ``asked``; every other array is checked against MAX_ITEMS or MAX_DIM
     max_map_len=MAX_ITEMS,
 )
 
@@ -328,6 +331,8 @@ def _exchanges(v: Any, ctx: Ctx) -> tuple[tuple[int, int, int], ...]:
     """A free-running output's decisions: [[neighbour, decided xid, committed xid], ...] (−1: none)."""
     if type(v) is not list:
         raise ProtocolError(f"expected an array, got {type(v).__name__}")
+    if len(v) > MAX_ITEMS:
+        raise ProtocolError(f"{len(v)} entries exceed {MAX_ITEMS}")
     out = []
     for entry in v:
         if type(entry) is not list or len(entry) != 3:
@@ -338,8 +343,10 @@ def _exchanges(v: Any, ctx: Ctx) -> tuple[tuple[int, int, int], ...]:
 
 def _asked(v: Any, ctx: Ctx) -> tuple[int, ...]:
     """A lock-step output's committed exchanges per gossip round: [agent or 0, ...]."""
-    if type(v) is not list or len(v) > MAX_INT:
+    if type(v) is not list:
         raise ProtocolError(f"expected an array, got {type(v).__name__}")
+    if len(v) > MAX_ROUNDS:
+        raise ProtocolError(f"{len(v)} rounds exceed {MAX_ROUNDS}")
     return tuple(0 if type(a) is int and a == 0 else _agent(a, ctx) for a in v)
 
 

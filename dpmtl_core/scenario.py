@@ -85,6 +85,10 @@ class ScenarioError(ValueError):
 
 #: How many errors of one scenario file are reported together.
 MAX_ERRORS = 10
+#: Most gossip rounds per step (``graph.rounds``). A lock-step output carries one entry per round
+#: (``Output.asked``), so this bounds its size on the wire: 4096 entries of at most 5 bytes. The
+#: generated 25 × 40 grid asks for about 3,400.
+MAX_ROUNDS = 4096
 
 
 class _Errors:
@@ -135,12 +139,14 @@ def _number(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = Fals
     return check
 
 
-def _integer(lo: int = 0) -> Callable[[Any], int]:
+def _integer(lo: int = 0, hi: int | None = None, why: str = "") -> Callable[[Any], int]:
     def check(v: Any) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
             raise _Bad(f"must be an integer, got {v!r}")
         if v < lo:
             raise _Bad(f"must be >= {lo}, got {v}")
+        if hi is not None and v > hi:
+            raise _Bad(f"must be <= {hi}{why}, got {v}")
         return v
     return check
 
@@ -285,7 +291,7 @@ class Scenario:
         "regions", default={}, out=lambda rs: {k: _region_dict(r) for k, r in rs.items()}, repr=False)
     edges: tuple[tuple[int, int], ...] = _key("graph.edges")
     gossip: str = _key("graph.gossip", _choice("optimal", "uniform"), "optimal")
-    rounds: int = _key("graph.rounds", _integer(1), 1)
+    rounds: int = _key("graph.rounds", _integer(1, MAX_ROUNDS, ": a lock-step output names one partner per round"), 1)
     exchange: str = _key("graph.exchange", _choice("pairwise", "matching"), "pairwise")
     system_text: str = _key("system.formula", _text, "true")
     system: mtl.Formula = field(compare=False, repr=False)

@@ -292,7 +292,9 @@ REJECTED_OUTPUTS = [
     (_output(t=2**64 - 1), "out of range"),
     (_output(y=[1.0]), "vector of length 1, expected 2"),
     (_output(y=[1.0, 2.0, 3.0]), "vector of length 3"),
-    (_output(y=(1.0, 2.0, 3.0) * 30), "not a valid msgpack"),   # longer than any array allowed
+    (_output(y=(1.0, 2.0, 3.0) * 30), "vector of length 90"),
+    (_output(y=[1] * (P.MAX_ROUNDS + 1)), "not a valid msgpack"),   # longer than any array allowed
+    (_output(asked=[2] * (P.MAX_ROUNDS + 1)), "not a valid msgpack"),
     (_output(y={"x": 1.0}), "expected an array"),
     (_output(y=[1.0, True]), "expected a number, got bool"),
     (_output(y=[1.0, None]), "expected a number"),
@@ -317,6 +319,24 @@ def test_bad_outputs_are_rejected(payload, reason):
     with pytest.raises(ProtocolError) as e:
         LOCK.decode_output(1, payload, CTX)
     assert reason in e.value.reason
+
+
+@pytest.mark.parametrize("rounds", [65, 98, P.MAX_ROUNDS])
+def test_an_output_names_a_partner_in_each_of_up_to_max_rounds_rounds(rounds):
+    """A generated swarm of 16 agents gossips 98 rounds a step: its outputs must travel (the
+    array limit was once 64, and every output of such a run was dropped as malformed)."""
+    ctx = ProtocolContext.of(70_000, 2, 100)          # ids above 65535: 5 bytes each
+    msg = Output(1, 5, (1.0, 2.0), None, asked=tuple((r % 3) * 35_000 for r in range(rounds)))
+    payload = P.encode(msg, ctx)
+    assert len(payload) <= P.MAX_PAYLOAD_BYTES
+    assert LOCK.decode_output(1, payload, ctx) == msg
+
+
+def test_other_arrays_stay_short_though_asked_may_be_long():
+    long = [[2, 1, 1]] * (P.MAX_ITEMS + 1)
+    payload = pack({**wire_map(FreeOutput(1, 5, (1.0, 2.0), ())), "exchanges": long})
+    with pytest.raises(ProtocolError, match="65 entries exceed 64"):
+        FREE.decode_output(1, payload, CTX)
 
 
 def test_payload_must_be_bytes():
@@ -379,7 +399,7 @@ def test_bad_step_records_are_rejected(changes, reason):
     ({"x": 2**53 + 1}, "out of range"),
     ({"": 1}, "string of length 0"),
     ({"x": {"y": {"z": {"w": {"deep": 1}}}}}, "nested deeper"),
-    ({"x": [0] * (P.MAX_ITEMS + 1)}, "not a valid msgpack"),
+    ({"x": [0] * (P.MAX_ITEMS + 1)}, "entries exceed"),
     ([1, 2], "expected a map"),
 ])
 def test_bad_event_details_are_rejected(detail, reason):
@@ -405,7 +425,7 @@ def test_encode_refuses_what_receivers_would_reject():
     with pytest.raises(ProtocolError, match="vector of length 3"):
         P.encode(Output(1, 2, (0.0, 0.0, 0.0)), CTX)
     with pytest.raises(ProtocolError, match="exceeds"):
-        P.encode(Event("bad_message", 1, 2, {f"k{i}": "x" * 1000 for i in range(20)}))
+        P.encode(Event("bad_message", 1, 2, {f"k{i}": "x" * 1000 for i in range(40)}))
     with pytest.raises(TypeError):
         P.encode({"v": 1})  # type: ignore[arg-type]
 

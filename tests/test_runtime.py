@@ -275,11 +275,13 @@ def test_centroid_goal_over_zenoh_gives_the_simulators_records_despite_bad_messa
 @pytest.mark.slow
 @pytest.mark.parametrize("changes", [
     {"graph.rounds": 3},
-    {"graph.rounds": 4, "graph.exchange": "matching", "estimator.order": "increment-first"},
-], ids=["pairwise-3", "matching-4-increment-first"])
+    {"graph.rounds": 80, "graph.exchange": "matching", "estimator.order": "increment-first"},
+], ids=["pairwise-3", "matching-80-increment-first"])
 def test_gossip_rounds_over_zenoh_give_the_simulators_records(router, tmp_path, changes):
     """Each round is one query and one reply per pair inside the step (docs/theory.md §12); the
-    agents load the scenario from a file, as remote agents of a ``--set`` run do."""
+    agents load the scenario from a file, as remote agents of a ``--set`` run do. 80 rounds: an
+    output names a partner per round, more entries than any other array on the wire (the
+    generated swarms of more than 8 agents ask for 98 to 3,400)."""
     sc = scenario.load("case_study").with_values(changes).with_run(steps=CASE_STEPS)
     path = tmp_path / "rounds.json"
     path.write_text(json.dumps(sc.resolved()), encoding="utf-8")

@@ -142,6 +142,15 @@ def test_with_run_allows_a_smoke_run_shorter_than_the_horizon():
     assert short.steps == 3 and short.horizon == 15
 
 
+def test_more_gossip_rounds_than_an_output_can_name_are_refused():
+    from dpmtl_core.scenario import MAX_ROUNDS
+    assert load("case_study").with_values({"graph.rounds": MAX_ROUNDS}).rounds == MAX_ROUNDS
+    with pytest.raises(ScenarioError) as info:
+        load("case_study").with_values({"graph.rounds": MAX_ROUNDS + 1})
+    assert f"graph.rounds: must be <= {MAX_ROUNDS}: a lock-step output names one partner per round, " \
+           f"got {MAX_ROUNDS + 1}" in str(info.value)
+
+
 @pytest.mark.parametrize(
     "kwargs, key, reason",
     [
