@@ -45,6 +45,13 @@ Sections (the JSON keys):
 ``gossip``
     Boyd's SDP for a grid (8×8: 64 agents) with the default solver and with SCS through cvxpy,
     wall and CPU seconds, their ratios and both λ2 (``same_lambda2``: within 1e-7).
+    ``first_order``: the designs used above 100 agents, their gap against the SDP optimum on a
+    ring of 16 and that grid, and their design CPU time on the 25 × 40 grid
+    (:func:`benchmarks.bench_gossip.first_order`).
+``scale_virtual``
+    Generated grid swarms of 64, 256 and 1,000 agents in the virtual-time simulator, each in a
+    fresh process: setup, CPU per agent of the approach and steady steps, solve medians, memory
+    per agent (:mod:`benchmarks.bench_scale`).
 ``controller_vs_n``
     The controller alone against n (generated ``swarm`` on a ring, agent 1 at t = 0) with
     ``others = "cooperative"`` and ``"zero"``: rows, columns, binaries, build ms, first solve
@@ -117,7 +124,8 @@ import numpy as np
 
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
-from benchmarks import baseline_cvxpy, bench_milp
+from benchmarks import baseline_cvxpy, bench_milp, bench_scale
+from benchmarks.bench_gossip import first_order_lines
 from dpmtl_core.controller import STRATEGIES
 from dpmtl_core.metrics import spread
 from dpmtl_core.swarm import swarm
@@ -143,6 +151,10 @@ class Sizes:
     startup_repeats: int                  # agent start-ups timed (median)
     gossip_grid: tuple[int, int]          # the SDP's graph (rows, cols)
     gossip_repeats: int
+    gossip_large: tuple[int, int] = (25, 40)   # the first-order designs' time at scale (rows, cols)
+    # generated grids in the virtual-time simulator: (rows, cols) each, and the steps of a run
+    scale_virtual: tuple[tuple[int, int], ...] = bench_scale.SIZES
+    scale_virtual_steps: int = bench_scale.STEPS
     # certificate tightness: (scenario, steps, lock-step seeds, free-running seeds)
     tightness: tuple[tuple[str, int, int, int], ...] = ()
     # the cost of gossip rounds over Zenoh: the case study's steps at each R (matching rounds)
@@ -158,7 +170,7 @@ class Sizes:
 QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), sweep_timeout_s=90.0,
               scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
               scale_steps=3, run_timeout_s=180.0, launch_steps=3, startup_repeats=1, gossip_grid=(3, 3),
-              gossip_repeats=1, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)),
+              gossip_repeats=1, gossip_large=(10, 11), scale_virtual=((3, 3),), scale_virtual_steps=10, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)),
               mesh=(4, 2, 2))
 FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
              sweep_timeout_s=600.0,
@@ -907,6 +919,9 @@ def table(res: dict[str, Any]) -> list[str]:
         ["  the same, CPU s", g["new_cpu_s"], g["old_cpu_s"], g["cpu_ratio"]],
     ])
     lines.append(f"lambda2 new {g['lambda2_new']:.10f}, old {g['lambda2_old']:.10f}: same {_fmt(g['same_lambda2'])}")
+    lines += ["", "3c. The gossip designs above 100 agents: their gap against the SDP optimum (n <= 64), "
+              "their design time at scale"]
+    lines += first_order_lines(g["first_order"])
     lines += ["", "4a. The controller against n (swarm ring, agent 1, t = 0)"]
     lines += _grid(["n", "others", "rows", "cols", "binaries", "build ms", "first solve ms", "re-solve ms", "complete"],
                    [[r["n"], r["others"], r["rows"], r["cols"], r["binaries"], r["build_ms"], r["solve_ms"],
@@ -922,6 +937,8 @@ def table(res: dict[str, Any]) -> list[str]:
                      (f"{r['agent_specs_met']}/{r['n']}" + ("+sys" if r["system_spec_met"] else ""))
                      if r["steps_done"] >= r["horizon"] else "-",
                      r["complete"]] for r in res["scale"]])
+    lines += ["", "4c. Generated grids in the virtual-time simulator (benchmarks/bench_scale.py)"]
+    lines += bench_scale.lines(res["scale_virtual"])
     tight = res.get("tightness")
     if tight is not None and tight["rows"]:
         lines += ["", "5. Certificate tightness, in process: the first step at which every agent certifies (median "
@@ -980,7 +997,7 @@ def startup_section(sizes: Sizes) -> dict[str, Any]:
 def gossip_section(sizes: Sizes) -> dict[str, Any]:
     """Section ``gossip``: Boyd's SDP for the 8×8 grid (64 agents), the structured interior-point
     method (the default) against the cvxpy path (SCS) it replaces, λ2 of both."""
-    from benchmarks.bench_gossip import AGREE, grid, timed
+    from benchmarks.bench_gossip import AGREE, first_order, grid, ring, timed
     from dpmtl_core.gossip import DEFAULT_SOLVER
 
     rows, cols = sizes.gossip_grid
@@ -991,7 +1008,8 @@ def gossip_section(sizes: Sizes) -> dict[str, Any]:
             "new_solver": DEFAULT_SOLVER, "old_solver": "SCS",
             "new_s": new_s, "old_s": old_s, "ratio": old_s / new_s,
             "new_cpu_s": new_cpu, "old_cpu_s": old_cpu, "cpu_ratio": old_cpu / new_cpu,
-            "lambda2_new": new_l2, "lambda2_old": old_l2, "same_lambda2": bool(abs(new_l2 - old_l2) <= AGREE)}
+            "lambda2_new": new_l2, "lambda2_old": old_l2, "same_lambda2": bool(abs(new_l2 - old_l2) <= AGREE),
+            "first_order": first_order({"ring of 16": ring(16), f"{rows}x{cols} grid": adj}, sizes.gossip_large)}
 
 
 def launch_py_s(steps: int, workdir: Path) -> float:
@@ -1025,6 +1043,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     gossip = gossip_section(sizes)
     sweep = controller_vs_n(sizes)
     scale = [scale_row(g, n, r, sizes, workdir, strategy) for g, n, r in sizes.scale]
+    scale_virtual = bench_scale.section(sizes.scale_virtual, sizes.scale_virtual_steps)
     with StdoutToStderr():
         tightness = tightness_section(sizes)
     rounds = rounds_section(sizes, workdir, strategy)
@@ -1041,7 +1060,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
                     "platform": platform.platform(), "versions": _versions()},
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
-        "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "mesh": mesh,
+        "controller_vs_n": sweep, "scale": scale, "scale_virtual": scale_virtual, "tightness": tightness, "rounds": rounds, "mesh": mesh,
         "live_view": live, "milp": milp,
         "wall_s": time.perf_counter() - start,
     }

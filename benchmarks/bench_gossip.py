@@ -6,6 +6,9 @@ the new default solver and with an old, cvxpy-based one, their ratios (old/new),
 reaches (checked equal to 1e-7) and the λ2 of the uniform design.
 
     python -m benchmarks.bench_gossip [--repeat N] [--old SCS|CLARABEL]
+
+:func:`first_order` measures the designs used above ``FIRST_ORDER_ABOVE`` agents (section
+``gossip`` of ``python launch.py bench``).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 
@@ -59,6 +63,48 @@ def timed(adj: np.ndarray, solver: str, repeat: int) -> tuple[float, float, floa
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
     return statistics.median(wall), statistics.median(cpu), lambda2
+
+
+def first_order(small: dict[str, np.ndarray], large: tuple[int, int]) -> dict[str, Any]:
+    """The designs used above FIRST_ORDER_ABOVE agents: on the ``small`` graphs (n <= 64) their
+    spectral gap 1 − λ2 as a fraction of the SDP optimum's (pairwise P: supergradient against
+    IPM; matching classes: cutting planes against SCS), and on the ``large`` grid (rows, cols)
+    their design CPU time, λ2 and the gain of the gap over the uniform design."""
+    from dpmtl_core.gossip import optimal_matching
+
+    gaps = []
+    for name, adj in small.items():
+        fo, ipm, uni = optimal_gossip(adj, solver="SUBGRADIENT"), optimal_gossip(adj, solver="IPM"), uniform_gossip(adj)
+        cuts, scs = optimal_matching(adj, solver="CUTS"), optimal_matching(adj, solver="SCS")
+        gaps.append({"graph": name, "n": len(adj), "pairwise_gap_fraction": (1 - fo.lambda2) / (1 - ipm.lambda2),
+                     "uniform_gap_fraction": (1 - uni.lambda2) / (1 - ipm.lambda2),
+                     "matching_gap_fraction": (1 - cuts.lambda2) / (1 - scs.lambda2)})
+    rows, cols = large
+    adj = grid(rows, cols)
+    uni = uniform_gossip(adj)
+    timings = {}
+    for label, design in (("pairwise, SUBGRADIENT", lambda: optimal_gossip(adj, solver="SUBGRADIENT")),
+                          ("matching, CUTS", lambda: optimal_matching(adj, solver="CUTS"))):
+        start = time.process_time()
+        d = design()
+        timings[label] = {"cpu_s": time.process_time() - start, "lambda2": d.lambda2}
+    timings["pairwise, SUBGRADIENT"]["gap_gain_over_uniform"] = \
+        (1 - timings["pairwise, SUBGRADIENT"]["lambda2"]) / (1 - uni.lambda2) - 1
+    return {"gaps": gaps, "large": {"graph": f"{rows}x{cols} grid", "n": rows * cols, "designs": timings}}
+
+
+def first_order_lines(res: dict[str, Any]) -> list[str]:
+    """The printed rows of :func:`first_order`."""
+    out = [f"{'graph':<12} {'n':>4}  pairwise supergradient / SDP gap  uniform / SDP  matching cuts / SCS"]
+    for g in res["gaps"]:
+        out.append(f"{g['graph']:<12} {g['n']:>4}  {g['pairwise_gap_fraction']:>31.4f}  "
+                   f"{g['uniform_gap_fraction']:>13.4f}  {g['matching_gap_fraction']:>18.6f}")
+    big = res["large"]
+    for label, d in big["designs"].items():
+        extra = f", gap {d['gap_gain_over_uniform']:+.2%} over uniform" if "gap_gain_over_uniform" in d else ""
+        out.append(f"{big['graph']} ({big['n']} agents), {label}: {d['cpu_s']:.2f} s CPU, "
+                   f"lambda2 {d['lambda2']:.10f}{extra}")
+    return out
 
 
 def main() -> None:

@@ -266,16 +266,20 @@ class _Network:
 def simulate_free(scenario: Scenario, steps: int | None = None, seed: int | None = None,
                   strategy: str = "lp-first", setup: Setup | None = None,
                   on_step: Callable[[int, list[StepRecord]], None] | None = None,
-                  bound: FreeBound | None = None) -> RunResult:
+                  bound: FreeBound | None = None, on_ready: Callable[[], None] | None = None) -> RunResult:
     """Run ``scenario`` free-running on virtual time (optionally with another length or seed);
     the summary has the ``async`` section (:func:`dpmtl_core.metrics.async_summary`), with the
     certificate's figures of :func:`dpmtl_core.free_bound.certificate_summary`. ``bound``: ρ_free
-    if already computed for this scenario (:func:`dpmtl_core.free_bound.free_rho`)."""
+    if already computed for this scenario (:func:`dpmtl_core.free_bound.free_rho`); ``on_ready()``
+    is called once the agents' cores are built, before the first event (for a bench that
+    measures the setup apart from the steps)."""
     if steps is not None or seed is not None:
         scenario = scenario.with_run(steps=steps, seed=seed)
     start = time.perf_counter()
     setup = Setup.of(scenario) if setup is None else setup
     net = _Network(scenario, setup, strategy, bound)
+    if on_ready is not None:
+        on_ready()
     if on_step is None:
         net.run()
     else:

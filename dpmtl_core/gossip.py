@@ -382,10 +382,11 @@ def _lambda2_lower_bound(adj: np.ndarray, X: np.ndarray) -> float:
     return 1.0 - float(nu.sum()) / (2 * n)
 
 
-def _fiedler(L: object, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def _fiedler(L: object, k: int = 1, v0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenvalues of the Laplacian ``L`` (dense or sparse, n × n) off its
     eigenvector 1, and unit eigenvectors ⊥ 1 (columns): dense ``eigh`` up to 64 nodes, else
-    shift-invert Lanczos (a sparse LU of L + 10⁻⁶ I)."""
+    shift-invert Lanczos (a sparse LU of L + 10⁻⁶ I) started from ``v0`` (a guess of the
+    eigenvector, e.g. the last iterate's: Lanczos then converges in a few steps)."""
     import scipy.sparse as sps
 
     n = L.shape[0]
@@ -395,7 +396,8 @@ def _fiedler(L: object, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     else:
         from scipy.sparse.linalg import eigsh
 
-        w, v = eigsh(sps.csc_matrix(L), k=k + 1, sigma=-1e-6, which="LM", v0=np.linspace(1.0, 2.0, n))
+        start = np.linspace(1.0, 2.0, n) if v0 is None else v0 + 1.0 / math.sqrt(n)   # not ⊥ 1: 1 is wanted too
+        w, v = eigsh(sps.csc_matrix(L), k=k + 1, sigma=-1e-6, which="LM", v0=start)
         order = np.argsort(w)[1:]
         w, v = w[order], v[:, order]
     v = v - v.mean(axis=0)
@@ -418,12 +420,22 @@ def _row_simplex(p: np.ndarray, slots: np.ndarray) -> np.ndarray:
     return out
 
 
+#: The supergradient ascent stops after this many iterations without a gain of λ2(L) by a
+#: factor 1 + _SUBGRADIENT_GAIN over its best.
+_SUBGRADIENT_PATIENCE = 30
+_SUBGRADIENT_GAIN = 1e-4
+
+
 def _subgradient(adj: np.ndarray, iters: int, step: float) -> np.ndarray:
     """p (one entry per arc, np.nonzero order) by projected supergradient ascent on λ2(L(w)),
     w_ij = P_ij + P_ji, from the uniform design (Boyd et al., "Randomized gossip algorithms",
     §V: the subgradient of λ2 is (v_i − v_j)² with v the unit Fiedler vector). The step is
-    ``step`` · λ2 / ‖g‖ / √k at iteration k; the best iterate is returned. Each iteration costs
-    one sparse eigenvector, so the design is O(iters · |E|) besides the eigen-solves."""
+    ``step`` · λ2 / ‖g‖ / √k at iteration k; the best iterate is returned, after ``iters``
+    iterations or once :data:`_SUBGRADIENT_PATIENCE` in a row have not raised λ2(L) by a factor
+    1 + :data:`_SUBGRADIENT_GAIN`. Each iteration costs one sparse eigenvector, started from the
+    last (so the design is O(iters · |E|) besides the eigen-solves). On the 25 × 40 grid the stop
+    comes after about 40 iterations, with a gap 0.4 % above the uniform design's where 300 give
+    1.1 %, in a third of the time (``python launch.py bench``, section 3c)."""
     import scipy.sparse as sps
 
     n = adj.shape[0]
@@ -435,13 +447,17 @@ def _subgradient(adj: np.ndarray, iters: int, step: float) -> np.ndarray:
     slots[tails, np.arange(len(tails)) - first[tails]] = np.arange(len(tails))
     both = np.concatenate([tails, heads])
 
-    best, best_p = -math.inf, p
+    best, best_p, best_k, v = -math.inf, p, 0, None
     for k in range(1, iters + 1):
         w = sps.csr_matrix((np.concatenate([p, p]), (both, np.concatenate([heads, tails]))), shape=(n, n))
         L = sps.diags(np.asarray(w.sum(axis=1)).ravel()) - w
-        (lam,), v = _fiedler(L)
+        (lam,), v = _fiedler(L, v0=None if v is None else v[:, 0])
+        if lam > best * (1 + _SUBGRADIENT_GAIN):
+            best_k = k
         if lam > best:
             best, best_p = lam, p
+        if k - best_k >= _SUBGRADIENT_PATIENCE:
+            break
         g = (v[tails, 0] - v[heads, 0]) ** 2
         p = _row_simplex(p + step * best / (np.linalg.norm(g) * math.sqrt(k)) * g, slots)
 
