@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from agents.exits import EXIT_OK
-from agents.launcher import SET_SCENARIO, RunOptions, execute
+from agents.launcher import SET_SCENARIO, RunOptions, execute, workers_problem
 from dpmtl_core.messages import Event, StepRecord
 from dpmtl_core.scenario import Scenario
 
@@ -50,14 +50,19 @@ def run(scenario: str | os.PathLike[str] | Scenario, *, transport: str = "zenoh"
     run directory (default ``runs``); ``values``: scenario keys to set, as ``--set`` does
     (``{"graph.rounds": 4}``). ``options``: the other flags of ``python launch.py`` by name:
     ``spawn``, ``listen``, ``connect``, ``connect_timeout``, ``secure``, ``start_in``, ``remote_timeout``,
-    ``ros2_bridge`` (a ROS domain id) and ``ros2_pose`` ((agent, topic) pairs). A bad
-    scenario or value raises ValueError naming the key, before anything starts.
+    ``ros2_bridge`` (a ROS domain id), ``ros2_pose`` ((agent, topic) pairs) and ``workers`` (the
+    in-process lock-step run on that many worker processes, :mod:`agents.pool`; the simulator
+    alone, without a run directory, is :func:`agents.pool.simulate_pool`). A bad scenario, value
+    or option raises ValueError naming it, before anything starts.
     """
     from agents.runlog import read_run
     from dpmtl_core import scenario as scenario_mod
 
     if clock == "virtual":
         transport = "inproc"
+    problem = workers_problem(options.get("workers", 1), transport, clock)
+    if problem:
+        raise ValueError(problem)
     sc = scenario if isinstance(scenario, Scenario) else scenario_mod.load(scenario)
     if steps is not None or seed is not None:
         sc = sc.with_run(steps=steps, seed=seed)

@@ -170,6 +170,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=TRANSPORTS, default=TRANSPORTS[0],
                    help="zenoh: one process per agent over a Zenoh router (default); inproc: every "
                         "agent in this process, messages in memory (same records)")
+    p.add_argument("--workers", type=int_flag(1), default=1, metavar="N",
+                   help="--transport inproc, lock-step: run the agents on N worker processes, blocks of "
+                        "agent ids each (same records; default 1: all in this process; agents/pool.py)")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help="endpoint of the embedded router, e.g. tcp/0.0.0.0:7447 to accept agents "
                         "from other hosts (default: a free port on 127.0.0.1)")
@@ -326,6 +329,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             problem = check_endpoint(value, listen=flag == "--listen")
             if problem:
                 parser.error(f"{flag}: {problem}")
+    problem = workers_problem(args.workers, args.transport, args.clock)
+    if problem:
+        parser.error(problem)
     if args.transport == "inproc":
         given = [o for o, v in (("--listen", args.listen), ("--connect", args.connect),
                                 ("--spawn", args.spawn != "all"), ("--secure", args.secure),
@@ -369,8 +375,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                       start_in=args.start_in, remote_timeout=args.remote_timeout, changes=bool(args.changes),
                       mesh=mesh, join=args.join, barrier_timeout=args.barrier_timeout,
                       connect_timeout=args.connect_timeout, foxglove=args.foxglove,
-                      ros2_bridge=args.ros2_bridge, ros2_pose=tuple(args.ros2_pose))
+                      ros2_bridge=args.ros2_bridge, ros2_pose=tuple(args.ros2_pose), workers=args.workers)
     return execute(sc, opts)[0]
+
+
+def workers_problem(workers: int, transport: str, clock: str) -> str | None:
+    """What is wrong with ``--workers`` (one line), or None: more than one only for the
+    lock-step simulator in process."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        return f"--workers: must be an integer >= 1, got {workers!r}"
+    if workers > 1 and (transport != "inproc" or clock != "lockstep"):
+        return (f"--workers {workers}: only with --transport inproc --clock lockstep (the lock-step "
+                f"simulator's agents on worker processes), not --transport {transport} --clock {clock}")
+    return None
 
 
 def _forwarded(args: argparse.Namespace) -> list[str]:
@@ -411,6 +428,7 @@ class RunOptions:
     foxglove: int | None = None
     ros2_bridge: int | None = None
     ros2_pose: tuple[tuple[int, str], ...] = ()
+    workers: int = 1
 
 
 def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
@@ -430,7 +448,7 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
 
         try:
             # the in-process simulator holds every agent's plan: the view shows them there
-            plans = opts.transport == "inproc" and opts.clock == "lockstep"
+            plans = opts.transport == "inproc" and opts.clock == "lockstep" and opts.workers == 1
             view = LiveView(sc.resolved(), opts.foxglove, plans=plans)
         except MissingExtra as e:
             err(f"error: {e}")
@@ -443,7 +461,7 @@ def execute(sc: Scenario, opts: RunOptions) -> tuple[int, Path]:
         signals.install()
     try:
         if opts.transport == "inproc":
-            return _run_inproc(sc, run_dir, signals, opts.clock, view), run_dir
+            return _run_inproc(sc, run_dir, signals, opts.clock, view, opts.workers), run_dir
         return _run_zenoh(sc, opts, run_id, run_dir, signals, view), run_dir
     except Stopped as e:  # after the run was recorded (drawing, printing) or before it began
         err(f"{e}: stopped")
@@ -512,7 +530,8 @@ def _run_setup(sc: Scenario) -> Any:
         return None
 
 
-def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "lockstep", view: Any = None) -> int:
+def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "lockstep", view: Any = None,
+                workers: int = 1) -> int:
     from agents.protocol import ProtocolContext
     from agents.runlog import RunLogWriter, setup_header, write_summary
     from dpmtl_core import freesim, sim
@@ -546,6 +565,10 @@ def _run_inproc(sc: Scenario, run_dir: Path, signals: Signals, clock: str = "loc
             with StdoutToStderr():
                 if clock == "virtual":
                     result = freesim.simulate_free(sc, on_step=on_step, setup=setup)
+                elif workers > 1:
+                    from agents.pool import simulate_pool
+
+                    result = simulate_pool(sc, workers, on_step=on_step, setup=setup)
                 else:
                     result = sim.simulate(sc, on_step=on_step, setup=setup, on_core=None if view is None else
                                           lambda core: view.plan(core.id, core.plan.states))
