@@ -81,6 +81,10 @@ Sections (the JSON keys):
     start-up of each, their ratios (mesh / one router) and ``records_identical``. Also
     ``python -m benchmarks.bench_mesh [--n N] [--routers K] [--steps S]``.
 
+``pool``
+    The 8×8 grid swarm, 20 steps in process, serial and on two worker processes (``--workers 2``)
+    side by side: wall and CPU seconds, their ratio, supersteps per step, records, events and
+    message counts checked equal (:mod:`benchmarks.bench_pool`).
 ``milp``
     The swarm's approach MILP by big-M source and encoding, side by side, and planning problems
     with many binaries under each encoding, with a time limit per solve (:mod:`benchmarks.bench_milp`).
@@ -117,7 +121,7 @@ import numpy as np
 
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
-from benchmarks import baseline_cvxpy, bench_milp
+from benchmarks import baseline_cvxpy, bench_milp, bench_pool
 from dpmtl_core.controller import STRATEGIES
 from dpmtl_core.metrics import spread
 from dpmtl_core.swarm import swarm
@@ -152,6 +156,8 @@ class Sizes:
     mesh: tuple[int, int, int] = (48, 3, 6)
     # the live view and the MCAP export: (steps over Zenoh, pairs without/with the view, steps exported)
     view: tuple[int, int, int] = (5, 1, 5)
+    # the simulator serial and on worker processes: (agents of the grid swarm, rows, steps, workers)
+    pool: tuple[int, int, int, int] = (16, 4, 8, 2)
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).
@@ -166,7 +172,7 @@ FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), s
                     ("grid", 4, None), ("grid", 8, 2), ("grid", 16, None), ("grid", 32, 4)),
              scale_steps=50, run_timeout_s=3600.0, launch_steps=500, startup_repeats=5, gossip_grid=(8, 8),
              gossip_repeats=3, tightness=(("case_study", 60, 8, 8), ("ring8", 50, 4, 2), ("grid32", 50, 2, 1)),
-             rounds_steps=100, view=(100, 3, 500))
+             rounds_steps=100, view=(100, 3, 500), pool=(64, 8, 20, 2))
 
 #: The agents' barrier time-out in the bench runs: 32 processes starting on two cores take longer
 #: than the default 30 s to all be up.
@@ -950,6 +956,8 @@ def table(res: dict[str, Any]) -> list[str]:
         lines += ["", "8. The live view and the MCAP export"] + live_view_lines(res["live_view"])
     if res.get("milp"):
         lines += [""] + bench_milp.table(res["milp"], _grid)
+    if res.get("pool"):
+        lines += ["", "10. The simulator on worker processes"] + bench_pool.lines(res["pool"])
     return lines
 
 
@@ -1034,6 +1042,8 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
     _log("the approach MILP and planning problems, by encoding")
     with StdoutToStderr():
         milp = bench_milp.section(quick=sizes is QUICK)
+    _log("the simulator serial and on worker processes")
+    pool = bench_pool.section(*sizes.pool)
     return {
         "schema": SCHEMA, "mode": mode, "strategy": strategy,
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -1042,7 +1052,7 @@ def run(sizes: Sizes, mode: str, workdir: Path, strategy: str = "lp-first") -> d
         "controller": controller, "baseline": baseline, "end_to_end": e2e,
         "startup": startup, "gossip": gossip,
         "controller_vs_n": sweep, "scale": scale, "tightness": tightness, "rounds": rounds, "mesh": mesh,
-        "live_view": live, "milp": milp,
+        "live_view": live, "milp": milp, "pool": pool,
         "wall_s": time.perf_counter() - start,
     }
 
