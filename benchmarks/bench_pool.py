@@ -5,7 +5,7 @@ runs ``steps`` steps twice in one invocation, with the run's setup computed once
 :func:`dpmtl_core.sim.simulate` (every core in this process, the path without ``--workers``), then
 the same run on a :class:`agents.pool.Pool` of ``workers`` worker processes (``--workers``),
 start-up of the workers included. Per path: wall and CPU seconds (the pool's: its workers' and
-this process's); the ratio serial / pool of the walls; whether the records (every field but the
+this process's, and each worker's: the busiest one bounds the pool's wall on idle cores); the ratio serial / pool of the walls; whether the records (every field but the
 solve time), the events and the message counts are equal; and the pool's supersteps (the
 ``deliver`` phases) per step, what routing the messages that cross blocks costs. The load
 average before and after says how much of the cores the two runs had: on a busy machine the
@@ -35,6 +35,15 @@ def _events(events: list[Any]) -> list[str]:
     return [repr((e.kind, e.agent, e.t, {k: v for k, v in e.detail.items() if k != "explain_ms"})) for e in events]
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used so far, from ``/proc`` (0 elsewhere)."""
+    try:
+        fields = open(f"/proc/{pid}/stat", encoding="ascii").read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> dict[str, Any]:
     """Both paths on ``swarm(n, "grid", rows=rows, steps=steps)``: the figures of the module docstring."""
     sc = swarm(n, "grid", rows=rows, steps=steps)
@@ -56,6 +65,7 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
                 return pool.phase(name, args)
 
             records, events, counts = sim.lockstep(sc, pool.shards, phase)
+            workers_cpu = [_cpu_s(pid) for pid in pool.pids]
         pool_s, pool_cpu = time.perf_counter() - start, time.process_time() - cpu
     after = resource.getrusage(resource.RUSAGE_CHILDREN)   # the workers, stopped and reaped
     pool_cpu += after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime
@@ -63,7 +73,7 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
     same = exact(serial.records) == exact(records)
     return {"n": n, "rows": rows, "steps": steps, "rounds": sc.rounds, "workers": len(pool.shards),
             "serial_s": serial_s, "pool_s": pool_s, "pool_startup_s": ready_s, "ratio": serial_s / pool_s,
-            "serial_cpu_s": serial_cpu, "pool_cpu_s": pool_cpu, "load_avg": [load0[0], os.getloadavg()[0]],
+            "serial_cpu_s": serial_cpu, "pool_cpu_s": pool_cpu, "worker_cpu_s": workers_cpu, "load_avg": [load0[0], os.getloadavg()[0]],
             "supersteps_per_step": supersteps / steps, "records_identical": same,
             "events_identical": _events(serial.events) == _events(events), "messages_identical": serial.messages == counts,
             "messages": counts}
@@ -74,8 +84,10 @@ def lines(res: dict[str, Any]) -> list[str]:
     return [f"the {res['rows']}x{res['n'] // res['rows']} grid swarm ({res['n']} agents, {res['rounds']} matching "
             f"rounds a step), {res['steps']} steps in process: serial {res['serial_s']:.1f} s, on {res['workers']} "
             f"worker processes {res['pool_s']:.1f} s (start-up {res['pool_startup_s']:.1f} s), "
-            f"serial / workers {res['ratio']:.2f}; CPU s {res['serial_cpu_s']:.1f} serial, {res['pool_cpu_s']:.1f} "
-            f"workers; load {res['load_avg'][0]:.1f} -> {res['load_avg'][1]:.1f}",
+            f"serial / workers {res['ratio']:.2f}",
+            f"CPU s: serial {res['serial_cpu_s']:.1f}, pool {res['pool_cpu_s']:.1f} (per worker "
+            f"{', '.join(f'{c:.1f}' for c in res['worker_cpu_s'])}); load {res['load_avg'][0]:.1f} -> "
+            f"{res['load_avg'][1]:.1f}",
             f"{res['supersteps_per_step']:.0f} supersteps a step; records identical: "
             f"{'yes' if res['records_identical'] else 'NO'}, events: {'yes' if res['events_identical'] else 'NO'}, "
             f"message counts: {'yes' if res['messages_identical'] else 'NO'}"]
