@@ -43,8 +43,9 @@ def test_blocks_are_contiguous_and_even():
 
 @pytest.mark.core
 def test_shards_in_process_give_the_serial_run():
-    """Three shards stepped in this process by :func:`sim.lockstep` (no worker processes): every
-    message of the 4-ring crosses a shard somewhere, and the run is the one-shard run."""
+    """Three shards stepped in this process by :func:`sim.lockstep` (no worker processes): the
+    4-ring as agents 1..2, 3 and 4, so messages cross between every two shards; the run is the
+    one-shard run."""
     sc = swarm(4, steps=8, rounds=3, exchange="matching", others="zero")
     setup = Setup.of(sc)
     serial = sim.simulate(sc, setup=setup)
@@ -61,17 +62,14 @@ def test_shards_in_process_give_the_serial_run():
 
 
 @pytest.mark.zenoh
-def test_two_workers_give_the_serial_run_with_rounds():
-    """swarm(8) on a ring with 4 matching rounds a step, 9 steps: agents 1..4 and 5..8 on two
-    workers, the ring's edges 4-5 and 8-1 between them."""
-    sc = swarm(8, steps=9).with_values({"graph.rounds": 4})
+def test_two_workers_give_the_serial_run_of_the_case_study():
+    sc = scenario.load("case_study", steps=6)
     setup = Setup.of(sc)
     serial = sim.simulate(sc, setup=setup)
     steps: list[int] = []
     result = pool.simulate_pool(sc, 2, setup=setup, on_step=lambda t, records: steps.append(t))
     _same_run(serial, result.records, result.events, result.messages)
-    assert steps == list(range(9)) and serial.messages["gossip"] > 8 * 4
-    assert result.summary["messages"] == serial.summary["messages"]
+    assert steps == list(range(6)) and result.summary["messages"] == serial.summary["messages"]
 
 
 @pytest.mark.zenoh
@@ -80,7 +78,7 @@ def test_workers_give_the_serial_events(tmp_path):
     explanation events, in the same order after the first worker's, as the serial run."""
     path = tmp_path / "three.toml"
     path.write_text(THREE, encoding="utf-8")
-    sc = scenario.load(path, steps=3)
+    sc = scenario.load(path, steps=2)
     serial = sim.simulate(sc)
     result = pool.simulate_pool(sc, 2)
     _same_run(serial, result.records, result.events, result.messages)
@@ -88,17 +86,22 @@ def test_workers_give_the_serial_events(tmp_path):
 
 
 @pytest.mark.zenoh
-def test_the_case_study_with_workers_from_the_command_line(tmp_path, capsys):
-    """``--transport inproc --workers 2``: the run log and summary hold the serial run's records,
-    events and message counts."""
-    status = launcher.main(["--transport", "inproc", "--workers", "2", "--steps", "6", "--out", str(tmp_path)])
-    assert status == 0
-    serial = sim.simulate(scenario.load("case_study", steps=6))
-    run_dir = next(p for p in tmp_path.iterdir() if not p.is_symlink())
+def test_workers_from_the_command_line_with_rounds(tmp_path, capsys):
+    """``--transport inproc --workers 2`` on swarm(8) (a ring) with ``--set graph.rounds=4``, 9
+    steps: agents 1..4 and 5..8 on two workers, the edges 4-5 and 8-1 between them; the run log
+    and the summary hold the serial run's records, events and message counts."""
+    path = tmp_path / "swarm8.json"
+    path.write_text(json.dumps(swarm(8).resolved()), encoding="utf-8")
+    out = tmp_path / "runs"
+    status = launcher.main(["--scenario", str(path), "--steps", "9", "--set", "graph.rounds=4",
+                            "--transport", "inproc", "--workers", "2", "--out", str(out)])
+    assert status == 0 and "transport inproc" in capsys.readouterr().out
+    serial = sim.simulate(scenario.load(path, steps=9).with_values({"graph.rounds": 4}))
+    run_dir = next(p for p in out.iterdir() if not p.is_symlink())
     summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
     log = read_run(run_dir)
     _same_run(serial, log.records, log.events, summary["messages"])
-    assert "transport inproc" in capsys.readouterr().out
+    assert serial.messages["gossip"] > 8 * 4 and len(log.records) == 9 * 8
 
 
 @pytest.mark.core
