@@ -7,8 +7,9 @@ progress bar of steps on stderr and, at the end, prints a table of results on st
 nothing else there) and leaves everything in ``runs/<run-id>/``: the run log (``log.msgpack``),
 ``summary.json``, the resolved scenario (``scenario.json``), the plots, and each local agent's
 output (``agent-<i>.log``); ``runs/latest`` points at the newest run. ``--transport inproc``
-runs every agent's core in this process instead (``dpmtl_core.sim``) and writes the same
-directory. ``--spawn`` starts only some agents here and prints the commands for the others.
+runs every agent's core in this process instead (``dpmtl_core.sim``; with ``--workers N`` on N
+worker processes, :mod:`agents.pool`) and writes the same directory. ``--spawn`` starts only
+some agents here and prints the commands for the others.
 
 The run's setup (the gossip design P, V, λ2 from the SDP and the error bound ρ) is computed once,
 here, before anything starts; the recorder serves it to every agent, on every host, on the
