@@ -28,6 +28,7 @@ import traceback
 from multiprocessing.connection import Connection
 from typing import Any, Callable, Mapping, NoReturn
 
+from agents.supervise import die_with_parent
 from dpmtl_core import sim
 from dpmtl_core.messages import Event, StepRecord
 from dpmtl_core.scenario import Scenario
@@ -48,8 +49,6 @@ def _serve(conn: Connection, scenario: Scenario, setup: Setup, agents: list[int]
            parent: int) -> None:
     """A worker's loop: build the shard, then answer every (phase, args) with ("ok", result) or
     ("error", text, traceback) until told to stop or this process's end of the pipe closes."""
-    from agents.supervise import die_with_parent
-
     die_with_parent(parent, signal.SIGKILL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's to handle
     try:
