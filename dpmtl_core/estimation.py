@@ -166,6 +166,13 @@ class KalmanFilter:
         """Σ per coordinate, shape (n,) (a copy)."""
         return self._var.copy()
 
+    def copy(self) -> "KalmanFilter":
+        """An independent copy (the model's parameters, which no method changes, are shared)."""
+        twin = object.__new__(KalmanFilter)
+        twin.__dict__.update(self.__dict__)
+        twin._mean, twin._var = self._mean.copy(), self._var.copy()
+        return twin
+
     def _inputs(self, u_known: ArrayLike | None) -> FloatArray:
         if u_known is None:
             return np.zeros_like(self._mean)
@@ -177,8 +184,10 @@ class KalmanFilter:
         ``u_known``: shape (n, d), û_l (the known inputs; 0 in the rows of agents whose inputs
         are unknown); None means all zero.
         """
-        u = self._inputs(u_known)
-        self._mean = self._a[:, None] * self._mean + self._b[:, None] * u
+        if u_known is None:
+            self._mean = self._a[:, None] * self._mean + 0.0
+        else:
+            self._mean = self._a[:, None] * self._mean + self._b[:, None] * _rows("u_known", u_known, self.n, self.d)
         self._var = self._a**2 * self._var + self._q
 
     def update(self, y: ArrayLike, heard: ArrayLike) -> None:

@@ -61,7 +61,6 @@ the host's wall clock, ``time.time()``, in the Zenoh runtime); the core never re
 
 from __future__ import annotations
 
-import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -159,6 +158,11 @@ class FreeEstimator:
         self._base = first - 1                      # the step _base_filter is at
         self._ys: dict[int, dict[int, np.ndarray]] = {}     # step -> row -> ỹ of that step
         self._own: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # step -> (s_i, u_i)
+        # The filters of steps _base + 1 .. t as the last make_step left them, and the first step
+        # whose outputs changed since: a step re-runs only from there (the rest would come out
+        # the same, bit for bit), O(1) steps of the n-row filter instead of max_age.
+        self._chain: dict[int, KalmanFilter] = {}
+        self._dirty = first
         self._V = np.asarray(V, dtype=float)
         self.t = first - 1
         self.z = np.zeros(d)                        # z_i of the last step estimated
@@ -171,17 +175,21 @@ class FreeEstimator:
         if k <= self._base:
             return False
         if self.planning:
-            self._ys.setdefault(k, {}).setdefault(j - 1, np.asarray(y, dtype=float))
+            rows = self._ys.setdefault(k, {})
+            if j - 1 not in rows:
+                rows[j - 1] = np.asarray(y, dtype=float)
+                self._dirty = min(self._dirty, k)
         self.newest[j] = max(k, self.newest.get(j, k))
         return True
 
     def _advance(self, f: KalmanFilter, k: int) -> None:
+        """Step ``k`` of the filter ``f`` in place. The own input does not enter: the own row's
+        prediction is overwritten by the exact own state (:meth:`KalmanFilter.set_exact`), which
+        is why a step's filter depends only on its outputs and the own states."""
         if k > self._first:
-            u = np.zeros((self._n, self._d))
-            u[self._row] = self._own[k - 1][1]
-            f.predict(u)
+            f.predict()
         rows = self._ys.get(k, {})
-        y = np.full((self._n, self._d), np.nan)
+        y = np.zeros((self._n, self._d))
         mask = np.zeros(self._n, dtype=bool)
         for r, v in rows.items():
             y[r], mask[r] = v, True
@@ -202,12 +210,23 @@ class FreeEstimator:
         self._own[t] = (np.asarray(s, dtype=float), np.zeros(self._d))
         while self._base < t - self.max_age:
             self._base += 1
-            self._advance(self._base_filter, self._base)
+            kept = self._chain.pop(self._base, None)
+            if kept is not None and self._base < self._dirty:
+                self._base_filter = kept
+            else:
+                self._advance(self._base_filter, self._base)
             self._ys.pop(self._base, None)
             self._own.pop(self._base - 1, None)
-        f = copy.deepcopy(self._base_filter)
+        f = self._base_filter
         for k in range(self._base + 1, t + 1):
+            kept = self._chain.get(k)
+            if kept is not None and k < self._dirty:
+                f = kept
+                continue
+            f = f.copy()
             self._advance(f, k)
+            self._chain[k] = f
+        self._dirty = t + 1
         s_hat = f.mean
         z = self._input.step(y, true_state=s)
         if self._copy is None:
