@@ -219,21 +219,60 @@ def _unforced_gain(Vp: np.ndarray, powers: np.ndarray, lag: int) -> np.ndarray:
 
 
 class _Twin:
-    """The MILP and its LP relaxation as two HiGHS models that every change goes to."""
+    """The MILP and its LP relaxation as two HiGHS models that every change goes to.
+
+    The relaxation gets each change at once; the MILP's are held, the last value of each bound
+    and coefficient and the added rows in order, and sent in one call per kind when the MILP is
+    next read (:attr:`milp`). Most steps never solve the MILP, and the model it then holds is
+    the same as if every change had been sent as it came."""
 
     def __init__(self, milp: highspy.Highs, lp: highspy.Highs) -> None:
-        self.milp, self.lp = milp, lp
+        self._milp, self.lp = milp, lp
+        self._cols: dict[int, tuple[float, float]] = {}
+        self._rows: dict[int, tuple[float, float]] = {}
+        self._coeffs: dict[tuple[int, int], float] = {}
+        self._added: list[tuple] = []
 
-    def _both(name: str):   # noqa: N805 (a method factory, used in the class body only)
-        def call(self, *args):
-            first, second = getattr(self.milp, name)(*args), getattr(self.lp, name)(*args)
-            return first if first != highspy.HighsStatus.kOk else second
-        return call
+    @property
+    def milp(self) -> highspy.Highs:
+        """The MILP, with every change so far."""
+        if self._added or self._cols or self._rows or self._coeffs:
+            self._flush()
+        return self._milp
 
-    changeColsBounds = _both("changeColsBounds")
-    changeRowsBounds = _both("changeRowsBounds")
-    changeCoeff = _both("changeCoeff")
-    addRows = _both("addRows")
+    def _flush(self) -> None:
+        m, ok = self._milp, highspy.HighsStatus.kOk
+        for args in self._added:
+            if m.addRows(*args) != ok:
+                raise RuntimeError("HiGHS rejected rows added to the MILP")
+        for pending, change in ((self._cols, m.changeColsBounds), (self._rows, m.changeRowsBounds)):
+            if pending:
+                index = np.fromiter(pending, dtype=np.int32, count=len(pending))
+                bounds = np.array(list(pending.values()), dtype=float).reshape(-1, 2)
+                if change(index.size, index, bounds[:, 0].copy(), bounds[:, 1].copy()) != ok:
+                    raise RuntimeError("HiGHS rejected bounds sent to the MILP")
+        for (row, col), value in self._coeffs.items():
+            if m.changeCoeff(row, col, value) == highspy.HighsStatus.kError:
+                raise RuntimeError(f"HiGHS rejected the MILP's coefficient at ({row}, {col})")
+        self._added, self._cols, self._rows, self._coeffs = [], {}, {}, {}
+
+    def changeColsBounds(self, n: int, cols, lower, upper) -> highspy.HighsStatus:   # noqa: N802 (HiGHS' name)
+        self._cols.update(zip(np.asarray(cols).tolist(), zip(np.asarray(lower, float).tolist(),
+                                                           np.asarray(upper, float).tolist())))
+        return self.lp.changeColsBounds(n, cols, lower, upper)
+
+    def changeRowsBounds(self, n: int, rows, lower, upper) -> highspy.HighsStatus:   # noqa: N802
+        self._rows.update(zip(np.asarray(rows).tolist(), zip(np.asarray(lower, float).tolist(),
+                                                           np.asarray(upper, float).tolist())))
+        return self.lp.changeRowsBounds(n, rows, lower, upper)
+
+    def changeCoeff(self, row: int, col: int, value: float) -> highspy.HighsStatus:   # noqa: N802
+        self._coeffs[(row, col)] = value
+        return self.lp.changeCoeff(row, col, value)
+
+    def addRows(self, *args) -> highspy.HighsStatus:   # noqa: N802
+        self._added.append(args)
+        return self.lp.addRows(*args)
 
 
 class Controller:
@@ -356,6 +395,7 @@ class Controller:
         relaxation they bound the cost by the cheapest operand's c_k where the big-M rows alone
         bound it by 0. Only with the quadratic cost and ``bounds = "reach"``."""
         self._cost_bound = None
+        self._cost_consts = None          # :meth:`_reach_costs`' step-independent arrays
         if self._cuts is None or self.bounds != "reach":
             return
         enc, P, K, d = self._own, self.H - 1, self.K, self.sc.dim
@@ -402,33 +442,45 @@ class Controller:
         scalar (H the widest gap of the cuts in place; cuts added later only raise the cost)."""
         rows, copies, leaves, ks, faces, sent = self._cost_bound
         a, b, K, d, r_min = self.me.a, self.me.b, self.K, self.sc.dim, self.sc.r_min
-        k_all = np.arange(K + 1)
-        free = (a ** k_all)[:, None] * s[None, :]                                  # (K+1, d)
-        gain = np.concatenate([[0.0], np.cumsum(b * b * a ** (2 * np.arange(K)))])   # Σ g² at k
-        own = list(np.flatnonzero(self.planned)).index(self.i)
+        if self._cost_consts is None:      # what does not depend on the step, once
+            k_all = np.arange(K + 1)
+            gain = np.concatenate([[0.0], np.cumsum(b * b * a ** (2 * np.arange(K)))])   # Σ g² at k
+            per_leaf = []
+            for leaf, fs in faces.items():
+                A = np.array([fa for fa, _ in fs], dtype=float)                          # (faces, d)
+                norm = np.array([np.linalg.norm(fa) for fa, _ in fs])
+                shift = np.array([fb - r_min * np.linalg.norm(fa) for fa, fb in fs])
+                axes = [np.flatnonzero(fa) for fa, _ in fs]
+                aligned = all(ax.size == 1 for ax in axes)
+                groups = ([[f for f, ax in enumerate(axes) if ax[0] == c]
+                           for c in sorted({int(ax[0]) for ax in axes})] if aligned else [])
+                per_leaf.append((leaf, A.T.copy(), shift, norm, aligned, groups))
+            slot = {leaf: n for n, (leaf, *_rest) in enumerate(per_leaf)}
+            where = np.array([slot[leaf] for leaf in leaves], dtype=np.int64)
+            inside = (ks > 0) & (ks <= K)
+            own = list(np.flatnonzero(self.planned)).index(self.i)
+            self._cost_consts = (k_all, a ** k_all, gain, np.maximum(k_all, 1), per_leaf, where, inside,
+                                 np.where(inside, ks, 0), own)
+        k_all, a_pow, gain, steps, per_leaf, where, inside, k_at, own = self._cost_consts
+        free = a_pow[:, None] * s[None, :]                                         # (K+1, d)
         present = self._cuts.present.reshape(-1, K * d, self._cuts.g.size)[own]
         common = self._cuts.g[present.all(axis=0)]         # the cuts every own scalar has
         gap = float(np.max(np.diff(common)))
         # the tangent-cut cost of |v|, the largest of the common cuts (a lower bound on every scalar's)
         phi = lambda v: np.max(2 * common[:, None] * np.abs(v)[None, :] - common[:, None] ** 2, axis=0)
-        table = {}
-        for leaf, fs in faces.items():
-            viol = np.array([np.maximum(free @ fa - (fb - r_min * np.linalg.norm(fa)), 0.0) / np.linalg.norm(fa)
-                             for fa, fb in fs])                                    # (faces, K+1)
-            axes = [np.flatnonzero(fa) for fa, _ in fs]
-            axis_aligned = all(ax.size == 1 for ax in axes)
-            per_axis = ([np.max(viol[[f for f, ax in enumerate(axes) if ax[0] == c]], axis=0)
-                         for c in sorted({int(ax[0]) for ax in axes})] if axis_aligned else [])
-            dist2 = sum(v ** 2 for v in per_axis) if axis_aligned else np.max(viol, axis=0) ** 2
-            steps = np.maximum(k_all, 1)
-            if axis_aligned and abs(a) == 1.0:
+        table = np.empty((len(per_leaf), K + 1))
+        for n, (leaf, At, shift, norm, aligned, groups) in enumerate(per_leaf):
+            viol = (np.maximum(free @ At - shift, 0.0) / norm).T                  # (faces, K+1)
+            per_axis = [np.max(viol[g], axis=0) for g in groups]
+            if aligned and abs(a) == 1.0:
                 # every |gain| is |b|: by Jensen the k inputs of an axis cost at least k φ(dist/(k|b|))
                 c = sum(k_all * phi(v / (steps * abs(b))) for v in per_axis)
             else:
+                dist2 = sum(v ** 2 for v in per_axis) if aligned else np.max(viol, axis=0) ** 2
                 with np.errstate(divide="ignore", invalid="ignore"):
                     c = np.where(gain > 0, dist2 / np.where(gain > 0, gain, 1.0), 0.0) - k_all * d * gap * gap / 4
-            table[leaf] = np.maximum(c, 0.0)
-        coef = np.array([table[leaf][k] if 0 < k <= K else 0.0 for leaf, k in zip(leaves, ks)])
+            table[n] = np.maximum(c, 0.0)
+        coef = np.where(inside, table[where, k_at], 0.0)
         coef[coef < 1e-6] = 0.0         # dropped, rather than a tiny entry HiGHS would warn about
         for j in np.flatnonzero(coef != sent).tolist():
             if self.highs.changeCoeff(int(rows[j]), int(copies[j]), -float(coef[j])) == highspy.HighsStatus.kError:
@@ -443,8 +495,8 @@ class Controller:
     @property
     def rows_now(self) -> int:
         """Rows in the model now: :attr:`num_rows` plus the tangent cuts added so far."""
-        milp = self.highs if self.strategy == "baseline" else self.highs.milp
-        return int(milp.getNumRow())
+        model = self.highs if self.strategy == "baseline" else self.highs.lp
+        return int(model.getNumRow())
 
     def _reach_maps(self) -> None:
         """Precompute the step's reachable box (:meth:`_reach_box`): the unforced trajectory is

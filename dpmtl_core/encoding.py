@@ -355,8 +355,10 @@ def solve(highs: highspy.Highs) -> SolveResult:
     highs.run()
     solve_ms = (time.perf_counter() - start) * 1e3
     model_status = highs.getModelStatus()
-    status = _STATUS.get(model_status, "error: " + highs.modelStatusToString(model_status))
-    info = highs.getInfo()
+    status = _STATUS.get(model_status)
+    if status is None:
+        status = "error: " + highs.modelStatusToString(model_status)
+    info = _Info(highs)   # the few values read, one by one (the whole HighsInfo is a costly copy)
     primal = _PRIMAL.get(int(info.primal_solution_status), "none")
     if model_status == highspy.HighsModelStatus.kModelEmpty:
         primal = "feasible"
@@ -369,6 +371,19 @@ def solve(highs: highspy.Highs) -> SolveResult:
             dual = float(info.mip_dual_bound)
             bound = dual if math.isfinite(dual) and info.mip_node_count >= 0 else objective
     return SolveResult(status, primal, objective, x, solve_ms, gap, bound)
+
+
+class _Info:
+    """``highs.getInfo()``'s fields, read on demand (the whole record where HiGHS has none valid)."""
+
+    def __init__(self, highs: highspy.Highs) -> None:
+        self._highs = highs
+
+    def __getattr__(self, name: str):
+        status, value = self._highs.getInfoValue(name)
+        if status != highspy.HighsStatus.kOk:
+            value = getattr(self._highs.getInfo(), name)
+        return value
 
 
 # --------------------------------------------------------------------------------------------
