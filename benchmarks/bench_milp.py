@@ -1,6 +1,6 @@
 """The approach MILP and planning problems with thousands of binaries, under each encoding.
 
-    python -m benchmarks.bench_milp [--quick] [--only approach|planning]   (figures as JSON)
+    python -m benchmarks.bench_milp [--quick] [--only approach|planning|steady]   (figures as JSON)
 
 1. ``approach``: the generated swarm ``swarm(8, "grid", rows=2)`` in process for its first
    ``approach_steps`` steps (the approach: the agents have not reached their goals, and the old
@@ -8,8 +8,9 @@
    controllers one after the other on each step (same steps, same load): the old model (big-M
    from the environment bound, ``bounds = "environment"``), and the new one (big-M and the
    indicators from this step's reachable set, and the cost bounds; ``bounds = "reach"``) with
-   the standard and the logarithmic disjunction. Per path: step ms (``Controller.solve``, the
-   in-place updates included) median / p95 / max over every agent and step, MILP solves, and
+   the standard and the logarithmic disjunction, and the new model with the MILP updated at
+   every change (the path before the twin held them). Per path: step ms (``Controller.solve``,
+   the in-place updates included; wall and CPU) median / p95 / max over every agent and step, MILP solves, and
    the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
    tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may differ by it).
 2. ``planning``: three open-loop planning problems (a 2-D single integrator, |u_d| <= 1, Σ|u|,
@@ -22,12 +23,21 @@
    limit per solve: binaries, rows, status, seconds to the proven optimum (or the limit), the
    objective and the proven bound.
 
+3. ``steady``: the generated swarm ``swarm(64, "grid", rows=8)`` free-running on virtual time
+   (:func:`dpmtl_core.freesim.simulate_free`) for ``steady_steps`` steps, twice in one process:
+   the path before (every step re-runs the estimator's whole fixed-lag window, and the MILP twin
+   gets every change as it comes) and the current one (the window's filters kept, the MILP's
+   changes held until it is read). Per path: CPU per agent per step (process time, the core's
+   whole step: estimator, messages, model updates and solves) on the steps from 8 on, where the
+   agents are at their goals, and whether the records are the same.
+
 This is section ``milp`` of ``python launch.py bench`` (:mod:`benchmarks.bench`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -35,15 +45,31 @@ from typing import Any
 
 import numpy as np
 
-from dpmtl_core import encoding, mtl, sim
+from dpmtl_core import controller, encoding, freerun, mtl, sim
 from dpmtl_core.controller import make_controller
+from dpmtl_core.freesim import simulate_free
 from dpmtl_core.setup import Setup
 from dpmtl_core.swarm import swarm
 
 #: The approach paths: (name, big-M bounds, encoding).
 PATHS = (("old: environment M, standard", "environment", "standard"),
          ("reach M + cost bounds, standard", "reach", "standard"),
-         ("reach M + cost bounds, log", "reach", "log"))
+         ("reach M + cost bounds, log", "reach", "log"),
+         ("reach M, standard, MILP updated eagerly", "reach", "standard"))
+
+#: The approach path whose MILP twin gets every change at once (the path before).
+_EAGER = PATHS[3][0]
+
+
+@contextlib.contextmanager
+def _old_paths(old: bool):
+    """The estimator and the MILP twin as before (``old``) or as now, for the block."""
+    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy
+    freerun.FreeEstimator.reuse_filters = controller._Twin.lazy = not old
+    try:
+        yield
+    finally:
+        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy = saved
 
 
 def _with_encoding(sc, kind: str):
@@ -61,6 +87,7 @@ def approach(steps: int) -> dict[str, Any]:
     sim.simulate(sc, steps=steps, on_core=lambda core: problems.setdefault(core.id, []).append(core.plan.problem))
     setup = Setup.of(sc)
     times = {name: [] for name, _, _ in PATHS}
+    cpu = {name: [] for name, _, _ in PATHS}
     milp = {name: 0 for name, _, _ in PATHS}
     worst = {name: 0.0 for name, _, _ in PATHS}
     same = {name: 0 for name, _, _ in PATHS}
@@ -73,9 +100,11 @@ def approach(steps: int) -> dict[str, Any]:
         for problem in probs:
             got = {}
             for name, c in ctrls.items():
-                t0 = time.perf_counter()
-                got[name] = c.solve(problem)
-                times[name].append((time.perf_counter() - t0) * 1e3)
+                with _old_paths(name == _EAGER):
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    got[name] = c.solve(problem)
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+                    cpu[name].append((time.process_time() - c0) * 1e3)
                 milp[name] += got[name].milp_solves
             ref = got[PATHS[0][0]].objective
             count += 1
@@ -87,10 +116,32 @@ def approach(steps: int) -> dict[str, Any]:
     paths = [{"path": name, "bounds": bounds, "encoding": kind,
               "step_ms": {"median": float(np.median(times[name])), "p95": float(np.percentile(times[name], 95)),
                           "max": float(np.max(times[name]))},
+              "cpu_ms_median": float(np.median(cpu[name])),
               "milp_solves": milp[name], "max_objective_diff": worst[name], "same_optimum": same[name],
-              "speedup_median": old / float(np.median(times[name]))} for name, bounds, kind in PATHS]
+              "speedup_median": old / float(np.median(times[name])),
+              "cpu_speedup_median": float(np.median(cpu[PATHS[0][0]])) / float(np.median(cpu[name]))}
+             for name, bounds, kind in PATHS]
     return {"scenario": "swarm(8, grid 2x4)", "steps": steps, "agents": sc.n, "problems": count,
             "tolerance": tol, "paths": paths}
+
+
+def steady(steps: int, rows: int = 8, first: int = 8) -> dict[str, Any]:
+    """Section ``steady`` (module docstring): CPU per agent per step from step ``first`` on."""
+    sc = swarm(rows * rows, "grid", rows=rows, steps=steps)
+    out, records = [], {}
+    for name, old in (("before: window re-run, MILP updated eagerly", True), ("now", False)):
+        marks: dict[int, float] = {}
+        with _old_paths(old):
+            run = simulate_free(sc, on_step=lambda t, _recs: marks.__setitem__(t, time.process_time()))
+        per_agent = (marks[steps - 1] - marks[first - 1]) / (sc.n * (steps - first)) * 1e3
+        records[name] = [repr(r.comparable()) for r in run.records]
+        solve = [r.solve_ms for r in run.records if r.t >= first]
+        out.append({"path": name, "cpu_ms_per_agent_step": per_agent, "solve_ms_median": float(np.median(solve))})
+    same = len(set(map(tuple, records.values()))) == 1
+    for row in out:
+        row["old / this"] = out[0]["cpu_ms_per_agent_step"] / row["cpu_ms_per_agent_step"]
+    return {"scenario": f"swarm({sc.n}, grid {rows}x{rows}), free-running", "steps": steps, "from_step": first,
+            "same_records": same, "paths": out}
 
 
 # ---------------------------------------------------------------------------- planning problems
@@ -173,7 +224,8 @@ def planning(time_limit: float) -> list[dict[str, Any]]:
 
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
-    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0)}
+    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0),
+            "steady": steady(10 if quick else 12)}
 
 
 def table(res: dict[str, Any], _grid) -> list[str]:
@@ -181,17 +233,23 @@ def table(res: dict[str, Any], _grid) -> list[str]:
     a = res["approach"]
     lines = [f"9a. The approach MILP: {a['scenario']}, steps 0..{a['steps'] - 1}, every agent's step problem "
              f"({a['problems']}) solved by each path, one after the other"]
-    lines += _grid(["path", "step ms median", "p95", "max", "MILP solves", "old / this (median)",
-                    "max |obj - old|", "same optimum"],
-                   [[p["path"], p["step_ms"]["median"], p["step_ms"]["p95"], p["step_ms"]["max"], p["milp_solves"],
-                     p["speedup_median"], p["max_objective_diff"], f"{p['same_optimum']}/{a['problems']}"]
-                    for p in a["paths"]])
+    lines += _grid(["path", "step ms median", "p95", "max", "CPU ms median", "MILP solves", "old / this (median)",
+                    "old / this (CPU)", "max |obj - old|", "same optimum"],
+                   [[p["path"], p["step_ms"]["median"], p["step_ms"]["p95"], p["step_ms"]["max"], p["cpu_ms_median"],
+                     p["milp_solves"], p["speedup_median"], p["cpu_speedup_median"], p["max_objective_diff"],
+                     f"{p['same_optimum']}/{a['problems']}"] for p in a["paths"]])
     lines.append(f"same optimum: within HiGHS' MIP gap plus the lazy cuts' N h²/4 = {a['tolerance']:.3g}")
     lines += ["", "9b. Planning problems (formula at start 0, Σ|u|), each encoding and big-M source, "
                   "time limit per solve"]
     lines += _grid(["problem", "M from", "encoding", "binaries", "rows", "status", "s", "objective", "bound"],
                    [[r["problem"], r["bounds"], r["encoding"], r["binaries"], r["rows"], r["status"], r["seconds"],
                      round(r["objective"], 4), round(r["bound"], 4)] for r in res["planning"]])
+    st = res["steady"]
+    lines += ["", f"9c. The steady step: {st['scenario']}, steps {st['from_step']}..{st['steps'] - 1} "
+                  f"(agents at their goals), CPU per agent per step, the path before and now in one run"]
+    lines += _grid(["path", "CPU ms / agent / step", "solve ms median", "old / this"],
+                   [[p["path"], p["cpu_ms_per_agent_step"], p["solve_ms_median"], p["old / this"]] for p in st["paths"]])
+    lines.append(f"same records: {'yes' if st['same_records'] else 'NO'}")
     return lines
 
 
@@ -199,13 +257,15 @@ def main() -> None:
     """Print the section's figures as JSON (``python launch.py bench`` prints them as a table)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 approach steps, 0.5 s per planning solve")
-    ap.add_argument("--only", choices=("approach", "planning"), help="one part only")
+    ap.add_argument("--only", choices=("approach", "planning", "steady"), help="one part only")
     args = ap.parse_args()
     res = {}
-    if args.only != "planning":
+    if args.only in (None, "approach"):
         res["approach"] = approach(3 if args.quick else 7)
-    if args.only != "approach":
+    if args.only in (None, "planning"):
         res["planning"] = planning(0.5 if args.quick else 60.0)
+    if args.only in (None, "steady"):
+        res["steady"] = steady(10 if args.quick else 12)
     print(json.dumps(res, indent=1))
 
 

@@ -226,6 +226,10 @@ class _Twin:
     next read (:attr:`milp`). Most steps never solve the MILP, and the model it then holds is
     the same as if every change had been sent as it came."""
 
+    #: Hold the MILP's changes until it is read (False: send each at once, the path before; the
+    #: bench's side-by-side figures).
+    lazy = True
+
     def __init__(self, milp: highspy.Highs, lp: highspy.Highs) -> None:
         self._milp, self.lp = milp, lp
         self._cols: dict[int, tuple[float, float]] = {}
@@ -259,20 +263,25 @@ class _Twin:
     def changeColsBounds(self, n: int, cols, lower, upper) -> highspy.HighsStatus:   # noqa: N802 (HiGHS' name)
         self._cols.update(zip(np.asarray(cols).tolist(), zip(np.asarray(lower, float).tolist(),
                                                            np.asarray(upper, float).tolist())))
-        return self.lp.changeColsBounds(n, cols, lower, upper)
+        return self._sent(self.lp.changeColsBounds(n, cols, lower, upper))
 
     def changeRowsBounds(self, n: int, rows, lower, upper) -> highspy.HighsStatus:   # noqa: N802
         self._rows.update(zip(np.asarray(rows).tolist(), zip(np.asarray(lower, float).tolist(),
                                                            np.asarray(upper, float).tolist())))
-        return self.lp.changeRowsBounds(n, rows, lower, upper)
+        return self._sent(self.lp.changeRowsBounds(n, rows, lower, upper))
 
     def changeCoeff(self, row: int, col: int, value: float) -> highspy.HighsStatus:   # noqa: N802
         self._coeffs[(row, col)] = value
-        return self.lp.changeCoeff(row, col, value)
+        return self._sent(self.lp.changeCoeff(row, col, value))
 
     def addRows(self, *args) -> highspy.HighsStatus:   # noqa: N802
         self._added.append(args)
-        return self.lp.addRows(*args)
+        return self._sent(self.lp.addRows(*args))
+
+    def _sent(self, status: highspy.HighsStatus) -> highspy.HighsStatus:
+        if not self.lazy:
+            self._flush()
+        return status
 
 
 class Controller:

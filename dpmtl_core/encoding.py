@@ -576,9 +576,10 @@ class FormulaEncoding:
         sel = np.flatnonzero(upper != sent_upper)
         if sel.size and highs.changeRowsBounds(sel.size, f.rows[sel], np.full(sel.size, -math.inf), upper[sel]) != ok:
             raise RuntimeError("HiGHS rejected the new row bounds")
-        for k in np.flatnonzero(big_m != sent_m).tolist():
-            if highs.changeCoeff(int(f.rows[k]), int(f.z[k]), float(big_m[k])) != ok:
-                raise RuntimeError(f"HiGHS rejected the coefficient at ({f.rows[k]}, {f.z[k]})")
+        sel = np.flatnonzero(big_m != sent_m)
+        for row, col, value in zip(f.rows[sel].tolist(), f.z[sel].tolist(), big_m[sel].tolist()):
+            if highs.changeCoeff(row, col, value) != ok:
+                raise RuntimeError(f"HiGHS rejected the coefficient at ({row}, {col})")
         cols, lo, hi = self._indicator_bounds()
         sel = np.flatnonzero((lo != sent_lo) | (hi != sent_hi))
         if sel.size and highs.changeColsBounds(sel.size, cols[sel], lo[sel], hi[sel]) != ok:

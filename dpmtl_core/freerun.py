@@ -147,6 +147,10 @@ class FreeEstimator:
     (:meth:`exchange`). ``first``: the first step (0, or the step a rejoined agent starts at).
     """
 
+    #: Keep the window's filters between steps (False: re-run the whole window every step, the
+    #: path before, which gives the same numbers; the bench's side-by-side figures).
+    reuse_filters = True
+
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, max_age: int, first: int = 0,
                  planning: bool = True) -> None:
         n, d = scenario.n, scenario.dim
@@ -208,6 +212,8 @@ class FreeEstimator:
             self.t, self.z = t, z
             return z, self.zeta.copy(), None, None
         self._own[t] = (np.asarray(s, dtype=float), np.zeros(self._d))
+        if not self.reuse_filters:
+            self._dirty = self._base + 1
         while self._base < t - self.max_age:
             self._base += 1
             kept = self._chain.pop(self._base, None)
