@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from dpmtl_core import privacy
@@ -62,6 +63,11 @@ FloatArray = NDArray[np.float64]
 #: Modes of the consensus input z_i (docs/design.md D3).
 ConsensusMode = Literal["public", "true-state"]
 CONSENSUS_MODES: tuple[str, ...] = ("public", "true-state")
+
+
+#: :class:`ConsensusCopy` multiplies by a sparse V above this many agents, when at most this
+#: fraction of V's entries is nonzero.
+_SPARSE_FROM, _SPARSE_DENSITY = 128, 0.25
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,6 +413,11 @@ class ConsensusCopy:
             raise ValueError(f"V must be row-stochastic (rows sum to 1), got row sums {v.sum(axis=1)}")
         self._agent = agent
         self._V = v if not v.flags.writeable else v.copy()   # a read-only V (the run's) is shared, not copied
+        # V ζ̂ is the one O(n²) product of an agent's step: for a large swarm whose V is sparse (one
+        # gossip round: neighbours only), it is taken over the nonzeros (the same sum but for the
+        # order of its terms, so below that size the numbers stay those of the dense product)
+        sparse = n > _SPARSE_FROM and np.count_nonzero(v) <= _SPARSE_DENSITY * n * n
+        self._product = sp.csr_array(self._V).__matmul__ if sparse else self._V.__matmul__
         self._s_hat = _rows("s_hat0", s0, n, d)
         self._zeta = np.broadcast_to(self._s_hat.mean(axis=0), (n, d)).copy()
         self._zeta[agent] = finite_vector("own_z0", own_z0, d)
@@ -442,7 +453,7 @@ class ConsensusCopy:
         n, d = self._zeta.shape
         s_now = _rows("s_hat", s_hat, n, d)
         increment = s_now - self._s_hat
-        new = self._V @ self._zeta + increment
+        new = self._product(self._zeta) + increment
         if (partner is None) != (partner_zeta_prev is None):
             raise ValueError("partner and partner_zeta_prev must be given together")
         if partner is not None:
@@ -466,7 +477,7 @@ class ConsensusCopy:
         n, d = self._zeta.shape
         s_now = _rows("s_hat", s_hat, n, d)
         increment = s_now - self._s_hat
-        new = self._V @ (self._zeta + increment) if increment_first else self._V @ self._zeta + increment
+        new = self._product(self._zeta + increment) if increment_first else self._product(self._zeta) + increment
         for row, value in contacts.items():
             if not 0 <= row < n or row == self._agent:
                 raise ValueError(f"contact rows must be agents in 0..{n - 1} other than {self._agent}, got {row}")

@@ -48,6 +48,7 @@ paper's syntax defines (closed ``[a,b]`` is accepted too).
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import re
 import tomllib
@@ -348,7 +349,16 @@ class Scenario:
 
     def neighbours(self, agent: int) -> tuple[int, ...]:
         """Ids of ``agent``'s graph neighbours, ascending."""
-        return tuple(sorted({j for i, j in self.edges if i == agent} | {i for i, j in self.edges if j == agent}))
+        return self._neighbour_lists.get(agent, ())
+
+    @functools.cached_property
+    def _neighbour_lists(self) -> dict[int, tuple[int, ...]]:
+        """Every agent's neighbours, once (the simulator asks for each message it sends)."""
+        out: dict[int, set[int]] = {}
+        for i, j in self.edges:
+            out.setdefault(i, set()).add(j)
+            out.setdefault(j, set()).add(i)
+        return {a: tuple(sorted(js)) for a, js in out.items()}
 
     def with_run(self, steps: int | None = None, seed: int | None = None) -> "Scenario":
         """The same scenario with another run length or seed (validated like the file).
