@@ -225,7 +225,7 @@ def planning(time_limit: float) -> list[dict[str, Any]]:
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
     return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0),
-            "steady": steady(10 if quick else 12)}
+            "steady": steady(10 if quick else 20)}
 
 
 def table(res: dict[str, Any], _grid) -> list[str]:
@@ -265,7 +265,7 @@ def main() -> None:
     if args.only in (None, "planning"):
         res["planning"] = planning(0.5 if args.quick else 60.0)
     if args.only in (None, "steady"):
-        res["steady"] = steady(10 if args.quick else 12)
+        res["steady"] = steady(10 if args.quick else 20)
     print(json.dumps(res, indent=1))
 
 
