@@ -29,7 +29,8 @@
    gets every change as it comes) and the current one (the window's filters kept, the MILP's
    changes held until it is read). Per path: CPU per agent per step (process time, the core's
    whole step: estimator, messages, model updates and solves) on the steps from 8 on, where the
-   agents are at their goals, and whether the records are the same.
+   agents are at their goals (and, for comparison, on steps 0..3, the approach, set-up
+   included), and whether the records are the same.
 
 This is section ``milp`` of ``python launch.py bench`` (:mod:`benchmarks.bench`).
 """
@@ -132,11 +133,13 @@ def steady(steps: int, rows: int = 8, first: int = 8) -> dict[str, Any]:
     for name, old in (("before: window re-run, MILP updated eagerly", True), ("now", False)):
         marks: dict[int, float] = {}
         with _old_paths(old):
+            marks[-1] = time.process_time()
             run = simulate_free(sc, on_step=lambda t, _recs: marks.__setitem__(t, time.process_time()))
         per_agent = (marks[steps - 1] - marks[first - 1]) / (sc.n * (steps - first)) * 1e3
         records[name] = [repr(r.comparable()) for r in run.records]
         solve = [r.solve_ms for r in run.records if r.t >= first]
-        out.append({"path": name, "cpu_ms_per_agent_step": per_agent, "solve_ms_median": float(np.median(solve))})
+        out.append({"path": name, "cpu_ms_per_agent_step": per_agent, "solve_ms_median": float(np.median(solve)),
+                    "approach_cpu_ms_per_agent_step": (marks[3] - marks[-1]) / (sc.n * 4) * 1e3})
     same = len(set(map(tuple, records.values()))) == 1
     for row in out:
         row["old / this"] = out[0]["cpu_ms_per_agent_step"] / row["cpu_ms_per_agent_step"]
@@ -247,8 +250,9 @@ def table(res: dict[str, Any], _grid) -> list[str]:
     st = res["steady"]
     lines += ["", f"9c. The steady step: {st['scenario']}, steps {st['from_step']}..{st['steps'] - 1} "
                   f"(agents at their goals), CPU per agent per step, the path before and now in one run"]
-    lines += _grid(["path", "CPU ms / agent / step", "solve ms median", "old / this"],
-                   [[p["path"], p["cpu_ms_per_agent_step"], p["solve_ms_median"], p["old / this"]] for p in st["paths"]])
+    lines += _grid(["path", "CPU ms / agent / step", "solve ms median", "old / this", "steps 0..3: CPU ms / agent / step"],
+                   [[p["path"], p["cpu_ms_per_agent_step"], p["solve_ms_median"], p["old / this"],
+                     p["approach_cpu_ms_per_agent_step"]] for p in st["paths"]])
     lines.append(f"same records: {'yes' if st['same_records'] else 'NO'}")
     return lines
 
