@@ -156,12 +156,14 @@ class Plan:
     explanation: "feasibility.Infeasibility | None" = None   # why an infeasible step had no plan
 
 
-def reach_bounds(start: float, a: float, b: float, u_max: float, steps: int) -> np.ndarray:
-    """Bounds B[k] ≥ |s[k]| for k = 0..steps when |s[0]| ≤ start and |u| ≤ u_max."""
-    out = np.empty(steps + 1)
-    out[0] = start
+def reach_bounds(start: Any, a: Any, b: Any, u_max: Any, steps: int) -> np.ndarray:
+    """Bounds B[k] ≥ |s[k]| for k = 0..steps when |s[0]| ≤ start and |u| ≤ u_max; for arrays
+    of agents (shape (n,)), every agent's at once, (n, steps + 1)."""
+    start, a, b, u_max = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (start, a, b, u_max)))
+    out = np.empty(start.shape + (steps + 1,))
+    out[..., 0] = start
     for k in range(steps):
-        out[k + 1] = abs(a) * out[k] + abs(b) * u_max
+        out[..., k + 1] = np.abs(a) * out[..., k] + np.abs(b) * u_max
     return out
 
 
@@ -347,7 +349,7 @@ class Controller:
         # |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]|.
         S0 = sc.bound
         starts = np.where(np.arange(n) == self.i, S0, 2 * S0)
-        self.bs = np.array([reach_bounds(starts[l], self.a[l], self.b[l], self.umax[l], K) for l in range(n)])
+        self.bs = reach_bounds(starts, self.a, self.b, self.umax, K)
         step = np.max(error_bound.displacement_bound(self.a, self.b, self.umax, starts, K), axis=0)
         self.bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
         self.planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i

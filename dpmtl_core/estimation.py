@@ -518,10 +518,14 @@ class PublicModel:
 
     @classmethod
     def from_scenario(cls, scenario: Any) -> PublicModel:
-        """Read ``mechanism`` and ``agents[k].{a, b, c, u_max, nu, epsilon, delta}``."""
+        """Read ``mechanism`` and ``agents[k].{a, b, c, u_max, nu, epsilon, delta}``; once per
+        scenario object and process (every agent of a simulator asks), read-only."""
+        hit = _PUBLIC.get(id(scenario))
+        if hit is not None and hit[0] is scenario:
+            return hit[1]
         specs = scenario.agents
         sigma = np.array([privacy.agent_sigma(sp, scenario.mechanism) for sp in specs])
-        return cls(
+        model = cls(
             a=np.array([sp.a for sp in specs], dtype=float),
             b=np.array([sp.b for sp in specs], dtype=float),
             c=np.array([sp.c for sp in specs], dtype=float),
@@ -529,6 +533,16 @@ class PublicModel:
             sigma2=sigma**2,
             q=np.array([float(unknown_input_noise(sp.b, sp.u_max)) for sp in specs]),
         )
+        for v in vars(model).values():
+            v.setflags(write=False)
+        if len(_PUBLIC) >= 8:
+            _PUBLIC.pop(next(iter(_PUBLIC)))
+        _PUBLIC[id(scenario)] = (scenario, model)   # the entry holds the scenario, so the id stays its
+        return model
+
+
+#: :meth:`PublicModel.from_scenario`'s models of the last few scenarios, by the scenario's id.
+_PUBLIC: dict[int, tuple[Any, PublicModel]] = {}
 
 
 @dataclass(frozen=True, eq=False)
