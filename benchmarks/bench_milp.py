@@ -1,6 +1,7 @@
 """The approach MILP and planning problems with thousands of binaries, under each encoding.
 
-    python -m benchmarks.bench_milp [--quick] [--only approach|planning]   (figures as JSON)
+    python -m benchmarks.bench_milp [--quick] [--only approach|planning] [--problem NAME]... [--time-limit S]
+                                                                          (figures as JSON)
 
 1. ``approach``: the generated swarm ``swarm(8, "grid", rows=2)`` in process for its first
    ``approach_steps`` steps (the approach: the agents have not reached their goals, and the old
@@ -12,15 +13,20 @@
    in-place updates included) median / p95 / max over every agent and step, MILP solves, and
    the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
    tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may differ by it).
-2. ``planning``: three open-loop planning problems (a 2-D single integrator, |u_d| <= 1, Σ|u|,
-   the formula at start 0 only): a door-and-key puzzle (two nested untils, 30 steps), a patrol
-   (several disjunctions: a goal in each of three corners within the horizon, always in one of
-   two corridors, 28 steps) and a relay (an until whose options nest an always and an
-   eventually, 26 steps). Each is solved with the standard and the logarithmic disjunction,
-   with big-M from the environment bound (the old model) and from the reachable set of the
-   start state (|s[k] − s[0]|_∞ <= k u_max, :meth:`FormulaEncoding.set_bounds`), under a time
-   limit per solve: binaries, rows, status, seconds to the proven optimum (or the limit), the
-   objective and the proven bound.
+2. ``planning``: three open-loop planning problems with thousands of binaries in the standard
+   encoding (a 2-D single integrator, |u_d| <= 1, Σ|u|, the formula at every start of a few,
+   as the receding horizon imposes it): a door-and-key puzzle (two nested untils over 30 and 25
+   samples, a goal and a wall; horizon 54, 12 starts), many targets (one of two targets of each
+   of three pairs within 40 samples around ten obstacles; horizon 40, 6 starts) and a patrol
+   (four corners, each reached along one of two corridors, an until over a disjunction, around
+   three posts; horizon 30, 12 starts). Each is solved with the standard and the logarithmic
+   disjunction on each of :data:`PLANNING_PATHS` (big-M from the environment bound, the old
+   model; from the reachable set of the start, |s[k] − s[0]|_∞ <= k u_max,
+   :meth:`FormulaEncoding.set_bounds`; that with the cost bounds of :func:`encoding.cost_bounds`;
+   and that with HiGHS' presolve off), under a time limit per solve: binaries, rows (and the
+   rows of the O(b²) until, :func:`encoding.encode`'s ``until = "pairs"``), status, seconds to
+   the proven optimum (or the limit), the objective and the proven bound. ``--quick`` solves
+   the last path only, 0.5 s per solve.
 
 This is section ``milp`` of ``python launch.py bench`` (:mod:`benchmarks.bench`).
 """
@@ -99,33 +105,81 @@ def _box(lo, hi) -> mtl.Box:
     return mtl.Box(lo, hi)
 
 
+#: Ten unit obstacles of the many-targets problem.
+_OBSTACLES = {f"O{i}": _box([x, y], [x + 1, y + 1]) for i, (x, y) in enumerate(
+    [(2, -1), (-3, -3), (-1, 2), (3, 3), (-4, 2), (1, -4), (-2, -6), (4, -3), (-6, -1), (6, 1)])}
+_CORRIDOR = "(in(H) | in(V))"
+
 #: name: (formula, regions, starts, state at start 0, environment bound): the formula is imposed
 #: at every start 0..starts − 1, as the receding horizon imposes a task at every start of a plan.
 PLANNING = {
     # a door that may be crossed only after its key, then a second door and key inside the first
     "door-and-key": (
-        "(notin(D1) U[0,25) (in(K1) & (notin(D2) U[0,15) in(K2)))) & F[0,25) in(Goal)",
+        "(notin(D1) U[0,30) (in(K1) & (notin(D2) U[0,25) in(K2)))) & F[0,30) in(Goal) & G[0,30) notin(W)",
         {"D1": _box([4, -3], [6, 3]), "K1": _box([-3, 3], [-1, 5]), "D2": _box([-6, -2], [-4, 2]),
-         "K2": _box([1, 6], [3, 8]), "Goal": _box([8, -1], [10, 1])},
-        4, (0.0, 0.0), 20.0),
-    # several disjunctions: three corners within every window, always in one of two corridors
+         "K2": _box([1, 6], [3, 8]), "Goal": _box([8, -1], [10, 1]), "W": _box([-2, -6], [2, -2])},
+        12, (0.0, 0.0), 20.0),
+    # several disjunctions: one of two targets of each of three pairs, around ten obstacles
+    "many-targets": (
+        "F[0,40) (in(T1) | in(T2)) & F[0,40) (in(T3) | in(T4)) & F[0,40) (in(T5) | in(T6)) & G[0,40) ("
+        + " & ".join(f"notin({k})" for k in _OBSTACLES) + ")",
+        {"T1": _box([5, 5], [6, 6]), "T2": _box([-6, 5], [-5, 6]), "T3": _box([5, -6], [6, -5]),
+         "T4": _box([-6, -6], [-5, -5]), "T5": _box([0, 8], [1, 9]), "T6": _box([8, 0], [9, 1]), **_OBSTACLES},
+        6, (0.0, 0.0), 15.0),
+    # four corners, each reached along one of two corridors (an until over a disjunction), around three posts
     "patrol": (
-        "F[0,25) in(A) & F[0,25) in(B) & F[0,25) in(C) & G[0,25) (in(H) | in(V)) & G[0,25) notin(Obs)",
+        " & ".join(f"({_CORRIDOR} U[0,30) in({t}))" for t in "ABCE")
+        + " & G[0,30) (notin(P1) & notin(P2) & notin(P3))",
         {"A": _box([4, -1], [6, 1]), "B": _box([-1, 4], [1, 6]), "C": _box([-6, -1], [-4, 1]),
-         "H": _box([-10, -1.5], [10, 1.5]), "V": _box([-1.5, -10], [1.5, 10]), "Obs": _box([2, -0.5], [3, 0.5])},
-        8, (0.0, 0.0), 15.0),
-    # an until whose options nest an always and an eventually, and a way home
-    "relay": (
-        "(notin(Obs) U[0,20) (G[0,3) in(P) & F[0,6) in(Q))) & F[0,26) in(Home)",
-        {"Obs": _box([2, -3], [4, 3]), "P": _box([6, -2], [8, 2]), "Q": _box([6, 4], [8, 6]),
-         "Home": _box([-1, -1], [1, 1])},
-        6, (0.0, -4.0), 15.0),
+         "E": _box([-1, -6], [1, -4]), "H": _box([-10, -1.5], [10, 1.5]), "V": _box([-1.5, -10], [1.5, 10]),
+         "P1": _box([2, -0.5], [3, 0.5]), "P2": _box([-0.5, 2], [0.5, 3]), "P3": _box([-3, -0.5], [-2, 0.5])},
+        12, (0.0, 0.0), 15.0),
 }
 
+#: The planning paths: (name, big-M source, cost bounds, HiGHS options). Big-M from the
+#: environment bound (the old model) or from the start's reachable set; the cost bounds of
+#: :func:`encoding.cost_bounds` (walks between the boxes); HiGHS' presolve off (chosen by
+#: measurement: on these models presolve took the whole minute).
+PLANNING_PATHS = (("environment M", "environment", False, {}),
+                  ("reach M", "reach", False, {}),
+                  ("reach M + cost bounds", "reach", True, {}),
+                  ("reach M + cost bounds, presolve off", "reach", True, {"presolve": "off"}))
 
-def planning_model(name: str, kind: str, bounds: str) -> tuple[encoding.MILP, encoding.FormulaEncoding, Any]:
+
+def _walk_cost(leaves, start: np.ndarray):
+    """The walk bound of :func:`encoding.cost_bounds`: a plan at p_1 in box B_1, then p_2 in B_2,
+    … costs Σ|u| >= |p_1 − s[0]|_1 + Σ |p_(i+1) − p_i|_1 >= the L1 distance from s[0] to B_1 plus
+    those between consecutive boxes; ``None`` for a leaf that is not a box to be in."""
+    def cost(order: tuple[int, ...]) -> float | None:
+        boxes = [leaves[leaf].region for leaf in order]
+        if not all(isinstance(leaves[leaf], mtl.InRegion) and not leaves[leaf].negated
+                   and isinstance(box, mtl.Box) for leaf, box in zip(order, boxes)):
+            return None
+        lo, hi = np.array([box.lo for box in boxes]), np.array([box.hi for box in boxes])
+        lo, hi = np.vstack([start, lo]), np.vstack([start, hi])
+        gap = np.maximum(np.maximum(lo[1:] - hi[:-1], lo[:-1] - hi[1:]), 0.0)
+        return float(gap.sum())
+    return cost
+
+
+def _leaf_cost(leaves, start: np.ndarray):
+    """The cost bound of :func:`encoding.cost_bounds` for this section's plans: Σ_m |u[m]|_1 >=
+    |s[k] − s[0]|_1, so a plan with s[k] in a box (shrunk by the margin) costs at least the box's
+    L1 distance from s[0]; nothing is known for the other leaves."""
+    def cost(leaf: int, k: int, r: float) -> float:
+        node = leaves[leaf]
+        if not (isinstance(node, mtl.InRegion) and not node.negated and isinstance(node.region, mtl.Box)):
+            return 0.0
+        lo, hi = np.array(node.region.lo) + r, np.array(node.region.hi) - r
+        return float(np.sum(np.maximum(lo - start, 0.0) + np.maximum(start - hi, 0.0)))
+    return cost
+
+
+def planning_model(name: str, kind: str, bounds: str, costed: bool = False, until: str = "chain",
+                   ) -> tuple[encoding.MILP, encoding.FormulaEncoding, Any]:
     """The MILP of a planning problem (s[k+1] = s[k] + u[k], |u_d| <= 1, min Σ|u|); with
-    ``bounds = "reach"`` the states are bounded by the start's reachable box."""
+    ``bounds = "reach"`` the states are bounded by the start's reachable box, with ``costed`` the
+    cost is bounded below per disjunction; ``until`` as :func:`encoding.encode`'s."""
     text, regions, starts, start, env = PLANNING[name]
     f = mtl.parse(text, regions, dim=2)
     m = encoding.MILP()
@@ -140,21 +194,28 @@ def planning_model(name: str, kind: str, bounds: str) -> tuple[encoding.MILP, en
         k = np.arange(n, dtype=float)[:, None]
         m.set_bounds(s.ravel(), np.maximum(np.array(start) - k, -env).ravel(),
                      np.minimum(np.array(start) + k, env).ravel())
-    enc = encoding.encode(m, f, s, range(starts), 0.05, kind)
-    encoding.l1_cost(m, u.ravel())
+    enc = encoding.encode(m, f, s, range(starts), 0.05, kind, until)
+    t = encoding.l1_cost(m, u.ravel())
+    if costed:
+        encoding.cost_bounds(m, enc, t, _leaf_cost(enc.leaves, np.array(start)), _walk_cost(enc.leaves, np.array(start)))
     return m, enc, s
 
 
-def planning_row(name: str, kind: str, bounds: str, time_limit: float) -> dict[str, Any]:
-    m, enc, s = planning_model(name, kind, bounds)
+def planning_row(name: str, kind: str, path: tuple, time_limit: float) -> dict[str, Any]:
+    """One solve of one problem on one path: sizes, status, seconds (from building the model to
+    HiGHS' return), objective and proven bound, and whether the plan meets the formula."""
+    label, bounds, costed, options = path
+    m, enc, s = planning_model(name, kind, bounds, costed)
+    pairs = planning_model(name, kind, bounds, costed, until="pairs")[0]
     t0 = time.perf_counter()
-    highs = m.build(time_limit=time_limit)
+    highs = m.build(time_limit=time_limit, options=options)
     if bounds == "reach":
         enc.set_bounds(highs, m.lb, m.ub)
     result = encoding.solve(highs)
     wall = time.perf_counter() - t0
-    row = {"problem": name, "encoding": kind, "bounds": bounds, "binaries": int(m.integer.sum()),
-           "rows": m.num_rows, "cols": m.num_cols, "status": result.status, "seconds": wall,
+    row = {"problem": name, "encoding": kind, "bounds": label, "binaries": int(m.integer.sum()),
+           "rows": m.num_rows, "rows_until_pairs": pairs.num_rows, "cols": m.num_cols,
+           "horizon": enc.formula.horizon, "starts": len(enc.starts), "status": result.status, "seconds": wall,
            "proven": result.status == "optimal", "time_limit_s": time_limit,
            "objective": result.objective if result.has_solution else -1.0,
            "bound": result.bound if result.bound is not None else float(highs.getInfo().mip_dual_bound)}
@@ -166,14 +227,16 @@ def planning_row(name: str, kind: str, bounds: str, time_limit: float) -> dict[s
     return row
 
 
-def planning(time_limit: float) -> list[dict[str, Any]]:
-    return [planning_row(name, kind, bounds, time_limit) for name in PLANNING
-            for bounds in ("environment", "reach") for kind in encoding.ENCODINGS]
+def planning(time_limit: float, names=None, quick: bool = False) -> list[dict[str, Any]]:
+    """Every problem on every path under each encoding; ``quick``: the last path only."""
+    paths = PLANNING_PATHS[-1:] if quick else PLANNING_PATHS
+    return [planning_row(name, kind, path, time_limit) for name in (names or PLANNING)
+            for path in paths for kind in encoding.ENCODINGS]
 
 
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
-    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0)}
+    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0, quick=quick)}
 
 
 def table(res: dict[str, Any], _grid) -> list[str]:
@@ -187,25 +250,32 @@ def table(res: dict[str, Any], _grid) -> list[str]:
                      p["speedup_median"], p["max_objective_diff"], f"{p['same_optimum']}/{a['problems']}"]
                     for p in a["paths"]])
     lines.append(f"same optimum: within HiGHS' MIP gap plus the lazy cuts' N h²/4 = {a['tolerance']:.3g}")
-    lines += ["", "9b. Planning problems (formula at start 0, Σ|u|), each encoding and big-M source, "
-                  "time limit per solve"]
-    lines += _grid(["problem", "M from", "encoding", "binaries", "rows", "status", "s", "objective", "bound"],
-                   [[r["problem"], r["bounds"], r["encoding"], r["binaries"], r["rows"], r["status"], r["seconds"],
-                     round(r["objective"], 4), round(r["bound"], 4)] for r in res["planning"]])
+    lines += ["", "9b. Planning problems (formula at every start of a few, Σ|u|), each encoding and path, "
+                  "time limit per solve; s: to the proven optimum (status optimal) or the limit"]
+    lines += _grid(["problem", "path", "encoding", "binaries", "rows", "rows, O(b²) until", "status", "s",
+                    "objective", "bound"],
+                   [[r["problem"], r["bounds"], r["encoding"], r["binaries"], r["rows"], r["rows_until_pairs"],
+                     r["status"], r["seconds"], round(r["objective"], 4), round(r["bound"], 4)]
+                    for r in res["planning"]])
     return lines
 
 
 def main() -> None:
     """Print the section's figures as JSON (``python launch.py bench`` prints them as a table)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 approach steps, 0.5 s per planning solve")
+    ap.add_argument("--quick", action="store_true", help="3 approach steps; 0.5 s per planning solve, cost-bounded model only")
     ap.add_argument("--only", choices=("approach", "planning"), help="one part only")
+    ap.add_argument("--problem", action="append", choices=tuple(PLANNING), help="this planning problem only (repeatable)")
+    ap.add_argument("--time-limit", type=float, help="seconds per planning solve (default 60, 0.5 with --quick)")
     args = ap.parse_args()
+    if args.time_limit is not None and not args.time_limit > 0:
+        ap.error(f"--time-limit must be positive, got {args.time_limit}")
     res = {}
     if args.only != "planning":
         res["approach"] = approach(3 if args.quick else 7)
     if args.only != "approach":
-        res["planning"] = planning(0.5 if args.quick else 60.0)
+        limit = args.time_limit or (0.5 if args.quick else 60.0)
+        res["planning"] = planning(limit, args.problem, args.quick)
     print(json.dumps(res, indent=1))
 
 

@@ -34,6 +34,13 @@ feasible iff ``robustness(φ, signal, j) >= margin`` at every start j (property-
 disjunction or conjunction with one live operand is that operand; ``F``/``U``/``R`` with a
 one-sample window need no binary).
 
+*Until.* ``φ1 U[a,b) φ2`` at k is the disjunction over t' of the options "φ2 at t' and φ1 on
+[k+a, t')". The earlier samples are chained: g(t'+1) <= g(t'), g(t'+1) <= z(φ1, t'), and the
+option is ``z <= z(φ2, t'), z <= g(t')``: O(b) rows per until where one row per option and
+earlier sample is O(b²) (``until = "pairs"``, kept for comparison). Both have the same
+projection onto the other columns (g(t') may be the least φ1 on [k+a, t')), so the same plans
+and the same relaxation; nested untils over long windows are where the rows go.
+
 *Regions.* ``in(Box)`` is the conjunction of the box's finite faces, each with depth ≥ r; the
 minimum over faces equals the Euclidean depth inside, so this is exact for r ≥ 0 (for r < 0 it
 accepts the min-over-faces robustness, which has the same sign as Dist but a smaller magnitude
@@ -67,6 +74,14 @@ falls back to :data:`BIG_M_FALLBACK` = 1e4: still sound, but complete only while
 ``a·x − b + r‖a‖ <= 1e4`` on the chosen trajectory. The columns' bounds may be tightened after
 encoding (M stays valid) but not widened.
 
+**Cost bounds.** With big-M rows alone, every indicator may be a fraction in the relaxation,
+so a cost that is small when the plan stays put relaxes to 0 and the solver proves nothing.
+:func:`cost_bounds` takes lower bounds on what each leaf (and each ordered walk through leaves)
+costs, carries them through the formula (a conjunction costs its dearest operand and its
+operands' walks joined, a disjunction its cheapest operand) and adds rows ``C >= Σ c_i w_i``
+per disjunction over private copies w_i of its operands: valid for every plan, so the optimum
+is kept, and the relaxation then costs the cheapest way to meet the formula.
+
 **Costs.** HiGHS cannot solve MIQP (docs/theory.md §7), so Σu² is replaced by tangent cuts
 (:func:`quadratic_cost`, docs/theory.md §7: grid g_j = −U + j·h, w ≥ 2 g_j u − g_j², error at most
 h²/4 per scalar); :func:`l1_cost` gives Σ|u|.
@@ -74,6 +89,7 @@ h²/4 per scalar); :func:`l1_cost` gives Σ|u|.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -109,6 +125,7 @@ __all__ = [
     "quadratic_cost",
     "TangentCuts",
     "l1_cost",
+    "cost_bounds",
     "check_feasible",
 ]
 
@@ -453,6 +470,7 @@ class FormulaEncoding:
     root_rows: dict[int, int] = field(default_factory=dict)  # start -> its row "root z >= 1"
     encoding: str = "standard"
     disjunctions: tuple[tuple[int, tuple[int, ...]], ...] = ()   # (z, its live operands) of every disjunction
+    conjunctions: tuple[tuple[int, tuple[int, ...]], ...] = ()   # (z, its live operands) of every conjunction
     # (min, max) of a·x per predicate row over the box of the last set_bounds (None: not called)
     _extent: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     # what the model holds: M and upper bound per predicate row, bounds per indicator column
@@ -601,10 +619,11 @@ class _Encoder:
 
     def __init__(
         self, milp: MILP, nnf: Formula, signal: np.ndarray, margin: Callable[[int, int], float],
-        mode: str = "standard",
+        mode: str = "standard", until: str = "chain",
     ) -> None:
         self.milp, self.signal, self.margin = milp, signal, margin
         self.log = mode == "log"
+        self.chain = until == "chain"
         self.col_lb, self.col_ub = milp.lb.copy(), milp.ub.copy()  # for big-M, taken now
         # Positions in pre-order; a position, not node equality, identifies a subformula.
         self.nodes: list[Formula] = []
@@ -622,6 +641,7 @@ class _Encoder:
         self.row_upper: list[float] = []
         self.consts: dict[bool, int] = {}
         self.disjunctions: list[tuple[int, tuple[int, ...]]] = []   # (z, live operands)
+        self.conjunctions: list[tuple[int, tuple[int, ...]]] = []
         self.leaf_columns: dict[tuple[int, int], int] = {}
         self.leaf_upper: list[float] = []
         self.leaf_margin: list[float] = []
@@ -670,6 +690,7 @@ class _Encoder:
         if len(live) == 1:
             return live[0]
         z = self.var()
+        self.conjunctions.append((z, tuple(live)))
         for c in live:
             self.row([(z, 1.0), (c, -1.0)], -math.inf, 0.0)
         return z
@@ -737,7 +758,17 @@ class _Encoder:
             return [self.z(left, s) for s in range(k + node.a, t)]
 
         if isinstance(node, Until):  # some t': right at t' and left on [k+a, t')
-            return self.disj([self.conj([self.z(right, t)] + lefts(t)) for t in window])
+            # "left on [k+a, t')" as a chain g(t'+1) <= g(t'), g(t'+1) <= left(t'): O(b) rows
+            # where one conjunction per option is O(b²), with the same projection (the same
+            # relaxation and the same plans: g(t') may be the least left on [k+a, t')).
+            if not self.chain:
+                return self.disj([self.conj([self.z(right, t)] + lefts(t)) for t in window])
+            options, held = [], None
+            for t in window:
+                options.append(self.conj([self.z(right, t)] + ([] if held is None else [held])))
+                if t + 1 < window.stop:
+                    held = self.conj([self.z(left, t)] + ([] if held is None else [held]))
+            return self.disj(options)
         if isinstance(node, Release):  # every t': right at t' or left somewhere on [k+a, t')
             return self.conj([self.disj([self.z(right, t)] + lefts(t)) for t in window])
         raise TypeError(f"{type(node).__name__} cannot appear in negation normal form")
@@ -822,16 +853,18 @@ class _Encoder:
             _margins=margins,
             encoding="log" if self.log else "standard",
             disjunctions=tuple(self.disjunctions),
+            conjunctions=tuple(self.conjunctions),
         )
 
 
 def encode(
     milp: MILP, formula: Formula, signal: np.ndarray, starts: Iterable[int], margin: Margin,
-    encoding: str = "standard",
+    encoding: str = "standard", until: str = "chain",
 ) -> FormulaEncoding:
     """Add to ``milp`` the constraints ``robustness(formula, signal, j) >= margin`` for every
     start ``j`` (lower-bound encoding; module docstring), its disjunctions by ``encoding``, one
-    of :data:`ENCODINGS`.
+    of :data:`ENCODINGS`; ``until``: ``"chain"`` (the default) or ``"pairs"`` (one row per
+    option and earlier sample, O(b²) per until; kept for comparison, the same model projected).
 
     ``signal`` is an integer array (T, d) of column indices: the state at time k, coordinate i,
     is column ``signal[k, i]``. ``margin`` is a float or ``margin(leaf_index, abs_time)``.
@@ -861,7 +894,9 @@ def encode(
     nnf = formula.nnf()
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
-    enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin), encoding)
+    if until not in ("chain", "pairs"):
+        raise ValueError(f"until must be 'chain' or 'pairs', got {until!r}")
+    enc = _Encoder(milp, nnf, sig.astype(np.int64), _margin_function(margin), encoding, until)
     roots = {j: enc.z(0, j) for j in starts}
     root_rows = {}
     for j, col in roots.items():
@@ -870,6 +905,113 @@ def encode(
     result = enc.finish(nnf, starts, roots)
     result.root_rows = {j: int(result.rows[r]) for j, r in root_rows.items()}
     return result
+
+
+#: At most this many alternative visit sets per node (:func:`cost_bounds`); beyond, their
+#: intersection stands for them (a subset of every alternative: a lower bound still).
+_MAX_ALTERNATIVES = 32
+#: Visit sets up to this size are ordered exhaustively; larger ones count their dearest leaf.
+_MAX_ORDERED = 6
+
+
+def cost_bounds(
+    milp: MILP, enc: FormulaEncoding, cost_cols, leaf_cost: Callable[[int, int, float], float],
+    walk_cost: Callable[[tuple[int, ...]], float | None] | None = None,
+) -> int:
+    """Rows that bound a nonnegative cost Σ ``cost_cols`` below by what meeting each disjunction
+    of ``enc`` costs; returns how many disjunctions got one.
+
+    ``leaf_cost(leaf, k, r)`` is a lower bound on the cost of every plan in which leaf ``leaf``
+    holds at time ``k`` with margin ``r`` (0 if none is known). Through the formula it gives a
+    lower bound c(n) per encoded node: a conjunction costs the most of its operands, a
+    disjunction the least. With ``walk_cost``, c(n) also counts the walk a node asks for:
+    ``walk_cost(leaves)`` is a lower bound on the cost of a plan in which the leaves hold one
+    after the other in that order (``None`` for a leaf that is not a place to visit, such as a
+    ``notin``), valid for margins >= 0; a node's alternatives are sets of leaves (a conjunction
+    joins its operands' sets, a disjunction lists them) and it costs at least the cheapest
+    alternative's cheapest order. Each disjunction z ≤ Σ z_i gets private copies w_i ≤ z_i,
+    Σ w_i ≥ z and ``C ≥ Σ c(z_i) w_i``, each root ``C ≥ c(root) z``, where one column
+    C <= Σ ``cost_cols`` carries the cost. A plan puts w on one operand that holds, so the rows
+    cut off no plan and keep the optimum (for the margins at this call); in the relaxation,
+    where the big-M rows let every z_i be a fraction and the cost relax to 0, they bound the
+    cost by the cheapest operand's c, and branching raises that bound.
+    """
+    cost_cols = milp._check_cols(cost_cols)
+    if not callable(leaf_cost):
+        raise ValueError("leaf_cost must be a function (leaf, k, margin) -> cost")
+    if walk_cost is not None and not callable(walk_cost):
+        raise ValueError("walk_cost must be a function (leaves in order) -> cost or None")
+
+    def checked(c, what: str) -> float:
+        c = float(c)
+        if not (c >= 0.0 and math.isfinite(c)):
+            raise ValueError(f"{what} = {c}: must be finite and >= 0")
+        return c
+
+    lower: dict[int, float] = {}
+    alts: dict[int, frozenset[frozenset[int]]] = {}
+    visits = {}
+    for (leaf, k), col in enc.leaf_columns.items():
+        r = enc.margins[(leaf, k)]
+        lower[col] = 0.0 if math.isinf(r) else checked(leaf_cost(leaf, k, r), f"leaf_cost({leaf}, {k}, {r})")
+        if walk_cost is not None:
+            if leaf not in visits:
+                visits[leaf] = walk_cost((leaf,)) is not None
+            alts[col] = frozenset([frozenset([leaf] if visits[leaf] else [])])
+    walks: dict[frozenset[int], float] = {}
+
+    def walk(leaves: frozenset[int]) -> float:
+        if leaves not in walks:
+            if not leaves:
+                walks[leaves] = 0.0
+            elif len(leaves) <= _MAX_ORDERED:
+                walks[leaves] = min((checked(walk_cost(order), f"walk_cost({order})")
+                                     for order in itertools.permutations(sorted(leaves))), default=0.0)
+            else:
+                walks[leaves] = max(checked(walk_cost((leaf,)), f"walk_cost(({leaf},))") for leaf in leaves)
+        return walks[leaves]
+
+    nodes = sorted([(z, ops, True) for z, ops in enc.conjunctions] + [(z, ops, False) for z, ops in enc.disjunctions])
+    for z, ops, conj in nodes:   # operands are created before their node
+        c = [lower.get(o, 0.0) for o in ops]
+        lower[z] = max(c) if conj else min(c)
+        if walk_cost is None:
+            continue
+        empty = frozenset([frozenset()])
+        if conj:   # every union of one alternative per operand
+            joined = empty
+            for o in ops:
+                joined = frozenset(x | y for x in joined for y in alts.get(o, empty))
+                if len(joined) > _MAX_ALTERNATIVES:
+                    joined = frozenset([frozenset.intersection(*joined)])
+        else:
+            joined = frozenset().union(*(alts.get(o, empty) for o in ops))
+            if len(joined) > _MAX_ALTERNATIVES:
+                joined = frozenset([frozenset.intersection(*joined)])
+        alts[z] = joined
+        lower[z] = max(lower[z], min(walk(x) for x in joined))
+    total = int(milp.add_vars(1, 0.0, math.inf)[0])          # C <= Σ cost_cols
+    rows, cols, vals = [0] * (cost_cols.size + 1), cost_cols.tolist() + [total], [1.0] * cost_cols.size + [-1.0]
+    r, count, low, high = 1, 0, [0.0], [math.inf]
+    for z in dict.fromkeys(enc.roots.values()):             # C − c(root) z >= 0
+        if lower.get(z, 0.0) > 0.0:
+            rows += [r, r]; cols += [total, int(z)]; vals += [1.0, -lower[z]]; r += 1
+            low.append(0.0); high.append(math.inf)
+    for z, ops in enc.disjunctions:
+        c = [lower.get(o, 0.0) for o in ops]
+        if max(c) <= 0.0:
+            continue
+        count += 1
+        w = milp.add_vars(len(ops), 0.0, 1.0)
+        for wk, o in zip(w, ops):                            # w_k − z_k <= 0
+            rows += [r, r]; cols += [int(wk), int(o)]; vals += [1.0, -1.0]; r += 1
+            low.append(-math.inf); high.append(0.0)
+        rows += [r] * (1 + len(w)); cols += [int(z)] + w.tolist(); vals += [1.0] + [-1.0] * len(w); r += 1
+        low.append(-math.inf); high.append(0.0)              # z − Σ w <= 0
+        rows += [r] * (1 + len(w)); cols += [total] + w.tolist(); vals += [1.0] + [-ck for ck in c]; r += 1
+        low.append(0.0); high.append(math.inf)               # C − Σ c_k w_k >= 0
+    milp.add_rows(np.array(low), np.array(high), (np.array(rows), np.array(cols), np.array(vals)))
+    return count
 
 
 # --------------------------------------------------------------------------------------------

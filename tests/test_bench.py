@@ -116,7 +116,8 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
     assert problems == 8 * 3 and old["milp_solves"] >= problems and new["milp_solves"] == 0
     assert new["same_optimum"] == problems and new["max_objective_diff"] < 1e-6
     planning = res["milp"]["planning"]
-    assert len(planning) == 3 * 2 * 2 and all(r["time_limit_s"] == 0.5 for r in planning)
+    assert len(planning) == 3 * 2 and all(r["time_limit_s"] == 0.5 for r in planning)
+    assert all(r["binaries"] >= 2000 and r["horizon"] >= 25 for r in planning if r["encoding"] == "standard")
     for r in planning:   # the logarithmic disjunction has fewer binaries than the standard one
         other = next(o for o in planning if o["problem"] == r["problem"] and o["encoding"] != r["encoding"])
         assert (r["binaries"] < other["binaries"]) == (r["encoding"] == "log")

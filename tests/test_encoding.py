@@ -16,6 +16,7 @@ from dpmtl_core.encoding import (
     ENCODINGS,
     MILP,
     check_feasible,
+    cost_bounds,
     encode,
     l1_cost,
     quadratic_cost,
@@ -483,9 +484,12 @@ def test_bounds_from_a_box_fix_the_indicators_and_tighten_m():
     assert set(cols.tolist()) >= set(z) and np.all(lo == 0) and np.all(hi == 1)
 
 
-def _known_answer(formula: str, bounds, encoding: str, fixed=None, step=None, regions=None):
+def _known_answer(formula: str, bounds, encoding: str, fixed=None, step=None, regions=None, leaf_cost=None,
+                  relaxed=False, walk_cost=None, until="chain"):
     """min Σ|x| over a signal with the given per-sample bounds (fixed samples, |x[k+1] − x[k]| <=
-    step) subject to ``formula`` at start 0 with margin 0: the result and the signal."""
+    step) subject to ``formula`` at start 0 with margin 0: the result and the signal; with
+    ``leaf_cost`` (and ``walk_cost``), the cost bounds of :func:`cost_bounds` too; ``relaxed``:
+    the LP relaxation; ``until`` as :func:`encode`'s."""
     lo, hi = (np.array(b, dtype=float) for b in bounds)
     milp = MILP()
     x = milp.add_vars(lo.size, lo.ravel(), hi.ravel()).reshape(lo.shape)
@@ -496,9 +500,11 @@ def _known_answer(formula: str, bounds, encoding: str, fixed=None, step=None, re
         r = np.repeat(np.arange(n), 2)
         cols = np.column_stack([x[1:, 0], x[:-1, 0]]).ravel()
         milp.add_rows(-step, step, (r, cols, np.tile([1.0, -1.0], n)))
-    enc = encode(milp, parse(formula, regions or {}, dim=x.shape[1]), x, [0], 0.0, encoding)
-    l1_cost(milp, x.ravel())
-    result = milp.solve(options={"mip_rel_gap": 0.0, "mip_abs_gap": 0.0})
+    enc = encode(milp, parse(formula, regions or {}, dim=x.shape[1]), x, [0], 0.0, encoding, until)
+    t = l1_cost(milp, x.ravel())
+    if leaf_cost is not None:
+        cost_bounds(milp, enc, t, leaf_cost, walk_cost)
+    result = solve(milp.build(options={"mip_rel_gap": 0.0, "mip_abs_gap": 0.0}, relaxed=relaxed))
     return result, result.x[x] if result.has_solution else None, enc
 
 
@@ -527,3 +533,109 @@ def test_known_answers_for_each_encoding(formula, bounds, extra, optimum, binari
     if binaries is not None:
         assert enc.num_binaries == binaries[encoding == "log"]
         assert enc.encoding == encoding
+
+
+#: Known answers with cost bounds (formula, bounds, extra, the cost of each leaf at any time —
+#: Σ|x| >= |x[k]|, so ``x >= 5`` costs 5 —, optimum, LP bound without / with the cost bounds).
+COSTED = [
+    ("x <= -3 | x >= 2", ([[-10.0]], [[10.0]]), {}, (3.0, 2.0), 2.0),
+    ("F[0,4) x >= 5", ([[-10.0]] * 4, [[10.0]] * 4), {}, (5.0,), 5.0),
+    # an until: the right operand costs 2 wherever it is chosen; the optimum 3 needs branching
+    ("(x <= 1) U[0,4) (x >= 2)", ([[-10.0]] * 4, [[10.0]] * 4), {"fixed": {0: 0.0}, "step": 1.0}, (0.0, 2.0), 2.0),
+    # a conjunction under a disjunction costs its dearest operand: 4, not 1
+    ("(x >= 1 & x >= 4) | x <= -6", ([[-10.0]], [[10.0]]), {}, (1.0, 4.0, 6.0), 4.0),
+]
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("formula, bounds, extra, costs, lp_bound", COSTED, ids=[k[0] for k in COSTED])
+def test_cost_bounds_keep_the_optimum_and_raise_the_lp_bound(formula, bounds, extra, costs, lp_bound, encoding):
+    plain = _known_answer(formula, bounds, encoding, **extra)[0]
+    costed = _known_answer(formula, bounds, encoding, leaf_cost=lambda leaf, k, r: costs[leaf], **extra)[0]
+    assert costed.status == plain.status == "optimal"
+    assert costed.objective == pytest.approx(plain.objective, abs=1e-6)   # no plan cut off
+    loose = _known_answer(formula, bounds, encoding, relaxed=True, **extra)[0]
+    tight = _known_answer(formula, bounds, encoding, leaf_cost=lambda leaf, k, r: costs[leaf], relaxed=True,
+                          **extra)[0]
+    assert loose.objective == pytest.approx(0.0, abs=1e-6)                 # big-M alone: no motion
+    assert tight.objective == pytest.approx(lp_bound, abs=1e-6) and tight.objective <= plain.objective + 1e-6
+
+
+def test_cost_bounds_reject_bad_leaf_costs():
+    milp = MILP()
+    x = milp.add_vars(2, -10.0, 10.0)
+    enc = encode(milp, parse("x <= -3 | x >= 2"), x.reshape(2, 1), [0], 0.0)
+    with pytest.raises(ValueError, match="leaf_cost"):
+        cost_bounds(milp, enc, x, lambda leaf, k, r: -1.0)
+    with pytest.raises(ValueError, match="leaf_cost must be a function"):
+        cost_bounds(milp, enc, x, 3.0)
+
+
+def test_walk_costs_count_the_visits_in_order():
+    """Two places at two samples: Σ|x| >= |x(t1)| + |x(t2)| = 2 + 3, where a single leaf's cost
+    bounds it by 3 only."""
+    formula, bounds = "F[0,3) x >= 2 & F[0,3) x <= -3", ([[-10.0]] * 3, [[10.0]] * 3)
+    costs = (2.0, 3.0)
+    calls = []
+
+    def walk(order):
+        calls.append(order)
+        return sum(costs[leaf] for leaf in order)
+
+    for encoding in ENCODINGS:
+        leaf = _known_answer(formula, bounds, encoding, leaf_cost=lambda leaf, k, r: costs[leaf], relaxed=True)[0]
+        walked = _known_answer(formula, bounds, encoding, leaf_cost=lambda leaf, k, r: costs[leaf], relaxed=True,
+                               walk_cost=walk)[0]
+        best = _known_answer(formula, bounds, encoding, leaf_cost=lambda leaf, k, r: costs[leaf], walk_cost=walk)[0]
+        assert leaf.objective == pytest.approx(3.0, abs=1e-6)
+        assert walked.objective == pytest.approx(5.0, abs=1e-6)
+        assert best.status == "optimal" and best.objective == pytest.approx(5.0, abs=1e-6)
+    assert (0, 1) in calls and (1, 0) in calls          # both orders tried
+
+
+def test_walk_costs_skip_leaves_that_are_not_places():
+    """A leaf whose walk cost is None (a notin, say) adds no visit: only the leaf's own cost."""
+    formula, bounds = "F[0,3) x >= 2 & G[0,3) x <= 9", ([[-10.0]] * 3, [[10.0]] * 3)
+    walk = lambda order: None if 1 in order else 2.0 * len(order)
+    tight = _known_answer(formula, bounds, "standard", leaf_cost=lambda leaf, k, r: 0.0, relaxed=True,
+                          walk_cost=walk)[0]
+    assert tight.objective == pytest.approx(2.0, abs=1e-6)
+
+
+#: Untils whose optimum is known, from x(0) = 0 with |x[k+1] − x[k]| <= 1 (Σ|x|).
+UNTILS = [
+    ("(x <= 1) U[0,4) (x >= 2)", 4, 3.0),                             # 0, 0, 1, 2
+    ("(x >= -5) U[1,4) (x >= 2)", 4, 3.0),                            # a window that starts at 1
+    ("(x <= 3) U[0,3) ((x <= 0) U[0,3) (x >= 1))", 5, 1.0),           # nested: 0, 1, …
+    ("F[0,2) ((x >= -1) U[0,3) (x >= 2))", 5, 4.0),                   # 0, 1, 2, 1, 0: until under an eventually
+]
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("formula, samples, optimum", UNTILS, ids=[u[0] for u in UNTILS])
+def test_until_chain_equals_pairs(formula, samples, optimum, encoding):
+    """The chained until (O(b) rows) and one row per option and earlier sample (O(b²)) give the
+    same optimum and the same LP relaxation."""
+    bounds = ([[-10.0]] * samples, [[10.0]] * samples)
+    extra = {"fixed": {0: 0.0}, "step": 1.0}
+    got = {until: (_known_answer(formula, bounds, encoding, until=until, **extra),
+                   _known_answer(formula, bounds, encoding, until=until, relaxed=True, **extra)[0])
+           for until in ("chain", "pairs")}
+    ((chain, _, chain_enc), chain_lp), ((pairs, _, pairs_enc), pairs_lp) = got["chain"], got["pairs"]
+    assert chain.status == pairs.status == "optimal"
+    assert chain.objective == pytest.approx(optimum, abs=1e-5) and pairs.objective == pytest.approx(optimum, abs=1e-5)
+    assert chain_lp.objective == pytest.approx(pairs_lp.objective, abs=1e-6)
+    assert chain_enc.num_binaries == pairs_enc.num_binaries
+
+
+def test_until_chain_has_fewer_rows_for_long_windows():
+    milp = {}
+    for until in ("chain", "pairs"):
+        m = MILP()
+        x = m.add_vars(30, -10.0, 10.0).reshape(30, 1)
+        encode(m, parse("(x <= 1) U[0,30) (x >= 2)"), x, [0], 0.0, until=until)
+        milp[until] = m.num_rows
+    assert milp["pairs"] > 30 * 29 / 2 > 2 * milp["chain"]     # one row per (option, earlier sample)
+    with pytest.raises(ValueError, match="until must be"):
+        m = MILP()
+        encode(m, parse("x <= 1"), m.add_vars(1, -1.0, 1.0).reshape(1, 1), [0], 0.0, until="tree")
