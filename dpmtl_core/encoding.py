@@ -915,7 +915,7 @@ _MAX_ORDERED = 6
 
 
 def cost_bounds(
-    milp: MILP, enc: FormulaEncoding, cost_cols, leaf_cost: Callable[[int, int, float], float],
+    milp: MILP, enc: FormulaEncoding, cost_cols: np.ndarray, leaf_cost: Callable[[int, int, float], float],
     walk_cost: Callable[[tuple[int, ...]], float | None] | None = None,
 ) -> int:
     """Rows that bound a nonnegative cost Σ ``cost_cols`` below by what meeting each disjunction
