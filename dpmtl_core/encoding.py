@@ -910,7 +910,7 @@ def encode(
 #: At most this many alternative visit sets per node (:func:`cost_bounds`); beyond, their
 #: intersection stands for them (a subset of every alternative: a lower bound still).
 _MAX_ALTERNATIVES = 32
-#: Visit sets up to this size are ordered exhaustively; larger ones count their dearest leaf.
+#: Visit sets up to this size are ordered exhaustively; of larger ones, their dearest leaves.
 _MAX_ORDERED = 6
 
 
@@ -927,7 +927,8 @@ def cost_bounds(
     disjunction the least. With ``walk_cost``, c(n) also counts the walk a node asks for:
     ``walk_cost(leaves)`` is a lower bound on the cost of a plan in which the leaves hold one
     after the other in that order (``None`` for a leaf that is not a place to visit, such as a
-    ``notin``), valid for margins >= 0; a node's alternatives are sets of leaves (a conjunction
+    ``notin``; a leaf that costs 0 alone adds no visit), valid for margins >= 0; a node's
+    alternatives are sets of leaves (a conjunction
     joins its operands' sets, a disjunction lists them) and it costs at least the cheapest
     alternative's cheapest order. Each disjunction z ≤ Σ z_i gets private copies w_i ≤ z_i,
     Σ w_i ≥ z and ``C ≥ Σ c(z_i) w_i``, each root ``C ≥ c(root) z``, where one column
@@ -955,8 +956,9 @@ def cost_bounds(
         r = enc.margins[(leaf, k)]
         lower[col] = 0.0 if math.isinf(r) else checked(leaf_cost(leaf, k, r), f"leaf_cost({leaf}, {k}, {r})")
         if walk_cost is not None:
-            if leaf not in visits:
-                visits[leaf] = walk_cost((leaf,)) is not None
+            if leaf not in visits:   # a place the start is in adds no visit (a subset's walk is a bound too)
+                alone = walk_cost((leaf,))
+                visits[leaf] = alone is not None and checked(alone, f"walk_cost(({leaf},))") > 0.0
             alts[col] = frozenset([frozenset([leaf] if visits[leaf] else [])])
     walks: dict[frozenset[int], float] = {}
 
@@ -964,11 +966,10 @@ def cost_bounds(
         if leaves not in walks:
             if not leaves:
                 walks[leaves] = 0.0
-            elif len(leaves) <= _MAX_ORDERED:
-                walks[leaves] = min((checked(walk_cost(order), f"walk_cost({order})")
-                                     for order in itertools.permutations(sorted(leaves))), default=0.0)
-            else:
-                walks[leaves] = max(checked(walk_cost((leaf,)), f"walk_cost(({leaf},))") for leaf in leaves)
+            else:   # the dearest _MAX_ORDERED leaves alone, in their cheapest order
+                kept = sorted(leaves, key=lambda leaf: -walk_cost((leaf,)))[:_MAX_ORDERED]
+                walks[leaves] = min(checked(walk_cost(order), f"walk_cost({order})")
+                                    for order in itertools.permutations(sorted(kept)))
         return walks[leaves]
 
     nodes = sorted([(z, ops, True) for z, ops in enc.conjunctions] + [(z, ops, False) for z, ops in enc.disjunctions])
