@@ -169,7 +169,7 @@ class Sizes:
     # the live view and the MCAP export: (steps over Zenoh, pairs without/with the view, steps exported)
     view: tuple[int, int, int] = (5, 1, 5)
     # the simulator serial and on worker processes: (agents of the grid swarm, rows, steps, workers)
-    pool: tuple[int, int, int, int] = (16, 4, 8, 2)
+    pool: tuple[int, int, int, int] = (8, 2, 8, 2)
 
 
 #: Quick: the 2 × 2 grid is left out (it is the 4-ring).

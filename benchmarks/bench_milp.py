@@ -291,7 +291,7 @@ def planning(time_limit: float, names=None, quick: bool = False) -> list[dict[st
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
     return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0, quick=quick),
-            "steady": steady(10 if quick else 20)}
+            "steady": steady(10, rows=3) if quick else steady(20)}
 
 
 def table(res: dict[str, Any], _grid) -> list[str]:
@@ -325,7 +325,8 @@ def table(res: dict[str, Any], _grid) -> list[str]:
 def main() -> None:
     """Print the section's figures as JSON (``python launch.py bench`` prints them as a table)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 approach steps; 0.5 s per planning solve, cost-bounded model only")
+    ap.add_argument("--quick", action="store_true", help="3 approach steps; 0.5 s per planning solve, cost-bounded model only; "
+                                                         "the steady step of a 3 x 3 grid")
     ap.add_argument("--only", choices=("approach", "planning", "steady"), help="one part only")
     ap.add_argument("--problem", action="append", choices=tuple(PLANNING), help="this planning problem only (repeatable)")
     ap.add_argument("--time-limit", type=float, help="seconds per planning solve (default 60, 0.5 with --quick)")
@@ -339,7 +340,7 @@ def main() -> None:
         limit = args.time_limit or (0.5 if args.quick else 60.0)
         res["planning"] = planning(limit, args.problem, args.quick)
     if args.only in (None, "steady"):
-        res["steady"] = steady(10 if args.quick else 20)
+        res["steady"] = steady(10, rows=3) if args.quick else steady(20)
     print(json.dumps(res, indent=1))
 
 
