@@ -125,8 +125,21 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
                     "3. case_study end to end", "3b. Agent start-up",
                     "4a. The controller against n", "4b. Scale over Zenoh", "5. Certificate tightness",
                     "6. Gossip rounds over Zenoh", "7. A router mesh", "8. The live view and the MCAP export",
-                    "9a. The approach MILP", "9b. Planning problems"):
+                    "9a. The approach MILP", "9b. Planning problems", "3c. The gossip designs above 100 agents",
+                    "4c. Generated grids in the virtual-time simulator", "10. The simulator on worker processes"):
         assert heading in stdout
+    virtual = res["scale_virtual"]   # each size in its own process: an error there is a row without figures
+    assert [r["grid"] for r in virtual] == [f"{r}x{c}" for r, c in bench.QUICK.scale_virtual]
+    for r in virtual:
+        assert "error" not in r, r
+        assert r["records"] == r["n"] * bench.QUICK.scale_virtual_steps and r["rounds"] > 1
+        assert r["memory_mib"]["per_agent_end"] > 0 and r["cpu_ms_per_agent"]["steady_median"] > 0
+    first = res["gossip"]["first_order"]   # the designs above 100 agents against the SDP optimum
+    assert all(0 < g["pairwise_gap_fraction"] <= 1 + 1e-9 and abs(g["matching_gap_fraction"] - 1) < 1e-5
+               for g in first["gaps"])
+    assert first["large"]["n"] == bench.QUICK.gossip_large[0] * bench.QUICK.gossip_large[1] > 100
+    pool = res["pool"]
+    assert pool["records_identical"] and pool["events_identical"] and pool["messages_identical"]
     mesh = res["mesh"]   # the same swarm over one router and over meshed routers
     assert (mesh["n"], mesh["routers"], mesh["steps"]) == bench.QUICK.mesh and mesh["records_identical"]
     assert mesh["one_router"]["wall_per_step_ms"] > 0 and mesh["mesh"]["wall_per_step_ms"] > 0
