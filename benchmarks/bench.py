@@ -129,6 +129,7 @@ import numpy as np
 from agents.launcher import agent_command
 from agents.supervise import Children, Signals, StdoutToStderr
 from benchmarks import baseline_cvxpy, bench_milp, bench_pool, bench_scale
+from benchmarks.bench_scale import proc_status
 from benchmarks.bench_gossip import first_order_lines
 from dpmtl_core.controller import STRATEGIES
 from dpmtl_core.metrics import spread
@@ -440,20 +441,6 @@ def controller_vs_n(sizes: Sizes) -> list[dict[str, Any]]:
 
 # ------------------------------------------------------------------------------- over Zenoh
 
-def _proc_status(pid: int) -> dict[str, float]:
-    """VmHWM and VmRSS of a process in MiB (empty once it is gone)."""
-    out = {}
-    try:
-        with open(f"/proc/{pid}/status", encoding="ascii", errors="replace") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key in ("VmHWM", "VmRSS"):
-                    out[key] = float(value.split()[0]) / 1024.0   # kB -> MiB
-    except OSError:
-        pass
-    return out
-
-
 class _MemorySampler(threading.Thread):
     """Samples VmHWM/VmRSS of the agent processes until stopped (the peak survives only while the
     process lives, so it is read often)."""
@@ -472,7 +459,7 @@ class _MemorySampler(threading.Thread):
 
     def sample(self) -> None:
         for agent, pid in list(self.pids.items()):
-            st = _proc_status(pid)
+            st = proc_status(pid)
             if "VmHWM" in st:
                 self.peak[agent] = max(self.peak.get(agent, 0.0), st["VmHWM"])
             if "VmRSS" in st:

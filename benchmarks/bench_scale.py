@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -40,13 +41,18 @@ STEPS = 16
 APPROACH, STEADY = 4, 8
 
 
-def _rss_mib() -> float:
-    """This process's resident set now (MiB)."""
-    with open("/proc/self/status", encoding="ascii") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+def proc_status(pid: int) -> dict[str, float]:
+    """VmHWM and VmRSS of a process in MiB (empty once it is gone)."""
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmHWM", "VmRSS"):
+                    out[key] = float(value.split()[0]) / 1024.0   # kB -> MiB
+    except OSError:
+        pass
+    return out
 
 
 def one(rows: int, cols: int, steps: int) -> dict[str, Any]:
@@ -61,24 +67,24 @@ def one(rows: int, cols: int, steps: int) -> dict[str, Any]:
     t1 = time.perf_counter()
     setup = Setup.of(sc)
     t2 = time.perf_counter()
-    base = _rss_mib()
+    base = proc_status(os.getpid())["VmRSS"]
     marks: dict[str, float] = {}
     cpu: list[float] = []
     solve: list[float] = []
 
     def on_ready() -> None:
         marks["cores"] = time.perf_counter()
-        marks["rss_cores"] = _rss_mib()
+        marks["rss_cores"] = proc_status(os.getpid())["VmRSS"]
         cpu.append(time.process_time())
 
     def on_step(t: int, records: list) -> None:
         cpu.append(time.process_time())
         solve.append(statistics.median(r.solve_ms for r in records))
         if t == STEADY:
-            marks["rss_steady"] = _rss_mib()
+            marks["rss_steady"] = proc_status(os.getpid())["VmRSS"]
 
     run = freesim.simulate_free(sc, setup=setup, on_step=on_step, on_ready=on_ready)
-    rss_end = _rss_mib()
+    rss_end = proc_status(os.getpid())["VmRSS"]
     per_agent = [(b - a) / n * 1e3 for a, b in zip(cpu, cpu[1:])]           # ms of CPU per agent, by step
     shared = sum(v.nbytes for _, v in controller._SHARED.values()) / 2**20
     return {

@@ -357,6 +357,6 @@ def test_check_finite_and_stats():
 
 @pytest.mark.core
 def test_proc_status_reads_this_process():
-    st = bench._proc_status(os.getpid())
+    st = bench.proc_status(os.getpid())
     assert st["VmHWM"] >= st["VmRSS"] * 0.5 > 1.0
-    assert bench._proc_status(2 ** 22 + 12345) == {}
+    assert bench.proc_status(2 ** 22 + 12345) == {}
