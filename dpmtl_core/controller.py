@@ -149,11 +149,20 @@ class Plan:
     robustness: float        # robustness of φ_i on the planned states at j = 0
     objective: float
     solve_ms: float
-    all_inputs: np.ndarray   # (n, 2H, d) every agent's planned inputs (0 for the unplanned)
+    planned: np.ndarray      # (n,) bool: the agents whose inputs the model plans (the controller's, shared)
+    planned_inputs: np.ndarray   # (planned agents, 2H, d) their planned inputs, in agent order
     milp_solves: int         # MILP solves this step (the rest were LP relaxations)
     problem: StepProblem | None   # what was solved (None: nothing, see Controller.missed)
     attempt: int             # the index of the attempt in problem.attempts that gave the plan (−1: none)
     explanation: "feasibility.Infeasibility | None" = None   # why an infeasible step had no plan
+
+    @property
+    def all_inputs(self) -> np.ndarray:
+        """(n, 2H, d) every agent's planned inputs, 0 for the unplanned: built when asked, so a
+        plan of the own-row model keeps its own inputs only, not n rows of zeros."""
+        out = np.zeros((self.planned.size,) + self.planned_inputs.shape[1:])
+        out[self.planned] = self.planned_inputs
+        return out
 
 
 def reach_bounds(start: Any, a: Any, b: Any, u_max: Any, steps: int) -> np.ndarray:
@@ -349,10 +358,16 @@ class Controller:
         # |ζ̂[k+1]| ≤ |ζ̂[k]| + max_l |ŝ_l[k+1] − ŝ_l[k]|.
         S0 = sc.bound
         starts = np.where(np.arange(n) == self.i, S0, 2 * S0)
-        self.bs = reach_bounds(starts, self.a, self.b, self.umax, K)
         step = np.max(error_bound.displacement_bound(self.a, self.b, self.umax, starts, K), axis=0)
         self.bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
         self.planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
+        # The agents whose ŝ and ζ̂ rows are columns of the model (all, or the own one): the
+        # controller keeps their bounds and reachable-set radii only, so an own-row model keeps
+        # O(K) of them, not O(n K), beside the run's shared data (docs/design.md D13).
+        self._kept: slice | list[int] = slice(None) if sc.others == "cooperative" else [self.i]
+        self.bs = reach_bounds(starts[self._kept], self.a[self._kept], self.b[self._kept],
+                               self.umax[self._kept], K)        # (kept agents, K+1)
+        self._others_s0 = 2 * S0                                 # |ŝ_l[0]| for l ≠ i
         self._reach_maps()
         U, own_s, own_z = self._plant(m)     # U: (planned agents, K, d) input columns
         self._inputs = U
@@ -513,10 +528,12 @@ class Controller:
         """Precompute the step's reachable box (:meth:`_reach_box`): the unforced trajectory is
         linear in the initial values, ŝ_l[k] = a_l^k ŝ_l[0] and ζ̂[k] = V^k ζ̂[0] + G[k] ŝ[0] with
         G[k]_ml = Σ_{q=1..k} (V^{k−q})_ml (a_l^q − a_l^{q−1}); the radius that the planned inputs
-        add is the sum of their impulse responses' magnitudes times u_max (Rs, Rz: (n, K+1))."""
+        add is the sum of their impulse responses' magnitudes times u_max (Rs, Rz: (kept agents,
+        K+1))."""
         n, K, lag = self.sc.n, self.K, self.lag
         Vp = _v_powers(self.V, K)
-        powers = self.a[None, :] ** np.arange(K + 1)[:, None]            # (K+1, n): a_l^k
+        powers = _shared(("powers", id(self.V), K, self.a.tobytes()), self.V,
+                         lambda: self.a[None, :] ** np.arange(K + 1)[:, None])    # (K+1, n): a_l^k
         G = _shared(("G", id(self.V), K, lag, self.a.tobytes()), self.V, lambda: _unforced_gain(Vp, powers, lag))
         Vp = Vp[:K + 1]
         # The plant is time-invariant, so u_l[j]'s response is u_l[0]'s delayed by j, and the
@@ -536,22 +553,23 @@ class Controller:
             Rs[l] += self.umax[l] * np.cumsum(np.abs(sh))
             Rz += self.umax[l] * np.cumsum(np.abs(z), axis=0).T
         self._unforced = (powers, Vp, G)
-        self._radius = (Rs, Rz)
+        self._radius = (Rs[self._kept], Rz[self._kept])
 
-    def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray, rows: Any = slice(None)):
-        """Per-step column bounds (lo_s, hi_s, lo_z, hi_z), each (r, K+1, d) for the agents
-        ``rows`` (default all n): the unforced trajectory from this step's initial values ± the
-        radius the planned inputs can add, within the model's global bounds (so every big-M
-        stays valid: bounds only tighten). A model that holds one agent's rows asks for that
-        row only, which costs O(K n d) instead of O(K n² d)."""
-        sh = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1]).astype(float)
+    def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray):
+        """Per-step column bounds (lo_s, hi_s, lo_z, hi_z), each (r, K+1, d) for the r agents
+        whose rows the model holds (all n, or the own one): the unforced trajectory from this
+        step's initial values ± the radius the planned inputs can add, within the model's
+        global bounds (so every big-M stays valid: bounds only tighten). For the own row alone
+        this costs O(K n d) instead of O(K n² d)."""
+        sh = np.clip(s_hat, -self._others_s0, self._others_s0).astype(float)
         sh[self.i] = s
         z = np.clip(zeta_hat, -self.bz[0], self.bz[0]).astype(float)
         powers, Vp, G = self._unforced
+        rows = self._kept
         cs = powers.T[rows, :, None] * sh[rows, None, :]                            # (r, K+1, d)
         cz = np.einsum("knm,md->nkd", Vp[:, rows], z) + np.einsum("knm,md->nkd", G[:, rows], sh)
-        Rs, Rz = (R[rows] for R in self._radius)
-        gs, gz = self.bs[rows, :, None], self.bz[None, :, None]
+        Rs, Rz = self._radius
+        gs, gz = self.bs[:, :, None], self.bz[None, :, None]
         return (np.maximum(cs - Rs[:, :, None], -gs), np.minimum(cs + Rs[:, :, None], gs),
                 np.maximum(cz - Rz[:, :, None], -gz), np.minimum(cz + Rz[:, :, None], gz))
 
@@ -647,7 +665,7 @@ class Controller:
         problem = self.problem(t, s, s_hat, zeta_hat)
         plan = self.solve(problem)
         P = self.H - 1
-        self.history = (self.history + [(problem.s, problem.zeta_hat[self.i])])[-max(P, 1):]
+        self.history = (self.history + [(problem.s, problem.zeta_hat[self.i].copy())])[-max(P, 1):]
         return plan
 
     def checkpoint(self) -> tuple:
@@ -670,14 +688,18 @@ class Controller:
         inputs = np.zeros((K, d)) if self.previous is None else np.vstack([self.previous[1:], np.zeros((1, d))])
         self.previous, self._previous_x = inputs, None
         self.history = (self.history + [(s, np.asarray(zeta_i, dtype=float))])[-max(self.H - 1, 1):]
-        all_inputs = np.zeros((self.sc.n, K, d))
-        all_inputs[self.i] = inputs
         states = self._rollout(s, inputs)
         robustness = float(self.me.formula.robustness_trace(states[:self.me.formula.horizon])[0])
         return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=np.full((K + 1, d), np.nan),
                     status="missed", fallback=reason, certified=False, confidence=0.0, robustness=robustness,
-                    objective=math.nan, solve_ms=0.0, all_inputs=all_inputs, milp_solves=0, problem=None,
-                    attempt=-1)
+                    objective=math.nan, solve_ms=0.0, planned=self.planned,
+                    planned_inputs=self._own_only(inputs), milp_solves=0, problem=None, attempt=-1)
+
+    def _own_only(self, inputs: np.ndarray) -> np.ndarray:
+        """The planned agents' inputs when only the own are known: ``inputs`` and zeros."""
+        out = np.zeros((int(np.count_nonzero(self.planned)),) + inputs.shape)
+        out[int(np.count_nonzero(self.planned[:self.i]))] = inputs
+        return out
 
     def solve(self, problem: StepProblem) -> Plan:
         """Solve ``problem`` in the model (its attempts in order) and return the :class:`Plan`;
@@ -710,12 +732,10 @@ class Controller:
         solve_ms = (time.perf_counter() - t0) * 1e3
         certifiable = attempt.certifiable
 
-        n_agents = self.sc.n
-        all_inputs = np.zeros((n_agents, K, d))
         if result.has_solution:
             x = result.x
-            all_inputs[self.planned] = x[self._inputs]
-            inputs = all_inputs[self.i]
+            planned_inputs = x[self._inputs]
+            inputs = planned_inputs[int(np.count_nonzero(self.planned[:self.i]))]
             states = x[self._own_s]
             centroid = x[self._own_z]
             fallback = None if result.status == "optimal" else f"HiGHS {result.status}: incumbent used"
@@ -729,7 +749,7 @@ class Controller:
             else:
                 inputs = np.zeros((K, d))
                 fallback = f"HiGHS {result.status}: safe default u = 0"
-            all_inputs[self.i] = inputs
+            planned_inputs = self._own_only(inputs)
             states = self._rollout(s, inputs)
             centroid = np.full((K + 1, d), np.nan)
             objective = math.nan
@@ -745,7 +765,7 @@ class Controller:
         return Plan(u=inputs[0].copy(), inputs=inputs, states=states, centroid=centroid,
                     status=status, fallback=fallback, certified=bool(certifiable and result.has_solution),
                     confidence=confidence, robustness=robustness, objective=objective, solve_ms=solve_ms,
-                    all_inputs=all_inputs, milp_solves=solves, problem=problem,
+                    planned=self.planned, planned_inputs=planned_inputs, milp_solves=solves, problem=problem,
                     attempt=index, explanation=explanation)
 
     def _solve_rounds(self) -> tuple[encoding.SolveResult, int]:
@@ -982,9 +1002,9 @@ class OwnController(Controller):
     """
 
     def _plant(self, m: encoding.MILP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n, K, d, i, a, b = self.sc.n, self.K, self.sc.dim, self.i, self.a, self.b
+        K, d, i, a, b = self.K, self.sc.dim, self.i, self.a, self.b
         U = m.add_vars(K * d, -self.umax[i], self.umax[i]).reshape(K, d)
-        S = m.add_vars((K + 1) * d, -np.repeat(self.bs[i], d), np.repeat(self.bs[i], d)).reshape(K + 1, d)
+        S = m.add_vars((K + 1) * d, -np.repeat(self.bs[0], d), np.repeat(self.bs[0], d)).reshape(K + 1, d)
         Z = m.add_vars((K + 1) * d, -np.repeat(self.bz, d), np.repeat(self.bz, d)).reshape(K + 1, d)
         rows, cols, vals = [], [], []
         r = 0
@@ -1007,21 +1027,21 @@ class OwnController(Controller):
                     coef[mm - 1] += p[k - mm + lag]
                 rows += [r] * (k + 2); cols += [Z[k, c]] + list(S[: k + 1, c]); vals += [1.0] + list(coef); r += 1
         self._zero_rows = m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
-        # The rows' constants are linear in the data: (V^k ζ̂[0])_i + G[k] ŝ[0], where
-        # G[k, l] = Σ_{m=1..k} (V^{k−m})_il (a_l^m − a_l^{m−1}) for l ≠ i (0 for the own column).
-        powers = a[None, :] ** np.arange(K + 1)[:, None]                       # (K+1, n)
-        gain = (powers[1:] - powers[:-1]) * (np.arange(n) != i)                # (K, n), m = 1..K
-        G = np.array([sum(Vp[k - mm + lag, i] * gain[mm - 1] for mm in range(1, k + 1)) for k in range(1, K + 1)])
-        self._zero_maps = (Vp[1:K + 1, i], G)                                       # two (K, n) matrices
+        # The rows' constants are linear in the data: (V^k ζ̂[0])_i + Σ_{l≠i} G[k]_il ŝ_l[0], with
+        # G[k]_il = Σ_{m=1..k} (V^{k−m+lag})_il (a_l^m − a_l^{m−1}) the run's shared unforced gain
+        # (:meth:`_reach_maps`): both maps are row i of shared arrays, views that cost no memory.
+        G = self._unforced[2]
+        self._zero_maps = (Vp[1:K + 1, i], G[1:K + 1, i])                          # two (K, n) views
         return U[None], S, Z
 
     def _set_initial(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray) -> None:
         """Fix s[0] and ζ̂_i[0], bound the later ones by this step's reachable box, and set the
         affine map's constants."""
         h, i = self.highs, self.i
-        shat0 = np.clip(s_hat, -self.bs[:, :1], self.bs[:, :1])
+        shat0 = np.clip(s_hat, -self._others_s0, self._others_s0)
+        shat0[i] = 0.0                      # the own state enters through the rows' coefficients
         zeta0 = np.clip(zeta_hat, -self.bz[0], self.bz[0])
-        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat, [i])   # k = 0: the values themselves
+        lo_s, hi_s, lo_z, hi_z = self._reach_box(s, s_hat, zeta_hat)   # k = 0: the values themselves
         cols = np.concatenate([self._own_s.ravel(), self._own_z.ravel()]).astype(np.int32)
         self._set_cols(cols, np.concatenate([lo_s[0].ravel(), lo_z[0].ravel()]),
                        np.concatenate([hi_s[0].ravel(), hi_z[0].ravel()]))

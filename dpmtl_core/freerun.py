@@ -480,7 +480,8 @@ class FreeCore(AgentBase):
         states = self.spec.a ** np.arange(K + 1.0)[:, None] * self.s[None, :]
         plan = Plan(u=np.zeros(d), inputs=inputs, states=states, centroid=np.full((K + 1, d), np.nan),
                     status="trivial", fallback=None, certified=True, confidence=1.0, robustness=math.inf,
-                    objective=0.0, solve_ms=0.0, all_inputs=np.zeros((self.sc.n, K, d)), milp_solves=0,
+                    objective=0.0, solve_ms=0.0, planned=np.zeros(self.sc.n, bool),
+                    planned_inputs=np.zeros((0, K, d)), milp_solves=0,
                     problem=None, attempt=-1)
         self._trivial_cache = (key, plan)
         return plan

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dpmtl_core import encoding, scenario, sim, swarm
+from dpmtl_core import controller, encoding, scenario, sim, swarm
 from dpmtl_core.setup import Setup
 from dpmtl_core.controller import Controller, make_controller, reach_bounds
 
@@ -266,19 +266,68 @@ def test_reach_box_holds_every_trajectory_and_is_attained():
         n, K, d = sc.n, c.K, sc.dim
         s, s_hat, zeta = rng.uniform(-5, 5, d), rng.uniform(-5, 5, (n, d)), rng.uniform(-5, 5, (n, d))
         lo_s, hi_s, lo_z, hi_z = c._reach_box(s, s_hat, zeta)
+        rows = np.arange(n)[c._kept]             # the agents whose rows the model holds
+        assert len(rows) == (n if sc.others == "cooperative" else 1) and c.i in rows
+        assert lo_s.shape == hi_s.shape == lo_z.shape == (len(rows), K + 1, d)
         a, b, umax = c.a[:, None], c.b[:, None], c.umax[:, None] * c.planned[:, None]
         for trial in range(101):
             sign = np.ones((n, K, d)) if trial == 0 else rng.choice([-1.0, 1.0], size=(n, K, d))
             x, z = s_hat.copy(), zeta.copy()
             x[c.i] = s
             for k in range(K + 1):
-                assert np.all(lo_s[:, k] - 1e-9 <= x) and np.all(x <= hi_s[:, k] + 1e-9), (name, k)
-                assert np.all(lo_z[:, k] - 1e-9 <= z) and np.all(z <= hi_z[:, k] + 1e-9), (name, k)
+                assert np.all(lo_s[:, k] - 1e-9 <= x[rows]) and np.all(x[rows] <= hi_s[:, k] + 1e-9), (name, k)
+                assert np.all(lo_z[:, k] - 1e-9 <= z[rows]) and np.all(z[rows] <= hi_z[:, k] + 1e-9), (name, k)
                 if trial == 0:
-                    np.testing.assert_allclose(x[c.planned], hi_s[c.planned, k], atol=1e-9)
+                    planned = c.planned[rows]
+                    np.testing.assert_allclose(x[rows][planned], hi_s[planned, k], atol=1e-9)
                 if k < K:
                     nxt = a * x + b * sign[:, k] * umax
                     z, x = c.V @ z + nxt - x, nxt
+
+
+def _own_bytes(c: Controller) -> int:
+    """Bytes of the arrays a controller holds (after a step) that are its own: not the run's
+    shared public data (V, its powers, the unforced gains) nor views of it, nor the scenario."""
+    shared = {id(v) for _, v in controller._SHARED.values()} | {id(c.V)}
+    roots, seen = {}, set()
+
+    def walk(o, depth: int) -> None:
+        if id(o) in seen or depth > 5 or isinstance(o, (str, bytes, int, float)) or type(o).__module__.startswith("highspy"):
+            return
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            while isinstance(o.base, np.ndarray):
+                o = o.base
+            if id(o) not in shared:
+                roots[id(o)] = o.nbytes
+            return
+        items = (o.values() if isinstance(o, dict) else o if isinstance(o, (list, tuple))
+                 else vars(o).values() if hasattr(o, "__dict__") else ())
+        for v in items:
+            walk(v, depth + 1)
+
+    walk({k: v for k, v in vars(c).items() if k not in ("sc", "me", "phi", "phi_s")}, 0)
+    return sum(roots.values())
+
+
+def test_an_own_row_controller_keeps_only_the_others_parameters():
+    """An own-row ("zero") controller keeps, of each other agent, its public parameters a, b,
+    u_max and whether it is planned (25 bytes); its reachable-set bounds and radii, the affine
+    map's rows and its plans' inputs are the own row or views of the run's shared data. Measured
+    as the growth of its own arrays from a 16- to a 64-agent ring (each after one step); the
+    (n, 2H+1) bounds and radii and (n, 2H, d) plan inputs kept before were about 970 bytes."""
+    held = {}
+    for n in (16, 64):
+        sc = swarm.swarm(n, "ring", steps=10)
+        setup = Setup.of(sc)
+        c = make_controller(sc, 1, setup.step_V, setup.rho)
+        s = np.array([a.initial for a in sc.agents])
+        plan = c.make_step(0, s[0], s, s)
+        assert plan.planned_inputs.shape == (1, c.K, sc.dim) and plan.all_inputs.shape == (n, c.K, sc.dim)
+        np.testing.assert_array_equal(plan.all_inputs[0], plan.inputs)
+        assert not plan.all_inputs[1:].any()
+        held[n] = _own_bytes(c)
+    assert (held[64] - held[16]) / 48 <= 32, held
 
 
 @pytest.mark.parametrize("strategy", ["lp-first", "baseline"])
