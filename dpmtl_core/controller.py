@@ -361,6 +361,8 @@ class Controller:
         step = np.max(error_bound.displacement_bound(self.a, self.b, self.umax, starts, K), axis=0)
         self.bz = 2 * S0 + np.concatenate([[0.0], np.cumsum(step)])
         self.planned = np.ones(n, bool) if sc.others == "cooperative" else np.arange(n) == self.i
+        self.planned.setflags(write=False)       # every plan refers to it (Plan.planned)
+        self._own_at = int(np.count_nonzero(self.planned[:self.i]))   # the own among the planned
         # The agents whose ŝ and ζ̂ rows are columns of the model (all, or the own one): the
         # controller keeps their bounds and reachable-set radii only, so an own-row model keeps
         # O(K) of them, not O(n K), beside the run's shared data (docs/design.md D13).
@@ -435,8 +437,7 @@ class Controller:
                 faces[leaf] = node.region.halfplanes()
         leaf_of = {col: key for key, col in enc.leaf_columns.items()}
         rows, cols, vals, entries, r = [], [], [], [], 0
-        own = list(np.flatnonzero(self.planned)).index(self.i)
-        own_w = self._cuts.w.reshape(-1, K, d)[own].ravel()
+        own_w = self._cuts.w.reshape(-1, K, d)[self._own_at].ravel()
         for z, operands in enc.disjunctions:
             keys = [leaf_of.get(c) for c in operands]
             if any(key is None or key[0] not in faces for key in keys):
@@ -484,12 +485,11 @@ class Controller:
             slot = {leaf: n for n, (leaf, *_rest) in enumerate(per_leaf)}
             where = np.array([slot[leaf] for leaf in leaves], dtype=np.int64)
             inside = (ks > 0) & (ks <= K)
-            own = list(np.flatnonzero(self.planned)).index(self.i)
             self._cost_consts = (k_all, a ** k_all, gain, np.maximum(k_all, 1), per_leaf, where, inside,
-                                 np.where(inside, ks, 0), own)
-        k_all, a_pow, gain, steps, per_leaf, where, inside, k_at, own = self._cost_consts
+                                 np.where(inside, ks, 0))
+        k_all, a_pow, gain, steps, per_leaf, where, inside, k_at = self._cost_consts
         free = a_pow[:, None] * s[None, :]                                         # (K+1, d)
-        present = self._cuts.present.reshape(-1, K * d, self._cuts.g.size)[own]
+        present = self._cuts.present.reshape(-1, K * d, self._cuts.g.size)[self._own_at]
         common = self._cuts.g[present.all(axis=0)]         # the cuts every own scalar has
         gap = float(np.max(np.diff(common)))
         # the tangent-cut cost of |v|, the largest of the common cuts (a lower bound on every scalar's)
@@ -698,7 +698,7 @@ class Controller:
     def _own_only(self, inputs: np.ndarray) -> np.ndarray:
         """The planned agents' inputs when only the own are known: ``inputs`` and zeros."""
         out = np.zeros((int(np.count_nonzero(self.planned)),) + inputs.shape)
-        out[int(np.count_nonzero(self.planned[:self.i]))] = inputs
+        out[self._own_at] = inputs
         return out
 
     def solve(self, problem: StepProblem) -> Plan:
@@ -735,7 +735,7 @@ class Controller:
         if result.has_solution:
             x = result.x
             planned_inputs = x[self._inputs]
-            inputs = planned_inputs[int(np.count_nonzero(self.planned[:self.i]))]
+            inputs = planned_inputs[self._own_at]
             states = x[self._own_s]
             centroid = x[self._own_z]
             fallback = None if result.status == "optimal" else f"HiGHS {result.status}: incumbent used"
