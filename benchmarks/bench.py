@@ -173,12 +173,14 @@ class Sizes:
     pool: tuple[int, int, int, int] = (8, 2, 8, 2)
 
 
-#: Quick: the 2 × 2 grid is left out (it is the 4-ring).
+#: Quick: every section on its smallest cases (the suite runs it; the full bench has the rest):
+#: scale over Zenoh on the cooperative 4-ring and the own-row 2 × 4 grid, tightness on the case
+#: study and the generated 8-ring, gossip rounds at R = 1 and 16.
 QUICK = Sizes(case_steps=5, replay_steps=3, baseline_t=(0,), sweep_n=(4, 8), sweep_timeout_s=90.0,
-              scale=(("ring", 4, None), ("ring", 8, None), ("grid", 8, 2)),
+              scale=(("ring", 4, None), ("grid", 8, 2)),
               scale_steps=3, run_timeout_s=180.0, launch_steps=3, startup_repeats=1, gossip_grid=(3, 3),
-              gossip_repeats=1, gossip_large=(10, 11), scale_virtual=((3, 3),), scale_virtual_steps=10, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1), ("grid32", 2, 1, 1)),
-              mesh=(4, 2, 2))
+              gossip_repeats=1, gossip_large=(10, 11), scale_virtual=((3, 3),), scale_virtual_steps=10, tightness=(("case_study", 6, 2, 2), ("ring8", 4, 2, 1)),
+              rounds=(1, 16), mesh=(4, 2, 2))
 FULL = Sizes(case_steps=500, replay_steps=30, baseline_t=(0, 1, 2, 5, 10, 20), sweep_n=(4, 8, 16, 32),
              sweep_timeout_s=600.0,
              scale=(("ring", 4, None), ("ring", 8, None), ("ring", 16, None), ("ring", 32, None),
