@@ -67,24 +67,27 @@ def one(rows: int, cols: int, steps: int) -> dict[str, Any]:
     t1 = time.perf_counter()
     setup = Setup.of(sc)
     t2 = time.perf_counter()
-    base = proc_status(os.getpid())["VmRSS"]
+    def rss() -> float:
+        return proc_status(os.getpid())["VmRSS"]
+
+    base = rss()
     marks: dict[str, float] = {}
     cpu: list[float] = []
     solve: list[float] = []
 
     def on_ready() -> None:
         marks["cores"] = time.perf_counter()
-        marks["rss_cores"] = proc_status(os.getpid())["VmRSS"]
+        marks["rss_cores"] = rss()
         cpu.append(time.process_time())
 
     def on_step(t: int, records: list) -> None:
         cpu.append(time.process_time())
         solve.append(statistics.median(r.solve_ms for r in records))
         if t == STEADY:
-            marks["rss_steady"] = proc_status(os.getpid())["VmRSS"]
+            marks["rss_steady"] = rss()
 
     run = freesim.simulate_free(sc, setup=setup, on_step=on_step, on_ready=on_ready)
-    rss_end = proc_status(os.getpid())["VmRSS"]
+    rss_end = rss()
     per_agent = [(b - a) / n * 1e3 for a, b in zip(cpu, cpu[1:])]           # ms of CPU per agent, by step
     shared = sum(v.nbytes for _, v in controller._SHARED.values()) / 2**20
     return {
