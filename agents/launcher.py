@@ -664,7 +664,7 @@ class _ZenohRun:
     secure: Any = None  # the run's logins (agents.security.SecureRun) with --secure
     rec: Any = None
     progress: Progress | None = None
-    failures: dict[int, int] = field(default_factory=dict)  # agent -> its non-zero exit status
+    exits: dict[int, int] = field(default_factory=dict)   # agent -> its exit status, once ended
     started_agents: bool = False
     start_at: float | None = None   # --clock wall: when step 0 is due (time.time())
     view: Any = None   # --foxglove: the live view the recorder shows every step and event
@@ -868,13 +868,20 @@ class _ZenohRun:
             self._note_exits(tell_recorder=True)
         self.children.wait(GRACE_S)  # after its end event an agent only closes its session
         self._note_exits(tell_recorder=False)
+        # An agent that exited with status 0 had published its end event: under load the recorder
+        # may have counted it gone before that came. Wait for it, at most a lease from here.
+        self.rec.wait_for_ends(i for i, status in self.exits.items() if status == 0)
 
     def _note_exits(self, tell_recorder: bool) -> None:
         for i, status in self.children.exited().items():
+            self.exits[i] = status
             if tell_recorder:
                 self.rec.agent_exited(i, status)
-            if status != 0:
-                self.failures[i] = status
+
+    @property
+    def failures(self) -> dict[int, int]:
+        """Agent -> its non-zero exit status."""
+        return {i: status for i, status in self.exits.items() if status != 0}
 
     def close(self) -> tuple[dict[str, Any] | None, str | None]:
         """Stop the agents, close the recorder and the router, remove the logins; returns the

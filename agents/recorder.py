@@ -31,7 +31,11 @@ counted in arrival times: an agent is gone once something arrived ``grace_s`` af
 deletion (or the queue is empty by then), so a backlog in the recorder's queue, such as a flood of
 malformed messages, cannot make it miss records that came in time.
 A step is complete when every agent that is not gone (or finished before that step) sent its
-record for it.
+record for it. Under load the grace can still be too short: a token's deletion can arrive ahead
+of the data queued before it, and an agent that rejected a flood has queued hundreds of events.
+So the launcher, once the recorder is done, waits up to a lease more for the ``end`` event of
+every agent whose process exited with status 0 (:meth:`Recorder.wait_for_ends`): records
+that come late are recorded all the same.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +108,7 @@ class Recorder:
         self._fsync = fsync
         self._inbox: queue.Queue[tuple[float, tuple[Any, ...]]] = queue.Queue()
         self._lock = threading.Lock()
+        self._ended = threading.Condition(self._lock)   # notified when an end event is stored
         self._done = threading.Event()
         self._records: dict[tuple[int, int], StepRecord] = {}
         self._events: list[Event] = []
@@ -160,6 +165,23 @@ class Recorder:
     def wait(self, timeout: float | None = None) -> bool:
         """Block until every agent finished or is gone (True), or ``timeout`` seconds (False)."""
         return self._done.wait(timeout)
+
+    def wait_for_ends(self, agents: Iterable[int], timeout: float | None = None) -> bool:
+        """Block until the ``end`` event of every agent in ``agents`` is recorded (True), or
+        ``timeout`` seconds (False; default one lease, the longest a link may hold what was handed
+        to it before it counts as broken). For agents whose process exited with status 0: each published
+        its records and then its end event before closing, on one key and so in order, and the
+        grace may have counted it gone while they were still on the way (a backlog in the router
+        under load). Its end arriving means every record it sent has arrived."""
+        wanted = set(agents)
+        deadline = time.monotonic() + (self._lease_s if timeout is None else timeout)
+        with self._ended:
+            while not wanted <= self._ends.keys():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._ended.wait(left)
+            return True
 
     def agent_exited(self, agent: int, status: int | None = None) -> None:
         """Tell the recorder that agent ``agent``'s process ended (e.g. from the launcher): unless its
@@ -336,6 +358,7 @@ class Recorder:
             if item.kind == "end":
                 self._ends[item.agent] = dict(item.detail)
                 self._gone_due.pop(item.agent, None)
+                self._ended.notify_all()
         self._writer.append_event(item)
         if item.kind in ("neighbour_lost", "barrier_timeout", "gossip_failed", "fallback"):
             log.info("recorder of run %s: %s of agent %d at step %d: %s", self.run_id, item.kind,

@@ -428,3 +428,39 @@ def test_bad_run_options_stop_the_launcher_before_anything_starts(tmp_path, args
                           text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert proc.returncode == 2 and words in proc.stderr, proc.stderr
     assert "pid" not in proc.stderr and not out.exists() and proc.stdout == ""
+
+
+@pytest.mark.zenoh
+def test_the_end_of_an_agent_counted_gone_too_early_is_still_recorded(router, tmp_path):
+    """Under load an agent's last records and end event can reach the recorder after its token's
+    deletion and the grace (they queue in the router behind its other messages, and Zenoh sends
+    declarations ahead of data). The launcher waits for the end of every agent whose process
+    exited with status 0 (``Recorder.wait_for_ends``): here the grace is 0, the token goes first,
+    and the record and end come after the recorder counted the agent gone and the run done."""
+    from dpmtl_core import sim
+
+    sc = scenario.load("case_study").with_run(steps=1)
+    record = next(r for r in sim.simulate(sc).records if r.agent == 1)
+    run_id = "late-end"
+    rec = Recorder(sc, run_id, router, tmp_path / run_id, grace_s=0.0).start()
+    agent = zenoh.open(zenoh_io.client_config(router))
+    try:
+        truth = agent.declare_publisher(P.truth_key(run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        token = agent.liveliness().declare_token(P.alive_key(run_id, 1))
+        while 1 not in rec.alive:
+            assert rec.wait(0.05) is False
+        for i in (2, 3, 4):
+            rec.agent_exited(i, EXIT_FAILED)   # never started: gone at once
+        assert rec.wait_for_ends([1], timeout=0.0) is False
+        token.undeclare()
+        assert rec.wait(RUN_TIMEOUT_S), "the recorder did not count agent 1 gone"
+        assert rec.summary()["recorder"]["agents_gone"] == [1, 2, 3, 4] and not rec.records
+        truth.put(P.encode(record))
+        truth.put(P.encode(Event("end", 1, record.t, {"published": 1, "gossip": 0, "rejected": 0})))
+        assert rec.wait_for_ends([1], timeout=RUN_TIMEOUT_S), rec.summary()["recorder"]
+    finally:
+        agent.close()
+        summary = rec.close()
+    assert [(r.t, r.agent) for r in rec.records] == [(0, 1)]
+    assert rec.records[0].comparable() == record.comparable()
+    assert summary["recorder"]["agents_finished"] == [1] and summary["recorder"]["agents_gone"] == [2, 3, 4]
