@@ -58,7 +58,9 @@ LOSS_GRACE_S = 0.25
 #: Longest reason text put into a ``bad_message`` event or an error reply (reasons may quote received data).
 MAX_REASON = 300
 #: Modules a step does not need; the ``start`` event lists those the process had imported.
-HEAVY_MODULES = ("cvxpy", "scipy.signal", "scipy.stats", "scipy.optimize", "matplotlib")
+#: (scipy: half a second of every agent's start; only a swarm whose consensus product is sparse
+#: needs scipy.sparse, and imports it when its core is built.)
+HEAVY_MODULES = ("cvxpy", "scipy", "matplotlib")
 
 
 # -- the inbox's events ------------------------------------------------------------------------

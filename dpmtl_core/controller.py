@@ -81,7 +81,6 @@ from dataclasses import dataclass
 
 import highspy
 import numpy as np
-import scipy.sparse as sp
 
 from dpmtl_core import certificate, encoding, error_bound, feasibility, mtl
 from dpmtl_core.scenario import Scenario
@@ -455,7 +454,7 @@ class Controller:
         upper = np.zeros(r)
         cost_rows = sorted({e[0] for e in entries})
         lower[cost_rows], upper[cost_rows] = 0.0, math.inf
-        base = m.add_rows(lower, upper, sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        base = m.add_rows(lower, upper, (rows, cols, vals))
         e = np.array(entries, dtype=np.int64)
         # per entry: (model row, copy column, leaf, plan step k); the coefficient −c_k goes in later
         self._cost_bound = (base[e[:, 0]].astype(np.int32), e[:, 1].astype(np.int32), e[:, 2], e[:, 3],
@@ -974,7 +973,7 @@ class CooperativeController(Controller):
                     # ζ̂_l[k+1] − Σ_m V_lm ζ̂_m[k] − ŝ_l[k+1] + ŝ_l[k] = 0
                     rows += [r] * (3 + len(sel)); cols += [Z[l, k + 1, c], SH[l, k + 1, c], SH[l, k, c]]
                     cols += list(Z[sel, k, c]); vals += [1.0, -1.0, 1.0] + list(-self.V[l, sel]); r += 1
-        m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        m.add_rows(np.zeros(r), np.zeros(r), (rows, cols, vals))
         self._SH, self._Z = SH, Z
         return U, SH[self.i], Z[self.i]
 
@@ -1012,7 +1011,7 @@ class OwnController(Controller):
             for c in range(d):   # s[k+1] − a_i s[k] − b_i u[k] = 0
                 rows += [r, r, r]; cols += [S[k + 1, c], S[k, c], U[k, c]]
                 vals += [1.0, -a[i], -b[i]]; r += 1
-        m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        m.add_rows(np.zeros(r), np.zeros(r), (rows, cols, vals))
         # V^j for j = 0..K+1; p[j] = (V^j)_ii; increments pass V ``lag`` more times
         lag = self.lag
         Vp = _v_powers(self.V, K)
@@ -1026,7 +1025,7 @@ class OwnController(Controller):
                     coef[mm] -= p[k - mm + lag]
                     coef[mm - 1] += p[k - mm + lag]
                 rows += [r] * (k + 2); cols += [Z[k, c]] + list(S[: k + 1, c]); vals += [1.0] + list(coef); r += 1
-        self._zero_rows = m.add_rows(np.zeros(r), np.zeros(r), sp.csr_matrix((vals, (rows, cols)), shape=(r, m.num_cols)))
+        self._zero_rows = m.add_rows(np.zeros(r), np.zeros(r), (rows, cols, vals))
         # The rows' constants are linear in the data: (V^k ζ̂[0])_i + Σ_{l≠i} G[k]_il ŝ_l[0], with
         # G[k]_il = Σ_{m=1..k} (V^{k−m+lag})_il (a_l^m − a_l^{m−1}) the run's shared unforced gain
         # (:meth:`_reach_maps`): both maps are row i of shared arrays, views that cost no memory.

@@ -98,7 +98,6 @@ from typing import Union
 
 import highspy
 import numpy as np
-import scipy.sparse as sp
 
 from .mtl import (
     Always,
@@ -239,8 +238,8 @@ class MILP:
         far (it may have fewer columns) or COO triplets ``(rows, cols, values)`` with rows
         numbered from 0; ``lower``/``upper`` are scalars or one entry per row (with triplets and
         scalar bounds, the rows are 0 … max(rows)). Returns the row indices."""
-        if sp.issparse(A):
-            coo = sp.coo_array(A)
+        if hasattr(A, "tocoo"):   # a scipy.sparse matrix (duck-typed: the agents never import scipy)
+            coo = A.tocoo()
             m = coo.shape[0]
             if coo.shape[1] > self.num_cols:
                 raise ValueError(f"A has {coo.shape[1]} columns but the model has {self.num_cols}")
@@ -279,14 +278,31 @@ class MILP:
             raise ValueError(f"column indices must be integers in [0, {self.num_cols})")
         return cols.astype(np.int64).ravel()
 
-    def matrix(self) -> sp.csc_array:
-        """The constraint matrix (duplicate entries summed)."""
+    def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The constraint matrix in compressed columns, as HiGHS takes it: (start, index, value),
+        each column's rows in increasing order and duplicate entries summed (scipy's canonical CSC,
+        computed with numpy so that building a model needs no scipy)."""
         if self._entries:
             r, c, v = (np.concatenate(p) for p in zip(*self._entries))
         else:
             r = c = np.zeros(0, np.int64)
             v = np.zeros(0)
-        return sp.csc_array((v, (r, c)), shape=(self.num_rows, self.num_cols))
+        order = np.lexsort((r, c))
+        r, c, v = r[order], c[order], v[order]
+        if r.size:
+            first = np.flatnonzero(np.concatenate([[True], (r[1:] != r[:-1]) | (c[1:] != c[:-1])]))
+            if first.size < r.size:
+                r, c, v = r[first], c[first], np.add.reduceat(v, first)
+        start = np.zeros(self.num_cols + 1, np.int64)
+        np.cumsum(np.bincount(c, minlength=self.num_cols), out=start[1:])
+        return start, r, v
+
+    def matrix(self) -> "scipy.sparse.csc_array":  # noqa: F821 (scipy is imported here only)
+        """The constraint matrix as a scipy.sparse CSC array (duplicate entries summed)."""
+        import scipy.sparse as sp
+
+        start, index, value = self.columns()
+        return sp.csc_array((value, index, start), shape=(self.num_rows, self.num_cols))
 
     def build(
         self, time_limit: float | None = None, options: Mapping[str, object] | None = None,
@@ -295,16 +311,16 @@ class MILP:
         """A ``highspy.Highs`` holding this model, passed in one ``passModel`` call; with
         ``relaxed``, its LP relaxation (every column continuous, integer columns keep their
         bounds)."""
-        A = self.matrix()
+        start, index, value = self.columns()
         lp = highspy.HighsLp()
         lp.num_col_, lp.num_row_ = self.num_cols, self.num_rows
         lp.col_cost_ = self._cost
         lp.col_lower_, lp.col_upper_ = self._lb, self._ub
         lp.row_lower_, lp.row_upper_ = self._row_lower, self._row_upper
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = A.indptr.astype(np.int32)
-        lp.a_matrix_.index_ = A.indices.astype(np.int32)
-        lp.a_matrix_.value_ = A.data
+        lp.a_matrix_.start_ = start.astype(np.int32)
+        lp.a_matrix_.index_ = index.astype(np.int32)
+        lp.a_matrix_.value_ = value
         if self._integer.any() and not relaxed:
             kinds = (highspy.HighsVarType.kContinuous, highspy.HighsVarType.kInteger)
             lp.integrality_ = [kinds[int(flag)] for flag in self._integer]

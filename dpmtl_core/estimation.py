@@ -52,7 +52,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from dpmtl_core import privacy
@@ -417,7 +416,12 @@ class ConsensusCopy:
         # gossip round: neighbours only), it is taken over the nonzeros (the same sum but for the
         # order of its terms, so below that size the numbers stay those of the dense product)
         sparse = n > _SPARSE_FROM and np.count_nonzero(v) <= _SPARSE_DENSITY * n * n
-        self._product = sp.csr_array(self._V).__matmul__ if sparse else self._V.__matmul__
+        if sparse:
+            import scipy.sparse as sp   # here: an agent of a small swarm never imports scipy
+
+            self._product = sp.csr_array(self._V).__matmul__
+        else:
+            self._product = self._V.__matmul__
         self._s_hat = _rows("s_hat0", s0, n, d)
         self._zeta = np.broadcast_to(self._s_hat.mean(axis=0), (n, d)).copy()
         self._zeta[agent] = finite_vector("own_z0", own_z0, d)

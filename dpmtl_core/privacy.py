@@ -24,9 +24,9 @@ import math
 from dataclasses import dataclass
 from typing import Any
 from numbers import Integral, Real
+from statistics import NormalDist
 
 import numpy as np
-from scipy.special import erfcx, log_ndtr, ndtri
 
 from dpmtl_core.seeding import generator
 
@@ -59,6 +59,8 @@ def _log_bw_delta(x: float, epsilon: float) -> float:
     δ = ½ e^{−a²/2} [erfcx(−a/√2) − erfcx(−b/√2)]: no overflow, and the cancellation is confined
     to two O(1/|a|) numbers.
     """
+    from scipy.special import erfcx, log_ndtr  # here: only the analytic mechanism needs them
+
     a = 1.0 / (2.0 * x) - epsilon * x
     b = a - 1.0 / x
     if a < 0:
@@ -80,7 +82,7 @@ def balle_wang_delta(sigma: float, epsilon: float, sensitivity: float) -> float:
 
 def _classic_kappa(epsilon: float, delta: float) -> float:
     """κ(ε, δ) = (K + sqrt(K² + 2ε)) / (2ε), K = Q⁻¹(δ) (Le Ny–Pappas)."""
-    k = float(-ndtri(delta))  # scipy.stats.norm.isf(δ) exactly, without importing scipy.stats
+    k = -NormalDist().inv_cdf(delta)   # Q⁻¹(δ) within 1e-15 relative (tested), and no scipy import
     return (k + math.sqrt(k * k + 2.0 * epsilon)) / (2.0 * epsilon)
 
 

@@ -228,15 +228,14 @@ def test_other_bad_input(call, message):
         call()
 
 
-def test_the_classic_constant_is_norm_isf_exactly():
-    """Q⁻¹(δ) is computed as −ndtri(δ) (scipy.stats costs an agent a second to import): the same
-    float as scipy.stats.norm.isf(δ), so σ and every record are unchanged."""
-    from dpmtl_core.privacy import _classic_kappa
-
-    for delta in (1e-300, 1e-12, 1e-5, 0.01, 0.05, 0.1, 0.25, 0.4999):
-        for eps in (0.1, LOG(3), LOG(6), 5.0):
-            k = float(norm.isf(delta))
-            assert _classic_kappa(eps, delta) == (k + math.sqrt(k * k + 2.0 * eps)) / (2.0 * eps)
+def test_the_classic_constant_takes_the_normal_quantile_of_scipy_to_1e_15():
+    """K = Q⁻¹(δ) comes from the standard library (an agent imports no scipy): over δ from 1e-300
+    to just below ½ it is scipy's norm.isf(δ) within 1e-15 relative, and so is κ."""
+    deltas = np.concatenate([np.logspace(-300, -1, 600), np.linspace(0.1, 0.4999, 400)])
+    for delta in deltas:
+        k = norm.isf(delta)
+        kappa = (k + math.sqrt(k * k + 2.0)) / 2.0
+        assert privacy._classic_kappa(1.0, float(delta)) == pytest.approx(kappa, rel=1e-15, abs=0), delta
 
 
 # --- the privacy report of a run -----------------------------------------------------------------

@@ -225,7 +225,7 @@ def test_every_agent_runs_with_the_launchers_setup_bit_for_bit(case_net, case_se
 
 @pytest.mark.slow
 def test_an_agent_process_imports_nothing_a_step_does_not_need(case_net):
-    """Handed its setup, an agent never imports cvxpy, scipy.signal, scipy.stats, scipy.optimize
+    """Handed its setup, an agent of the case study never imports cvxpy, scipy (any part of it)
     or matplotlib: each start event lists those of HEAVY_MODULES the process had imported when
     it was ready for step 0."""
     starts = [e.detail for e in read_run(case_net.run_dir).events if e.kind == "start"]
