@@ -4,6 +4,7 @@ The hosts file is checked before anything starts (core). Two routers on two loop
 the case study with the in-process records (zenoh). In network namespaces, three hosts with a
 router each run a swarm of 48 agents with the in-process records, and when one host's router is
 killed mid-run its agents are reported lost, the others finish, and the run exits 3 (netns).
+The complete run and the one that loses a host are two runs, each against the in-process run.
 Waiting is on the processes' output, never on sleeps.
 """
 
@@ -260,6 +261,35 @@ class _Mesh:
                     pass
 
 
+#: The complete netns run's steps: the swarm's first plans (where its solves are costliest) and
+#: a few steps on; every one of them is compared with the in-process run.
+COMPLETE_STEPS = 4
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.netns
+def test_three_routers_give_the_in_process_records_of_48_agents(lan, swarm_files, tmp_path):
+    """Hosts a, b, c with a router each run the 48-agent swarm to its end, every edge of the
+    ring between two hosts (outputs and gossip cross the routers): every host exits 0, the run
+    is complete, and its records are the in-process run's for the seed, record for record."""
+    sc, where = swarm_files[0], swarm_files[3]
+    mesh = _Mesh(lan, swarm_files, COMPLETE_STEPS, tmp_path)
+    try:
+        _, run_dir = mesh.start()
+        status = mesh.coordinator.finish()
+        codes = {h: p.wait(timeout=120) for h, p in mesh.members.items()}
+    finally:
+        mesh.close()
+    assert status == 0, mesh.coordinator.text[-4000:]
+    assert codes == {"b": 0, "c": 0}
+    local = sim.simulate(sc, steps=COMPLETE_STEPS).records
+    assert len(local) == SWARM_N * COMPLETE_STEPS
+    assert comparable(run_dir) == _comparable(local)
+    summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+    assert summary["hosts"] == where and summary["complete"] and not summary["lost_agents"]
+
+
 #: The netns run: its steps, and after how many recorded steps host c's router is killed. Once
 #: the agents are past their first solves a step of all 48 takes a fraction of a second, and
 #: agents run ahead of the recorder's last complete step (each at most one step ahead of its
@@ -275,7 +305,8 @@ def test_three_routers_run_48_agents_and_the_run_survives_losing_one(lan, swarm_
     hosts. Until host c's launcher (its router) is killed, once steps 0 and 1 are recorded, the
     records are the in-process run's, record for record (outputs and gossip crossed the routers).
     Then a and b go on to the end without c's agents, which their neighbours report lost, and the
-    run exits 3 (incomplete). One run for both: 48 processes start in about 15-30 s on two cores."""
+    run exits 3 (incomplete). The records up to the kill and the survival after it are checked in
+    one run: 48 processes start in about 10-30 s on two cores."""
     sc, where = swarm_files[0], swarm_files[3]
     mesh = _Mesh(lan, swarm_files, MESH_STEPS, tmp_path)
     try:
