@@ -34,8 +34,8 @@ A step is complete when every agent that is not gone (or finished before that st
 record for it. Under load the grace can still be too short: a token's deletion can arrive ahead
 of the data queued before it, and an agent that rejected a flood has queued hundreds of events.
 So the launcher, once the recorder is done, waits up to a lease more for the ``end`` event of
-every agent whose process exited with status 0 (:meth:`Recorder.wait_for_ends`): records
-that come late are recorded all the same.
+every agent whose process exited with status 0, and of every agent on another host (whose exit it
+cannot see) (:meth:`Recorder.wait_for_ends`): records that come late are recorded all the same.
 """
 
 from __future__ import annotations
