@@ -49,6 +49,8 @@ from __future__ import annotations
 
 import copy
 import functools
+import hashlib
+import json
 import math
 import re
 import tomllib
@@ -377,6 +379,17 @@ class Scenario:
     def resolved(self) -> dict[str, Any]:
         """The scenario as a plain mapping (the file's layout) with every default filled in."""
         return _resolved(self)
+
+    def __hash__(self) -> int:
+        """Equal scenarios hash alike, so a scenario can key a dict or a cache: 8 bytes of the
+        SHA-256 of its resolved mapping as canonical JSON, computed once (the same in every
+        process, so a scenario that was pickled with it keeps a valid hash)."""
+        return self._hash
+
+    @functools.cached_property
+    def _hash(self) -> int:
+        text = json.dumps(self.resolved(), sort_keys=True, default=repr).encode()
+        return int.from_bytes(hashlib.sha256(text).digest()[:8], "little", signed=True)
 
     def with_values(self, changes: Mapping[str, Any]) -> "Scenario":
         """The scenario with dotted keys set (as in the file: ``{"privacy.mechanism":

@@ -137,6 +137,19 @@ def test_with_run_returns_a_validated_copy_and_leaves_the_original():
     assert s.with_run() == s
 
 
+def test_equal_scenarios_hash_alike_and_key_one_dict_entry():
+    """A scenario is hashable: equal ones (loaded twice, or rebuilt by with_run) hash alike and
+    key one dict entry, and the others here do not collide; a pickled scenario keeps its hash."""
+    import pickle
+
+    s = load("case_study")
+    assert hash(s) == hash(load("case_study")) == hash(s.with_run())
+    cache = {s: 1, load("case_study"): 2, s.with_run(steps=200): 3, swarm(8, "ring"): 4, swarm(8, "ring"): 5}
+    assert cache == {s: 2, s.with_run(steps=200): 3, swarm(8, "ring"): 5}
+    assert len({hash(k) for k in cache}) == 3
+    assert hash(pickle.loads(pickle.dumps(s))) == hash(s)
+
+
 def test_with_run_allows_a_smoke_run_shorter_than_the_horizon():
     short = load("case_study").with_run(steps=3)
     assert short.steps == 3 and short.horizon == 15
