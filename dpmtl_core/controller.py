@@ -696,7 +696,7 @@ class Controller:
 
     def _own_only(self, inputs: np.ndarray) -> np.ndarray:
         """The planned agents' inputs when only the own are known: ``inputs`` and zeros."""
-        out = np.zeros((int(np.count_nonzero(self.planned)),) + inputs.shape)
+        out = np.zeros(self._inputs.shape[:1] + inputs.shape)     # (planned agents, K, d)
         out[self._own_at] = inputs
         return out
 
