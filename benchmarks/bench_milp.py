@@ -3,16 +3,18 @@
     python -m benchmarks.bench_milp [--quick] [--only approach|planning|steady] [--problem NAME]...
                                     [--time-limit S]                      (figures as JSON)
 
-1. ``approach``: the generated swarm ``swarm(8, "grid", rows=2)`` in process for its first
-   ``approach_steps`` steps (the approach: the agents have not reached their goals, and the old
-   model needs a MILP every step), every agent's recorded step problems solved by three fresh
-   controllers one after the other on each step (same steps, same load): the old model (big-M
-   from the environment bound, ``bounds = "environment"``), and the new one (big-M and the
-   indicators from this step's reachable set, and the cost bounds; ``bounds = "reach"``) with
-   the standard and the logarithmic disjunction, and the new model with the MILP updated at
-   every change (the path before the twin held them). Per path: step ms (``Controller.solve``,
-   the in-place updates included; wall and CPU) median / p95 / max over every agent and step, MILP solves, and
-   the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
+1. ``approach``: a generated grid swarm (``swarm(64, "grid", rows=8)``; ``--quick`` the 3 × 3
+   grid; ``--grid RxC``) in process for its first steps (4; ``--quick`` 3: the approach, the
+   agents have not reached their goals, and the old model needs a MILP every step), every
+   agent's recorded step problems solved by fresh controllers, one per path, one after the
+   other on each step (same steps, same load): the old model (big-M from the environment bound,
+   ``bounds = "environment"``, fractional steps to HiGHS' MILP solver), and the new one (big-M
+   and the indicators from this step's reachable set, and the cost bounds; ``bounds =
+   "reach"``) with fractional steps branched on the relaxation (:mod:`dpmtl_core.branching`)
+   or given to HiGHS' MILP solver (the path before), with the logarithmic disjunction, and with
+   the MILP updated at every change (the path before the twin held them). Per path: step ms
+   (``Controller.solve``, the in-place updates included; wall and CPU) median / p95 / max over
+   every agent and step, MILP solves, and the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
    tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may differ by it).
 2. ``planning``: three open-loop planning problems with thousands of binaries in the standard
    encoding (a 2-D single integrator, |u_d| <= 1, Σ|u|, the formula at every start of a few,
@@ -58,25 +60,28 @@ from dpmtl_core.freesim import simulate_free
 from dpmtl_core.setup import Setup
 from dpmtl_core.swarm import swarm
 
-#: The approach paths: (name, big-M bounds, encoding).
-PATHS = (("old: environment M, standard", "environment", "standard"),
-         ("reach M + cost bounds, standard", "reach", "standard"),
-         ("reach M + cost bounds, log", "reach", "log"),
-         ("reach M, standard, MILP updated eagerly", "reach", "standard"))
-
-#: The approach path whose MILP twin gets every change at once (the path before).
-_EAGER = PATHS[3][0]
+#: The approach paths: (name, big-M bounds, encoding, the parts of the path before it uses:
+#: "highs", a fractional step goes to HiGHS' MILP solver instead of the branching on the
+#: relaxation; "eager", the MILP twin gets every change as it comes).
+PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard", ("highs",)),
+         ("reach M + cost bounds, standard", "reach", "standard", ()),
+         ("reach M + cost bounds, standard, HiGHS' MILP", "reach", "standard", ("highs",)),
+         ("reach M + cost bounds, log", "reach", "log", ()),
+         ("reach M, standard, MILP updated eagerly", "reach", "standard", ("eager",)))
 
 
 @contextlib.contextmanager
-def _old_paths(old: bool):
-    """The estimator and the MILP twin as before (``old``) or as now, for the block."""
-    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy
-    freerun.FreeEstimator.reuse_filters = controller._Twin.lazy = not old
+def _old_paths(parts: tuple[str, ...]):
+    """The parts named as before, the rest as now, for the block: those of :data:`PATHS`, and
+    "estimator", the free-running estimator re-runs its whole window every step."""
+    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, controller.Controller.branch
+    freerun.FreeEstimator.reuse_filters = "estimator" not in parts
+    controller._Twin.lazy = "eager" not in parts
+    controller.Controller.branch = "highs" not in parts
     try:
         yield
     finally:
-        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy = saved
+        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, controller.Controller.branch = saved
 
 
 def _with_encoding(sc, kind: str):
@@ -87,27 +92,28 @@ def _with_encoding(sc, kind: str):
     return from_mapping(raw, sc.source, short_run_ok=True)
 
 
-def approach(steps: int) -> dict[str, Any]:
-    """Section ``approach`` (module docstring)."""
-    sc = swarm(8, "grid", rows=2)
+def approach(steps: int, rows: int = 2, cols: int = 4) -> dict[str, Any]:
+    """Section ``approach`` (module docstring) on a ``rows`` × ``cols`` grid swarm."""
+    sc = swarm(rows * cols, "grid", rows=rows)
     problems: dict[int, list[Any]] = {}
     sim.simulate(sc, steps=steps, on_core=lambda core: problems.setdefault(core.id, []).append(core.plan.problem))
     setup = Setup.of(sc)
-    times = {name: [] for name, _, _ in PATHS}
-    cpu = {name: [] for name, _, _ in PATHS}
-    milp = {name: 0 for name, _, _ in PATHS}
-    worst = {name: 0.0 for name, _, _ in PATHS}
-    same = {name: 0 for name, _, _ in PATHS}
+    times = {name: [] for name, *_ in PATHS}
+    cpu = {name: [] for name, *_ in PATHS}
+    milp = {name: 0 for name, *_ in PATHS}
+    worst = {name: 0.0 for name, *_ in PATHS}
+    same = {name: 0 for name, *_ in PATHS}
     h = 2 * sc.agents[0].u_max / (sc.cost_grid - 1)
     tol = 2 * sc.horizon * sc.dim * h * h / 4
     count = 0
     for agent, probs in sorted(problems.items()):
         ctrls = {name: make_controller(_with_encoding(sc, kind), agent, setup.step_V, setup.rho, bounds=bounds)
-                 for name, bounds, kind in PATHS}
+                 for name, bounds, kind, _ in PATHS}
+        parts = {name: old for name, _, _, old in PATHS}
         for problem in probs:
             got = {}
             for name, c in ctrls.items():
-                with _old_paths(name == _EAGER):
+                with _old_paths(parts[name]):
                     t0, c0 = time.perf_counter(), time.process_time()
                     got[name] = c.solve(problem)
                     times[name].append((time.perf_counter() - t0) * 1e3)
@@ -127,8 +133,8 @@ def approach(steps: int) -> dict[str, Any]:
               "milp_solves": milp[name], "max_objective_diff": worst[name], "same_optimum": same[name],
               "speedup_median": old / float(np.median(times[name])),
               "cpu_speedup_median": float(np.median(cpu[PATHS[0][0]])) / float(np.median(cpu[name]))}
-             for name, bounds, kind in PATHS]
-    return {"scenario": "swarm(8, grid 2x4)", "steps": steps, "agents": sc.n, "problems": count,
+             for name, bounds, kind, _ in PATHS]
+    return {"scenario": f"swarm({sc.n}, grid {rows}x{cols})", "steps": steps, "agents": sc.n, "problems": count,
             "tolerance": tol, "paths": paths}
 
 
@@ -136,7 +142,7 @@ def steady(steps: int, rows: int = 8, first: int = 8) -> dict[str, Any]:
     """Section ``steady`` (module docstring): CPU per agent per step from step ``first`` on."""
     sc = swarm(rows * rows, "grid", rows=rows, steps=steps)
     out, records = [], {}
-    for name, old in (("before: window re-run, MILP updated eagerly", True), ("now", False)):
+    for name, old in (("before: window re-run, MILP updated eagerly", ("estimator", "eager")), ("now", ())):
         marks: dict[int, float] = {}
         with _old_paths(old):
             marks[-1] = time.process_time()
@@ -290,7 +296,7 @@ def planning(time_limit: float, names=None, quick: bool = False) -> list[dict[st
 
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
-    return {"approach": approach(3 if quick else 7), "planning": planning(0.5 if quick else 60.0, quick=quick),
+    return {"approach": approach(3, 3, 3) if quick else approach(4, 8, 8), "planning": planning(0.5 if quick else 60.0, quick=quick),
             "steady": steady(10, rows=3) if quick else steady(20)}
 
 
@@ -327,6 +333,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 approach steps; 0.5 s per planning solve, cost-bounded model only; "
                                                          "the steady step of a 3 x 3 grid")
+    ap.add_argument("--grid", help="the approach's grid swarm, ROWSxCOLS (default 8x8; 3x3 with --quick)")
     ap.add_argument("--only", choices=("approach", "planning", "steady"), help="one part only")
     ap.add_argument("--problem", action="append", choices=tuple(PLANNING), help="this planning problem only (repeatable)")
     ap.add_argument("--time-limit", type=float, help="seconds per planning solve (default 60, 0.5 with --quick)")
@@ -335,7 +342,11 @@ def main() -> None:
         ap.error(f"--time-limit must be positive, got {args.time_limit}")
     res = {}
     if args.only in (None, "approach"):
-        res["approach"] = approach(3 if args.quick else 7)
+        grid = args.grid or ("3x3" if args.quick else "8x8")
+        rows, _, cols = grid.partition("x")
+        if not (rows.isdigit() and cols.isdigit() and int(rows) * int(cols) >= 2):
+            ap.error(f"--grid must be ROWSxCOLS with at least two agents, got {grid!r}")
+        res["approach"] = approach(3 if args.quick else 4, int(rows), int(cols))
     if args.only in (None, "planning"):
         limit = args.time_limit or (0.5 if args.quick else 60.0)
         res["planning"] = planning(limit, args.problem, args.quick)

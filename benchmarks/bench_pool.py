@@ -7,7 +7,11 @@ the same run on a :class:`agents.pool.Pool` of ``workers`` worker processes (``-
 start-up of the workers included. Per path: wall and CPU seconds (the pool's: its workers' and
 this process's, and each worker's: the busiest one bounds the pool's wall on idle cores); the ratio serial / pool of the walls; whether the records (every field but the
 solve time), the events and the message counts are equal; and the pool's supersteps (the
-``deliver`` phases) per step, what routing the messages that cross blocks costs. The load
+``deliver`` phases) per step, what routing the messages that cross blocks costs. Before both,
+the serial run of the path before the controller branched on its relaxation
+(``Controller.branch = False``, HiGHS' MILP solver for fractional steps): its wall beside the
+serial and the pool's (records differ from it where a step's tied optima resolve otherwise,
+docs/design.md D14). The load
 average before and after says how much of the cores the two runs had: on a busy machine the
 pool's CPU seconds stay those of the serial run, and its wall gains only what idle cores give.
 
@@ -25,6 +29,7 @@ from typing import Any
 
 from agents.pool import Pool
 from agents.supervise import StdoutToStderr
+from benchmarks import bench_milp
 from dpmtl_core import sim
 from dpmtl_core.setup import Setup
 from dpmtl_core.swarm import swarm
@@ -51,6 +56,10 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
     load0 = list(os.getloadavg())
     with StdoutToStderr():
         start, cpu = time.perf_counter(), time.process_time()
+        with bench_milp._old_paths(("highs",)):
+            sim.simulate(sc, setup=setup)
+        before_s, before_cpu = time.perf_counter() - start, time.process_time() - cpu
+        start, cpu = time.perf_counter(), time.process_time()
         serial = sim.simulate(sc, setup=setup)
         serial_s, serial_cpu = time.perf_counter() - start, time.process_time() - cpu
         children = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -72,6 +81,7 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
     exact = lambda rs: [json.dumps(r.comparable(), sort_keys=True) for r in rs]   # noqa: E731 - floats by repr
     same = exact(serial.records) == exact(records)
     return {"n": n, "rows": rows, "steps": steps, "rounds": sc.rounds, "workers": len(pool.shards),
+            "before_s": before_s, "before_cpu_s": before_cpu, "before_over_pool": before_s / pool_s,
             "serial_s": serial_s, "pool_s": pool_s, "pool_startup_s": ready_s, "ratio": serial_s / pool_s,
             "serial_cpu_s": serial_cpu, "pool_cpu_s": pool_cpu, "worker_cpu_s": workers_cpu, "load_avg": [load0[0], os.getloadavg()[0]],
             "supersteps_per_step": supersteps / steps, "records_identical": same,
@@ -85,6 +95,9 @@ def lines(res: dict[str, Any]) -> list[str]:
             f"rounds a step), {res['steps']} steps in process: serial {res['serial_s']:.1f} s, on {res['workers']} "
             f"worker processes {res['pool_s']:.1f} s (start-up {res['pool_startup_s']:.1f} s), "
             f"serial / workers {res['ratio']:.2f}",
+            f"the path before (fractional steps to HiGHS' MILP solver), serial: {res['before_s']:.1f} s "
+            f"(CPU {res['before_cpu_s']:.1f} s); before / this serial {res['before_s'] / res['serial_s']:.2f}, "
+            f"before / workers {res['before_over_pool']:.2f}",
             f"CPU s: serial {res['serial_cpu_s']:.1f}, pool {res['pool_cpu_s']:.1f} (per worker "
             f"{', '.join(f'{c:.1f}' for c in res['worker_cpu_s'])}); load {res['load_avg'][0]:.1f} -> "
             f"{res['load_avg'][1]:.1f}",

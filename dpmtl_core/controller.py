@@ -56,10 +56,11 @@ How a step is solved (``strategy``):
   infeasible so is the MILP. When it is fractional, a few integral guesses (the indicators'
   truth values on its signal or on the shifted previous plan's, rounded-up binaries; see
   ``_by_guesses``) are tried as LPs with those binaries fixed: one that is integral at the
-  relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, from the cheapest
-  integral point the guesses found (or the previous plan's binaries shifted by one step) as
-  MIP start. After the steps that reach the goal, a step costs a few LP pivots instead of a
-  MILP solve.
+  relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, by branch and bound
+  on the relaxation (:mod:`dpmtl_core.branching`, from the cheapest integral point the guesses
+  found), and past its node limit by HiGHS' MILP solver (from that point, or the previous plan's
+  binaries shifted by one step, as MIP start). After the steps that reach the goal, a step
+  costs a few LP pivots instead of a MILP solve.
 * ``"baseline"``: every round is a MILP solved from scratch (the strategy before ``"lp-first"``,
   kept for the bench's side-by-side figures).
 
@@ -82,7 +83,7 @@ from dataclasses import dataclass
 import highspy
 import numpy as np
 
-from dpmtl_core import certificate, encoding, error_bound, feasibility, mtl
+from dpmtl_core import branching, certificate, encoding, error_bound, feasibility, mtl
 from dpmtl_core.scenario import Scenario
 
 #: How a step is solved (module docstring).
@@ -92,9 +93,8 @@ STRATEGIES = ("lp-first", "baseline")
 #: the environment bound's reachable set, taken once at build (the model before, kept for the bench).
 BIG_M_BOUNDS = ("reach", "environment")
 
-#: A relaxation's binary counts as integral within this distance of 0 or 1 (simplex vertices
-#: are exactly 0 or 1; this only absorbs round-off).
-_INTEGRALITY_TOL = 1e-9
+#: A relaxation's binary counts as integral within this distance of 0 or 1.
+_INTEGRALITY_TOL = branching.INTEGRALITY_TOL
 
 #: HiGHS options of the ``"lp-first"`` MILP. These models are small (tens of binaries) with
 #: weak big-M relaxations, and the sub-MIP and feasibility-jump heuristics cost more than the
@@ -302,6 +302,10 @@ class Controller:
     values enter the model (:meth:`_set_initial`).
     """
 
+    #: Solve a fractional step by branching on the relaxation (:mod:`dpmtl_core.branching`);
+    #: False: by HiGHS' MILP solver (the path before, kept for the bench's side-by-side figures).
+    branch = True
+
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
                  strategy: str = "lp-first", exact: bool = False, bounds: str = "reach") -> None:
         """``V`` = E[W] (n×n); ``rho`` (T, d): the error bound ρ_d[t] for every absolute step t;
@@ -338,6 +342,8 @@ class Controller:
         self._offsets_at: tuple[int, dict] = (-1, {})    # the offsets of one step, computed once
         self._possible: dict[frozenset, bool] = {}        # _certifiable by pattern
         self._last_guess = 0                              # see _by_guesses
+        self._skip_guesses = False   # the last MILP's optimum was above its relaxation (_by_guesses)
+        self.highs_milp_runs = 0     # fractional steps left to HiGHS' MILP solver (_solve_milp)
         #: Explain an infeasible step (:mod:`dpmtl_core.feasibility`) in ``Plan.explanation``;
         #: it costs time only on such steps, outside ``solve_ms``, and changes nothing applied.
         self.explain = True
@@ -393,6 +399,11 @@ class Controller:
         self._col_lb, self._col_ub = m.lb.copy(), m.ub.copy()   # the columns' bounds, as last set
         self._own_s, self._own_z = own_s, own_z
         self._binaries = np.flatnonzero(m.integer)
+        # the order to branch in (dpmtl_core.branching): by the time of the predicate a binary
+        # indicates, the others (a disjunction's selectors) first
+        when = {col: j for enc in (self._own, self._sys) for (_, j), col in enc.leaf_columns.items()}
+        self._branch_order = np.array(sorted(self._binaries.tolist(), key=lambda c: (when.get(c, -1), c)),
+                                      dtype=np.int32)
         pairs = [(col, enc.leaf_columns[leaf, j + 1]) for enc in (self._own, self._sys)
                  for (leaf, j), col in enc.leaf_columns.items() if (leaf, j + 1) in enc.leaf_columns]
         pairs = np.array(pairs, dtype=np.int32).reshape(-1, 2)
@@ -729,6 +740,8 @@ class Controller:
             if result.has_solution:
                 break
         solve_ms = (time.perf_counter() - t0) * 1e3
+        if not solves:
+            self._skip_guesses = False
         certifiable = attempt.certifiable
 
         if result.has_solution:
@@ -786,20 +799,19 @@ class Controller:
         converged point costs no more than that bound, within HiGHS' gap, it is optimal and the
         step is closed; else it is the next MILP's start."""
         twin, solves = self.highs, 0
-        start = None
+        incumbent, start = None, None      # the best integral point known; HiGHS' MIP start
         while True:
             result = encoding.solve(twin.lp)
             if result.status == "infeasible":
                 return result, solves              # the relaxation is infeasible: so is the MILP
             if result.status == "optimal" and not self._integral(result.x):
-                result, incumbent = self._by_guesses(result)
-                if incumbent is not None and start is None:
-                    start = (np.arange(incumbent.size, dtype=np.int32), incumbent)
+                result, found = self._by_guesses(result)
+                if found is not None and (incumbent is None or found.objective < incumbent.objective):
+                    incumbent = found
+                if found is not None and start is None:
+                    start = (np.arange(found.x.size, dtype=np.int32), found.x)
             if not (result.status == "optimal" and self._integral(result.x)):
-                start = start or self._shifted_start()
-                if start is not None:
-                    twin.milp.setSolution(len(start[0]), start[0], start[1])
-                result = encoding.solve(twin.milp)
+                result = self._solve_milp(result, incumbent, start)
                 solves += 1
             if self._cuts is None or not result.has_solution or not self._cuts.separate(twin, result.x):
                 return result, solves
@@ -808,7 +820,29 @@ class Controller:
                 # new cuts only raise the optimum, so the last bound still holds
                 return dataclasses.replace(fixed, bound=result.bound), solves
             x = fixed.x if fixed.has_solution else result.x
+            incumbent = fixed if fixed.has_solution else None
             start = (np.arange(x.size, dtype=np.int32), x)
+
+    def _solve_milp(self, relaxed: encoding.SolveResult, incumbent: encoding.SolveResult | None,
+                    start: tuple[np.ndarray, np.ndarray] | None) -> encoding.SolveResult:
+        """The MILP's optimum when the relaxation ``relaxed`` is fractional: by branching on the
+        relaxation from ``incumbent`` (:mod:`dpmtl_core.branching`), or, past its node limit or
+        with :attr:`branch` off, by HiGHS' MILP solver from ``start`` (else the previous plan's
+        binaries shifted by one step)."""
+        if self.branch and relaxed.status == "optimal":
+            tree = branching.branch(self.highs.lp, self._branch_order, relaxed, incumbent, self._within_gap)
+            if tree.result is not None:
+                # an optimum above the relaxation's cost: no guess could have closed this step
+                self._skip_guesses = tree.result.has_solution and not self._within_gap(
+                    tree.result.objective, relaxed.objective)
+                return tree.result
+            if tree.incumbent is not None:
+                start = (np.arange(tree.incumbent.x.size, dtype=np.int32), tree.incumbent.x)
+        start = start or self._shifted_start()
+        if start is not None:
+            self.highs.milp.setSolution(len(start[0]), start[0], start[1])
+        self.highs_milp_runs += 1
+        return encoding.solve(self.highs.milp)
 
     def _within_gap(self, objective: float, bound: float) -> bool:
         """Whether a feasible point of this cost is optimal given a lower bound on the optimum,
@@ -829,9 +863,10 @@ class Controller:
         z = x[self._binaries]
         return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
 
-    def _by_guesses(self, relaxed: encoding.SolveResult) -> tuple[encoding.SolveResult, np.ndarray | None]:
+    def _by_guesses(self, relaxed: encoding.SolveResult
+                    ) -> tuple[encoding.SolveResult, encoding.SolveResult | None]:
         """(a MILP optimum found by LPs alone, or ``relaxed`` if no guess gives one; the cheapest
-        integral point the guesses found, a MIP start, or None).
+        integral point the guesses found, an incumbent for the MILP, or None).
 
         Each guess fixes binaries and re-solves the relaxation. It is accepted when the result is
         integral and costs the relaxation's optimum within HiGHS' MIP gap: the relaxation's cost
@@ -848,7 +883,11 @@ class Controller:
         4. the previous plan's binaries shifted by one step.
 
         The guess that closed the last step closed this way is tried first (at rest, the same
-        one closes step after step).
+        one closes step after step). With :attr:`branch`, none is tried after a step whose tree
+        found the optimum above the relaxation's cost (no guess could have closed it), until a
+        step closes without the MILP or at the relaxation's cost: on the approach such steps
+        follow each other, and the tree's first dive (:mod:`dpmtl_core.branching`) finds the
+        guesses' points itself (docs/design.md D14).
         """
         def on_shifted_plan():
             shifted = self._shifted_plan()
@@ -859,6 +898,8 @@ class Controller:
                    lambda: (b, np.ceil(relaxed.x[b] - _INTEGRALITY_TOL)), self._shifted_start]
         first = self._last_guess     # the guess that closed the last such step goes first
         best = None
+        if self._skip_guesses:
+            return relaxed, None
         for k in [first] + [k for k in range(len(guesses)) if k != first]:
             guess = guesses[k]()
             if guess is None or not guess[0].size:
@@ -871,7 +912,7 @@ class Controller:
                 return dataclasses.replace(fixed, bound=relaxed.objective), None
             if best is None or fixed.objective < best.objective:
                 best = fixed
-        return relaxed, None if best is None else best.x
+        return relaxed, best
 
     def _truth_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The binary predicate indicators' truth values on the signal in ``x``."""
@@ -902,7 +943,7 @@ class Controller:
         """The LP with columns ``cols`` fixed at ``vals`` (clipped to their bounds) for the
         block; the bounds are restored after."""
         lp, cols = self.highs.lp, np.asarray(cols, dtype=np.int32)
-        _, _, _, lower, upper, _ = lp.getCols(cols.size, cols)
+        lower, upper = encoding.column_bounds(lp, cols)
         vals = np.clip(vals, lower, upper)
         lp.changeColsBounds(cols.size, cols, vals, vals)
         try:

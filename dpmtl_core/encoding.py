@@ -406,6 +406,19 @@ def solve(highs: highspy.Highs) -> SolveResult:
     return SolveResult(status, primal, objective, x, solve_ms, gap, bound)
 
 
+def column_bounds(highs: highspy.Highs, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the columns ``cols`` of a built model, in their order.
+
+    HiGHS reads a set of columns only in ascending order without repeats; any other set gives
+    an error status and zeros, so the set is sorted and the result put back in order."""
+    cols = np.asarray(cols, dtype=np.int32)
+    unique, back = np.unique(cols, return_inverse=True)
+    status, _, _, lower, upper, _ = highs.getCols(unique.size, unique)
+    if status != highspy.HighsStatus.kOk:
+        raise RuntimeError(f"HiGHS could not read the bounds of {unique.size} columns")
+    return np.asarray(lower, dtype=float)[back], np.asarray(upper, dtype=float)[back]
+
+
 class _Info:
     """``highs.getInfo()``'s fields, read on demand (the whole record where HiGHS has none valid)."""
 

@@ -111,10 +111,12 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
         assert r["exchanges_per_step"] == pytest.approx(2 * r["rounds"] * (r["steps"] - 1) / r["steps"])
         assert r["messages_per_step"] == pytest.approx(4 + 2 * r["exchanges_per_step"]) and r["zenoh_ms_per_step"] > 0
     approach = {p["path"]: p for p in res["milp"]["approach"]["paths"]}   # the old model beside the new
-    old, new = approach["old: environment M, standard"], approach["reach M + cost bounds, standard"]
+    old, new = approach["old: environment M, standard, HiGHS' MILP"], approach["reach M + cost bounds, standard"]
+    highs = approach["reach M + cost bounds, standard, HiGHS' MILP"]
     problems = res["milp"]["approach"]["problems"]
-    assert problems == 8 * 3 and old["milp_solves"] >= problems and new["milp_solves"] == 0
-    assert new["same_optimum"] == problems and new["max_objective_diff"] < 1e-6
+    assert problems == 9 * 3 and old["milp_solves"] >= problems
+    assert new["milp_solves"] > 0 and highs["milp_solves"] > 0    # the 3 x 3 grid needs MILP steps
+    assert new["same_optimum"] == highs["same_optimum"] == problems
     planning = res["milp"]["planning"]
     assert len(planning) == 3 * 2 and all(r["time_limit_s"] == 0.5 for r in planning)
     assert all(r["binaries"] >= 2000 and r["horizon"] >= 25 for r in planning if r["encoding"] == "standard")

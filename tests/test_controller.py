@@ -255,6 +255,41 @@ def test_approach_plans_are_optimal_for_the_old_exact_milp(kind):
         assert any(pl.milp_solves for pl in plans) == (kind == "log")
 
 
+def test_approach_steps_branched_on_the_relaxation_are_optimal_for_the_old_exact_milp():
+    """The 3×3 grid's first four steps, every agent: the relaxation is fractional and no LP guess
+    closes many of them, so the controller branches on the relaxation (dpmtl_core.branching)
+    and HiGHS' MILP solver never runs. Every plan costs what the old model (big-M from the
+    environment bound, no cost bounds, every tangent cut, MIP gap 0, HiGHS' branch and bound
+    from scratch) proves optimal, within N h²/4 plus the MIP gap, with the same attempt, and
+    meets its constraints."""
+    sc = swarm.swarm(9, "grid", rows=3)
+    plans: dict[int, list] = {}
+    cores = {}
+
+    def keep(core) -> None:
+        plans.setdefault(core.id, []).append(core.plan)
+        cores[core.id] = core
+
+    sim.simulate(sc, steps=4, on_core=keep)
+    setup = Setup.of(sc)
+    h = 2 * sc.agents[0].u_max / (sc.cost_grid - 1)
+    cut_bound = 2 * sc.horizon * sc.dim * h * h / 4
+    branched = 0
+    for agent, own in sorted(plans.items()):
+        old = make_controller(sc, agent, setup.step_V, setup.rho, strategy="baseline", exact=True,
+                              bounds="environment")
+        for plan in own:
+            ref = old.solve(plan.problem)
+            gap = max(1e-6, 1e-4 * abs(ref.objective))
+            assert ref.status == plan.status == "optimal", (agent, plan.problem.t)
+            assert plan.attempt == ref.attempt and plan.certified == ref.certified, (agent, plan.problem.t)
+            assert ref.objective - cut_bound - gap <= plan.objective <= ref.objective + gap, (agent, plan.problem.t)
+            assert not _meets_constraints(sc, agent, plan), (agent, plan.problem.t)
+            branched += plan.milp_solves
+        assert cores[agent].controller.highs_milp_runs == 0, agent
+    assert branched >= 12
+
+
 def test_reach_box_holds_every_trajectory_and_is_attained():
     """The per-step column bounds contain ŝ and ζ̂ under any admissible inputs (random bang-bang
     inputs), and for ŝ the box is attained (all inputs at +u_max)."""

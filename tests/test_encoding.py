@@ -16,6 +16,7 @@ from dpmtl_core.encoding import (
     ENCODINGS,
     MILP,
     check_feasible,
+    column_bounds,
     cost_bounds,
     encode,
     l1_cost,
@@ -77,6 +78,17 @@ def test_milp_solves_a_small_mip():
     assert result.objective == pytest.approx(-3.0)
     assert result.x[x].sum() == pytest.approx(3.0)
     assert result.solve_ms > 0
+
+
+def test_column_bounds_reads_any_order_and_repeats():
+    """HiGHS reads a column set only ascending without repeats (else zeros and an error
+    status); column_bounds gives each column's bounds in the order asked."""
+    m = MILP()
+    m.add_vars(4, [0.0, 10.0, 20.0, 30.0], [1.0, 11.0, 21.0, 31.0])
+    h = m.build()
+    lower, upper = column_bounds(h, np.array([3, 0, 3, 1]))
+    assert lower.tolist() == [30.0, 0.0, 30.0, 10.0] and upper.tolist() == [31.0, 1.0, 31.0, 11.0]
+    assert h.getCols(2, np.array([1, 0], dtype=np.int32))[3].tolist() == [0.0, 0.0]   # why it exists
 
 
 def test_milp_reports_infeasible():
