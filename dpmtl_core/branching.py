@@ -65,7 +65,7 @@ def branch(lp: highspy.Highs, binaries: np.ndarray, root: encoding.SolveResult,
     try:
         while True:
             if node is not None:
-                at = _fractional(node.x[cols])
+                at = fractional(node.x[cols])
                 if (best is not None and within_gap(best.objective, node.objective)) or at is None:
                     leaves = min(leaves, node.objective)    # pruned by its bound, or integral
                     if at is None and (best is None or node.objective < best.objective):
@@ -103,7 +103,7 @@ def branch(lp: highspy.Highs, binaries: np.ndarray, root: encoding.SolveResult,
     return Tree(dataclasses.replace(best, status="optimal", bound=min(leaves, best.objective)), best, nodes)
 
 
-def _fractional(z: np.ndarray) -> int | None:
+def fractional(z: np.ndarray) -> int | None:
     """The position of the first fractional entry of ``z``, or None if all are integral."""
     at = np.flatnonzero(np.abs(z - np.round(z)) > INTEGRALITY_TOL)
     return int(at[0]) if at.size else None

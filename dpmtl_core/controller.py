@@ -93,9 +93,6 @@ STRATEGIES = ("lp-first", "baseline")
 #: the environment bound's reachable set, taken once at build (the model before, kept for the bench).
 BIG_M_BOUNDS = ("reach", "environment")
 
-#: A relaxation's binary counts as integral within this distance of 0 or 1.
-_INTEGRALITY_TOL = branching.INTEGRALITY_TOL
-
 #: HiGHS options of the ``"lp-first"`` MILP. These models are small (tens of binaries) with
 #: weak big-M relaxations, and the sub-MIP and feasibility-jump heuristics cost more than the
 #: branching they save: on the 32-agent swarm's first steps they are half of a MILP solve
@@ -799,7 +796,7 @@ class Controller:
         converged point costs no more than that bound, within HiGHS' gap, it is optimal and the
         step is closed; else it is the next MILP's start."""
         twin, solves = self.highs, 0
-        incumbent, start = None, None      # the best integral point known; HiGHS' MIP start
+        incumbent, start = None, None      # the best integral point known; HiGHS' MIP start (x)
         while True:
             result = encoding.solve(twin.lp)
             if result.status == "infeasible":
@@ -809,7 +806,7 @@ class Controller:
                 if found is not None and (incumbent is None or found.objective < incumbent.objective):
                     incumbent = found
                 if found is not None and start is None:
-                    start = (np.arange(found.x.size, dtype=np.int32), found.x)
+                    start = found.x
             if not (result.status == "optimal" and self._integral(result.x)):
                 result = self._solve_milp(result, incumbent, start)
                 solves += 1
@@ -819,16 +816,15 @@ class Controller:
             if fixed.has_solution and result.bound is not None and self._within_gap(fixed.objective, result.bound):
                 # new cuts only raise the optimum, so the last bound still holds
                 return dataclasses.replace(fixed, bound=result.bound), solves
-            x = fixed.x if fixed.has_solution else result.x
             incumbent = fixed if fixed.has_solution else None
-            start = (np.arange(x.size, dtype=np.int32), x)
+            start = fixed.x if fixed.has_solution else result.x
 
     def _solve_milp(self, relaxed: encoding.SolveResult, incumbent: encoding.SolveResult | None,
-                    start: tuple[np.ndarray, np.ndarray] | None) -> encoding.SolveResult:
+                    start: np.ndarray | None) -> encoding.SolveResult:
         """The MILP's optimum when the relaxation ``relaxed`` is fractional: by branching on the
         relaxation from ``incumbent`` (:mod:`dpmtl_core.branching`), or, past its node limit or
-        with :attr:`branch` off, by HiGHS' MILP solver from ``start`` (else the previous plan's
-        binaries shifted by one step)."""
+        with :attr:`branch` off, by HiGHS' MILP solver from the point ``start`` (else the
+        previous plan's binaries shifted by one step)."""
         if self.branch and relaxed.status == "optimal":
             tree = branching.branch(self.highs.lp, self._branch_order, relaxed, incumbent, self._within_gap)
             if tree.result is not None:
@@ -837,10 +833,10 @@ class Controller:
                     tree.result.objective, relaxed.objective)
                 return tree.result
             if tree.incumbent is not None:
-                start = (np.arange(tree.incumbent.x.size, dtype=np.int32), tree.incumbent.x)
-        start = start or self._shifted_start()
-        if start is not None:
-            self.highs.milp.setSolution(len(start[0]), start[0], start[1])
+                start = tree.incumbent.x
+        mip_start = (np.arange(start.size, dtype=np.int32), start) if start is not None else self._shifted_start()
+        if mip_start is not None:
+            self.highs.milp.setSolution(len(mip_start[0]), mip_start[0], mip_start[1])
         self.highs_milp_runs += 1
         return encoding.solve(self.highs.milp)
 
@@ -860,8 +856,7 @@ class Controller:
                     return result
 
     def _integral(self, x: np.ndarray) -> bool:
-        z = x[self._binaries]
-        return bool(np.all(np.abs(z - np.round(z)) <= _INTEGRALITY_TOL))
+        return branching.fractional(x[self._binaries]) is None
 
     def _by_guesses(self, relaxed: encoding.SolveResult
                     ) -> tuple[encoding.SolveResult, encoding.SolveResult | None]:
@@ -895,7 +890,7 @@ class Controller:
 
         b = self._binaries.astype(np.int32)
         guesses = [lambda: self._truth_values(relaxed.x), on_shifted_plan,
-                   lambda: (b, np.ceil(relaxed.x[b] - _INTEGRALITY_TOL)), self._shifted_start]
+                   lambda: (b, np.ceil(relaxed.x[b] - branching.INTEGRALITY_TOL)), self._shifted_start]
         first = self._last_guess     # the guess that closed the last such step goes first
         best = None
         if self._skip_guesses:
