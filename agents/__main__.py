@@ -185,6 +185,9 @@ def _sigterm(signum: int, frame: object) -> NoReturn:
     # The parent-death signal (die_with_parent) comes once per thread that inherited it: ignore the
     # later ones, or one arriving after the interpreter restored the default would end us with -15.
     signal.signal(signum, signal.SIG_IGN)
+    from agents.supervise import CLEANUP_DEADLINE_S, end_within
+
+    end_within(CLEANUP_DEADLINE_S)   # the clean-up below (the session's close) cannot hang
     raise SystemExit(128 + signum)
 
 

@@ -869,8 +869,8 @@ class _ZenohRun:
         self.children.wait(GRACE_S)  # after its end event an agent only closes its session
         self._note_exits(tell_recorder=False)
         # An agent that exited with status 0 had published its end event: under load the recorder
-        # may have counted it gone before that came. Wait for it, at most a lease from here; and
-        # for the agents of other hosts, whose exit this process cannot see.
+        # may have counted it gone before that came. Wait for it, and for the agents of other
+        # hosts, whose exit this process cannot see, until each has ended or been silent for a lease.
         remote = set(self.rec.agents) - set(self.children.procs)
         self.rec.wait_for_ends(remote | {i for i, status in self.exits.items() if status == 0})
 

@@ -33,14 +33,16 @@ malformed messages, cannot make it miss records that came in time.
 A step is complete when every agent that is not gone (or finished before that step) sent its
 record for it. Under load the grace can still be too short: a token's deletion can arrive ahead
 of the data queued before it, and an agent that rejected a flood has queued hundreds of events.
-So the launcher, once the recorder is done, waits up to a lease more for the ``end`` event of
-every agent whose process exited with status 0, and of every agent on another host (whose exit it
-cannot see) (:meth:`Recorder.wait_for_ends`): records that come late are recorded all the same.
+So the launcher, once the recorder is done, waits for the ``end`` event of every agent whose
+process exited with status 0, and of every agent on another host (whose exit it cannot see), until
+each has sent it or has been silent (no token, no message) for a lease
+(:meth:`Recorder.wait_for_ends`): records that come late are recorded all the same.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import threading
@@ -108,7 +110,8 @@ class Recorder:
         self._fsync = fsync
         self._inbox: queue.Queue[tuple[float, tuple[Any, ...]]] = queue.Queue()
         self._lock = threading.Lock()
-        self._ended = threading.Condition(self._lock)   # notified when an end event is stored
+        self._ended = threading.Condition(self._lock)   # notified on every truth message and token change
+        self._heard: dict[int, float] = {}                # agent -> arrival time of its last truth message
         self._done = threading.Event()
         self._records: dict[tuple[int, int], StepRecord] = {}
         self._events: list[Event] = []
@@ -167,21 +170,32 @@ class Recorder:
         return self._done.wait(timeout)
 
     def wait_for_ends(self, agents: Iterable[int], timeout: float | None = None) -> bool:
-        """Block until the ``end`` event of every agent in ``agents`` is recorded (True), or
-        ``timeout`` seconds (False; default one lease, the longest a link may hold what was handed
-        to it before it counts as broken). For agents whose process exited with status 0: each published
-        its records and then its end event before closing, on one key and so in order, and the
-        grace may have counted it gone while they were still on the way (a backlog in the router
-        under load). Its end arriving means every record it sent has arrived."""
+        """Block until the ``end`` event of every agent in ``agents`` is recorded (True), or until
+        each of them still without one is *silent* (False): its token is absent and nothing of it
+        has arrived for one lease (the longest a link may hold what was handed to it before it
+        counts as broken), counted from this call or its last message, whichever is later.
+        ``timeout`` (s): return False then at the latest.
+
+        For agents whose process exited with status 0: each published its records and then its end
+        event before closing, on one key and so in order, and the grace may have counted it gone
+        while they were still on the way (a backlog in the router under load). Its end arriving
+        means every record it sent has arrived. For agents on other hosts, whose exit this process
+        cannot see: one that still sends its records is running, even if its token was lost on the
+        way here (a router of the mesh going away), so it is waited for as long as it is heard."""
         wanted = set(agents)
-        deadline = time.monotonic() + (self._lease_s if timeout is None else timeout)
+        start = time.monotonic()
+        cap = math.inf if timeout is None else start + timeout
         with self._ended:
-            while not wanted <= self._ends.keys():
-                left = deadline - time.monotonic()
-                if left <= 0:
+            while True:
+                waiting = wanted - self._ends.keys()
+                if not waiting:
+                    return True
+                now = time.monotonic()
+                due = max((math.inf if a in self._alive else max(start, self._heard.get(a, start)) + self._lease_s)
+                          for a in waiting)
+                if min(due, cap) <= now:
                     return False
-                self._ended.wait(left)
-            return True
+                self._ended.wait(None if min(due, cap) == math.inf else min(due, cap) - now)
 
     def agent_exited(self, agent: int, status: int | None = None) -> None:
         """Tell the recorder that agent ``agent``'s process ended (e.g. from the launcher): unless its
@@ -339,6 +353,9 @@ class Recorder:
             log.warning("recorder of run %s: rejected a message on %s: %s", self.run_id, key, e.reason)
             return
         assert self._writer is not None
+        with self._lock:
+            self._heard[agent] = self._arrived
+            self._ended.notify_all()
         if isinstance(item, StepRecord):
             slot = (item.t, item.agent)
             with self._lock:
@@ -393,6 +410,7 @@ class Recorder:
                 self._alive.discard(agent)
                 if agent not in self._ends:
                     self._gone_due.setdefault(agent, self._arrived + self._grace)
+            self._ended.notify_all()
 
     def _expire(self, now: float) -> None:
         """Agents whose grace has passed by ``now`` (an arrival time, see the module docstring) are gone."""

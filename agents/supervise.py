@@ -9,13 +9,16 @@ No child outlives its parent, even a SIGKILLed one: :class:`Children` names itse
 in :data:`PARENT_ENV`, and the child's entry point (``python -m agents``), or a process pool's
 initializer (the sweep's), calls :func:`die_with_parent`: on Linux the kernel then signals the
 child when its parent dies (``prctl(PR_SET_PDEATHSIG)``), elsewhere a watchdog thread notices
-that ``getppid()`` changed within :data:`ORPHAN_POLL_S`.
+that ``getppid()`` changed within :data:`ORPHAN_POLL_S`. The signal starts the child's clean-up
+(closing its Zenoh session, say), and a clean-up cannot hang: the orphan is ended by the kernel's
+alarm :data:`CLEANUP_DEADLINE_S` after its parent died (:func:`end_within`), whatever it is doing.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import re
 import signal
@@ -35,18 +38,25 @@ PROG = "dpmtl"
 PARENT_ENV = "DPMTL_PARENT_PID"
 #: Where the kernel cannot signal an orphan (no ``prctl``), how often (s) the watchdog checks the parent.
 ORPHAN_POLL_S = 0.5
+#: Seconds a child's clean-up may take, after its parent died (counted from the watchdog noticing)
+#: or after SIGTERM, before the kernel's alarm ends it (:func:`end_within`).
+CLEANUP_DEADLINE_S = 10.0
 _PR_SET_PDEATHSIG = 1
 
 
 def die_with_parent(parent: int | None = None, signum: int = signal.SIGTERM) -> None:
     """End this process with ``signum`` when process ``parent`` (default: the pid in
-    :data:`PARENT_ENV`; nothing happens without one) is gone, even if it was SIGKILLed.
+    :data:`PARENT_ENV`; nothing happens without one) is gone, even if it was SIGKILLed, and at the
+    latest :data:`CLEANUP_DEADLINE_S` later, whatever its handler of ``signum`` is doing.
 
     Linux: ``prctl(PR_SET_PDEATHSIG)``, so the kernel sends ``signum`` as the parent exits. The
     kernel counts the death of the parent *thread* that started this process, so parents start
     their children from the main thread (the launcher, the sweep's pool). The parent may have died
-    before this call: ``getppid()`` is checked after it. Elsewhere, a daemon thread checks
-    ``getppid()`` every :data:`ORPHAN_POLL_S` s."""
+    before this call: ``getppid()`` is checked after it. Everywhere a daemon thread checks
+    ``getppid()`` every :data:`ORPHAN_POLL_S` s; once the parent is gone it arms the deadline
+    (:func:`end_within`), which it can do while the main thread is blocked in a call that never
+    returns, and sends ``signum`` to the main thread (the kernel's may have reached another
+    thread, which does not wake a main thread blocked in a wait)."""
     if parent is None:
         text = os.environ.get(PARENT_ENV, "")
         if not text.isdigit():
@@ -61,17 +71,34 @@ def die_with_parent(parent: int | None = None, signum: int = signal.SIGTERM) -> 
         except (OSError, AttributeError):
             armed = False
     if os.getppid() != parent:      # gone already (before the prctl, or between fork and here)
+        end_within(CLEANUP_DEADLINE_S)
         os.kill(os.getpid(), signum)
         return
-    if armed:
-        return
+    if signum == signal.SIGKILL and armed:
+        return                      # no clean-up to bound, no handler to wake
+
+    main = threading.main_thread().ident
+    assert main is not None
 
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(ORPHAN_POLL_S)
-        os.kill(os.getpid(), signum)
+        end_within(CLEANUP_DEADLINE_S)
+        # To the main thread itself: the kernel's signal may have gone to another thread, and a
+        # main thread blocked in a wait would run its handler only when that wait ends.
+        signal.pthread_kill(main, signum)
 
     threading.Thread(target=watch, name="dpmtl-orphan-watchdog", daemon=True).start()
+
+
+def end_within(seconds: float) -> None:
+    """Have the kernel end this process in ``seconds`` (rounded up to whole seconds) unless it has
+    ended by then: ``SIGALRM``, whose default action ends the process without running any of its
+    code, so a clean-up that hangs (a session's close, a finalizer) cannot keep it alive. An
+    earlier call's alarm is kept if it is due sooner."""
+    left = signal.alarm(0)
+    due = max(1, math.ceil(seconds))
+    signal.alarm(min(left, due) if left else due)
 
 
 class Stopped(BaseException):

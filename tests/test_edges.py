@@ -453,6 +453,51 @@ def test_agents_end_with_a_sigkilled_launcher(tmp_path):
     assert len(pids) == sc.n and not left, {pid: processes().get(pid) for pid in left}
 
 
+# A parent that starts a child whose clean-up never ends (SIGTERM ignored, the main thread asleep
+# for good), prints the child's pid once the child is armed, and waits to be killed.
+_HUNG_CHILD = ("import signal, time\n"
+               "from agents.supervise import die_with_parent\n"
+               "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+               "die_with_parent()\n"
+               "print('armed', flush=True)\n"
+               "while True:\n"
+               "    time.sleep(60)\n")
+_PARENT_OF_HUNG = ("import os, subprocess, sys, time\n"
+                   "from agents.supervise import PARENT_ENV\n"
+                   "child = subprocess.Popen([sys.executable, '-c', sys.argv[1]], stdout=subprocess.PIPE, text=True,\n"
+                   "                         env={**os.environ, PARENT_ENV: str(os.getpid())})\n"
+                   "assert child.stdout.readline() == 'armed\\n'\n"
+                   "print(child.pid, flush=True)\n"
+                   "time.sleep(300)\n")
+
+
+@pytest.mark.zenoh
+def test_an_orphan_whose_clean_up_hangs_is_ended_by_the_deadline():
+    """A child of a SIGKILLed parent whose clean-up never ends (it ignores the parent-death
+    SIGTERM) is ended by the kernel's alarm (agents.supervise.end_within): not before
+    CLEANUP_DEADLINE_S after its parent died (the alarm is armed once the watchdog sees it), and at
+    most one watchdog poll later, plus the scheduler's latency on a loaded machine (EXIT_S)."""
+    from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
+
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT_OF_HUNG, _HUNG_CHILD], cwd=ROOT, text=True,
+                              stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    child = None
+    try:
+        child = int(parent.stdout.readline())
+        parent.kill()
+        killed = time.monotonic()
+        parent.wait(RUN_TIMEOUT_S)
+        left = await_exit({child}, ORPHAN_POLL_S + CLEANUP_DEADLINE_S + EXIT_S)
+        took = time.monotonic() - killed
+    finally:
+        parent.kill()
+        if child is not None and running(child):
+            os.kill(child, signal.SIGKILL)
+    print(f"orphan ended {took:.2f} s after its parent was killed (deadline {CLEANUP_DEADLINE_S:g} s)")
+    assert not left, "the orphan outlived its clean-up deadline"
+    assert took >= CLEANUP_DEADLINE_S, took
+
+
 # ------------------------------------------------------------------ the suite leaves nothing behind
 
 _LEAVING = '''

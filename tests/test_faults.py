@@ -17,6 +17,7 @@ import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from importlib import resources
 from pathlib import Path
@@ -26,9 +27,10 @@ import zenoh
 
 from agents import protocol as P
 from agents import zenoh_io
-from agents.agent import DEFAULT_BARRIER_TIMEOUT_S, EXIT_FAILED, EXIT_OK
+from agents.agent import EXIT_FAILED, EXIT_OK
 from agents.launcher import agent_command
 from agents.recorder import Recorder
+from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
 from agents.runlog import SUMMARY_FILE, read_run
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
@@ -345,8 +347,8 @@ def test_sigterm_stops_every_agent_and_keeps_a_readable_log(tmp_path):
 @pytest.mark.slow
 def test_a_crashed_launcher_leaves_a_readable_log_and_no_agent_waits_forever(tmp_path):
     """SIGKILL of the launcher (a crash: no clean-up at all). The run log is read up to the last
-    whole record and ``report`` says it was cut; the orphaned agents, which lost the router and
-    the recorder, end by themselves."""
+    whole record and ``report`` says it was cut; the orphaned agents end by themselves, within
+    their clean-up deadline (agents.supervise.die_with_parent)."""
     steps = 60
     run = Launched("--steps", str(steps), out=tmp_path / "runs")
     pids: dict[int, int] = {}
@@ -356,11 +358,13 @@ def test_a_crashed_launcher_leaves_a_readable_log_and_no_agent_waits_forever(tmp
         run.wait_steps(2, steps)
         run.signal(signal.SIGKILL)
         assert run.finish() == -signal.SIGKILL
-        # agents wait at most one barrier time-out for a recorder that is gone
-        left = wait_gone(pids.values(), DEFAULT_BARRIER_TIMEOUT_S + EXIT_TIMEOUT_S)
+        # The kernel sends each agent SIGTERM as the launcher dies (or the watchdog notices within
+        # ORPHAN_POLL_S), and a clean-up that hangs is ended CLEANUP_DEADLINE_S later.
+        bound = ORPHAN_POLL_S + CLEANUP_DEADLINE_S + EXIT_TIMEOUT_S
+        left = wait_gone(pids.values(), bound)
     finally:
         kill_all(pids.values())
-    assert left == [], f"agents still running {DEFAULT_BARRIER_TIMEOUT_S + EXIT_TIMEOUT_S:g} s after the launcher died: {left}"
+    assert left == [], f"agents still running {bound:g} s after the launcher died: {left}"
     log = read_run(run_dir)
     assert log.truncated and not (run_dir / SUMMARY_FILE).exists()
     assert whole_steps(log.records) >= 2
@@ -428,6 +432,52 @@ def test_bad_run_options_stop_the_launcher_before_anything_starts(tmp_path, args
                           text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert proc.returncode == 2 and words in proc.stderr, proc.stderr
     assert "pid" not in proc.stderr and not out.exists() and proc.stdout == ""
+
+
+@pytest.mark.zenoh
+def test_an_agent_still_sending_without_its_token_is_waited_for_and_a_silent_one_for_a_lease(router, tmp_path):
+    """The launcher's wait for the ends of agents on other hosts (``Recorder.wait_for_ends``): an
+    agent whose token never reaches the recorder (lost on the way, as when a router of the mesh
+    goes away) but whose records keep coming is running, so it is waited for beyond one lease,
+    until its end; one that is silent (no token, nothing sent) is waited for one lease from the
+    call, then not. Records go every 50 ms: the lease (3 s) bounds the gap between two of them."""
+    from dpmtl_core import sim
+
+    lease_s = 3.0
+    sc = scenario.load("case_study").with_run(steps=200)
+    records = [r for r in sim.simulate(sc).records if r.agent == 1]
+    run_id = "no-token"
+    rec = Recorder(sc, run_id, router, tmp_path / run_id, lease_ms=int(lease_s * 1000)).start()
+    agent = zenoh.open(zenoh_io.client_config(router))
+    results: dict[int, tuple[bool, float]] = {}
+
+    def wait(i: int) -> None:
+        began = time.monotonic()
+        results[i] = (rec.wait_for_ends([i]), time.monotonic() - began)
+
+    waiters = {i: threading.Thread(target=wait, args=(i,)) for i in (1, 2)}
+    try:
+        truth = agent.declare_publisher(P.truth_key(run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        began = time.monotonic()
+        for th in waiters.values():
+            th.start()
+        sent = 0
+        while time.monotonic() < began + 2.5 * lease_s:   # agent 1 runs on, past one lease
+            truth.put(P.encode(records[sent]))
+            sent += 1
+            time.sleep(0.05)   # the agent's pace; what the test awaits are the waiters, below
+        assert waiters[1].is_alive(), results
+        truth.put(P.encode(Event("end", 1, records[sent - 1].t, {"published": sent, "gossip": 0, "rejected": 0})))
+        for th in waiters.values():
+            th.join(RUN_TIMEOUT_S)
+    finally:
+        agent.close()
+        rec.close()
+    ended, waited_1 = results[1]
+    silent, waited_2 = results[2]
+    print(f"agent 1 (sending, no token): {ended} after {waited_1:.2f} s; agent 2 (silent): {silent} after {waited_2:.2f} s")
+    assert ended and waited_1 >= 2.5 * lease_s and len(rec.records) == sent
+    assert not silent and waited_2 >= lease_s
 
 
 @pytest.mark.zenoh
