@@ -35,8 +35,10 @@ as a ROS 2 topic in rmw_zenoh's format in that ROS domain, and ``--ros2-pose TOP
 agent's state at every step from a robot's pose on TOPIC (:mod:`agents.ros2`, :mod:`agents.agent`).
 Exit status (:mod:`agents.exits`): 0 after the last step; 1 when the run failed (no router, no
 recorder, an internal error); 2 for a bad command line or scenario (a bad ``--connect`` endpoint
-too), reported on one line before Zenoh is opened; 130 after SIGINT, 143 after SIGTERM. Started
-by the launcher, the process ends with it (:func:`agents.supervise.die_with_parent`).
+too), reported on one line before Zenoh is opened; 130 after SIGINT, 143 after SIGTERM (a clean-up
+after SIGTERM that takes longer than :data:`agents.supervise.CLEANUP_DEADLINE_S` is ended by the
+kernel's SIGALRM). Started by the launcher, the process ends with it
+(:func:`agents.supervise.die_with_parent`).
 """
 
 from __future__ import annotations

@@ -8,10 +8,11 @@ holds only the results table.
 No child outlives its parent, even a SIGKILLed one: :class:`Children` names itself to each child
 in :data:`PARENT_ENV`, and the child's entry point (``python -m agents``), or a process pool's
 initializer (the sweep's), calls :func:`die_with_parent`: on Linux the kernel then signals the
-child when its parent dies (``prctl(PR_SET_PDEATHSIG)``), elsewhere a watchdog thread notices
-that ``getppid()`` changed within :data:`ORPHAN_POLL_S`. The signal starts the child's clean-up
-(closing its Zenoh session, say), and a clean-up cannot hang: the orphan is ended by the kernel's
-alarm :data:`CLEANUP_DEADLINE_S` after its parent died (:func:`end_within`), whatever it is doing.
+child when its parent dies (``prctl(PR_SET_PDEATHSIG)``), and everywhere a watchdog thread
+notices that ``getppid()`` changed within :data:`ORPHAN_POLL_S`. The signal starts the child's
+clean-up (closing its Zenoh session, say), and a clean-up cannot hang: the watchdog has the
+kernel's alarm end the orphan :data:`CLEANUP_DEADLINE_S` after it noticed (:func:`end_within`),
+whatever the orphan is doing.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ GRACE_S = 5.0
 PROG = "dpmtl"
 #: The environment variable that gives a child process its parent's pid (:func:`die_with_parent`).
 PARENT_ENV = "DPMTL_PARENT_PID"
-#: Where the kernel cannot signal an orphan (no ``prctl``), how often (s) the watchdog checks the parent.
+#: How often (s) the watchdog thread of :func:`die_with_parent` checks that the parent is there.
 ORPHAN_POLL_S = 0.5
 #: Seconds a child's clean-up may take, after its parent died (counted from the watchdog noticing)
 #: or after SIGTERM, before the kernel's alarm ends it (:func:`end_within`).

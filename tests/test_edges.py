@@ -484,8 +484,8 @@ def test_an_orphan_whose_clean_up_hangs_is_ended_by_the_deadline():
     child = None
     try:
         child = int(parent.stdout.readline())
+        killed = time.monotonic()   # before the kill: the alarm is armed after the parent died
         parent.kill()
-        killed = time.monotonic()
         parent.wait(RUN_TIMEOUT_S)
         left = await_exit({child}, ORPHAN_POLL_S + CLEANUP_DEADLINE_S + EXIT_S)
         took = time.monotonic() - killed

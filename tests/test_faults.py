@@ -449,11 +449,10 @@ def test_an_agent_still_sending_without_its_token_is_waited_for_and_a_silent_one
     run_id = "no-token"
     rec = Recorder(sc, run_id, router, tmp_path / run_id, lease_ms=int(lease_s * 1000)).start()
     agent = zenoh.open(zenoh_io.client_config(router))
-    results: dict[int, tuple[bool, float]] = {}
+    results: dict[int, tuple[bool, float]] = {}   # agent -> (its wait's result, when it returned)
 
     def wait(i: int) -> None:
-        began = time.monotonic()
-        results[i] = (rec.wait_for_ends([i]), time.monotonic() - began)
+        results[i] = (rec.wait_for_ends([i]), time.monotonic())
 
     waiters = {i: threading.Thread(target=wait, args=(i,)) for i in (1, 2)}
     try:
@@ -473,8 +472,8 @@ def test_an_agent_still_sending_without_its_token_is_waited_for_and_a_silent_one
     finally:
         agent.close()
         rec.close()
-    ended, waited_1 = results[1]
-    silent, waited_2 = results[2]
+    ended, waited_1 = results[1][0], results[1][1] - began   # from before the waits began
+    silent, waited_2 = results[2][0], results[2][1] - began
     print(f"agent 1 (sending, no token): {ended} after {waited_1:.2f} s; agent 2 (silent): {silent} after {waited_2:.2f} s")
     assert ended and waited_1 >= 2.5 * lease_s and len(rec.records) == sent
     assert not silent and waited_2 >= lease_s
