@@ -30,8 +30,8 @@ from agents import zenoh_io
 from agents.agent import EXIT_FAILED, EXIT_OK
 from agents.launcher import agent_command
 from agents.recorder import Recorder
-from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
 from agents.runlog import SUMMARY_FILE, read_run
+from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
 from tests.support import ROOT, RUN_TIMEOUT_S, Launched
