@@ -66,6 +66,8 @@ log = logging.getLogger("dpmtl.recorder")
 
 #: Seconds between an agent's token going away and the recorder counting it as gone.
 DEFAULT_GRACE_S = 1.0
+#: The longest a waiting caller's thread sleeps between looks (s): signals run in between.
+_WAKE_S = 0.2
 _COUNTS = ("published", "gossip", "rejected")
 
 
@@ -195,7 +197,9 @@ class Recorder:
                           for a in waiting)
                 if min(due, cap) <= now:
                     return False
-                self._ended.wait(None if min(due, cap) == math.inf else min(due, cap) - now)
+                # woken by every message and token change; at least every _WAKE_S, so that a
+                # signal that reached another thread is handled (Ctrl-C) without waiting for one
+                self._ended.wait(min(min(due, cap) - now, _WAKE_S))
 
     def agent_exited(self, agent: int, status: int | None = None) -> None:
         """Tell the recorder that agent ``agent``'s process ended (e.g. from the launcher): unless its
