@@ -884,6 +884,9 @@ class Controller:
         follow each other, and the tree's first dive (:mod:`dpmtl_core.branching`) finds the
         guesses' points itself (docs/design.md D14).
         """
+        if self._skip_guesses:
+            return relaxed, None
+
         def on_shifted_plan():
             shifted = self._shifted_plan()
             return None if shifted is None else self._truth_values(shifted)
@@ -893,8 +896,6 @@ class Controller:
                    lambda: (b, np.ceil(relaxed.x[b] - branching.INTEGRALITY_TOL)), self._shifted_start]
         first = self._last_guess     # the guess that closed the last such step goes first
         best = None
-        if self._skip_guesses:
-            return relaxed, None
         for k in [first] + [k for k in range(len(guesses)) if k != first]:
             guess = guesses[k]()
             if guess is None or not guess[0].size:
