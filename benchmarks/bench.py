@@ -510,6 +510,9 @@ def run_over_zenoh(sc, scenario_arg: str, workdir: Path, timeout_s: float,
                 rec.agent_exited(i, status)
         done = time.perf_counter()
         children.wait(30.0)
+        # as the launcher does: an agent that exited with status 0 had sent its last record and its
+        # end, which under load may come after the recorder counted it gone (Recorder.wait_for_ends)
+        rec.wait_for_ends([i for i, p in children.procs.items() if p.returncode == 0])
     finally:
         try:
             children.stop()
@@ -536,6 +539,20 @@ def _per_step_s(step_ends: list[float]) -> float:
     return (step_ends[-1] - step_ends[0]) / (len(step_ends) - 1)
 
 
+def first_difference(got: Sequence[Any], want: Sequence[Any]) -> dict[str, Any] | None:
+    """Where two runs' step records first differ (None: they are identical): the step, the
+    agent and the fields that differ, or the two counts when one run has records the other has
+    not. What a "not identical" is read from."""
+    for a, b in zip(got, want):
+        da, db = a.comparable(), b.comparable()
+        if json.dumps(da, sort_keys=True) != json.dumps(db, sort_keys=True):
+            return {"t": db["t"], "agent": db["agent"],
+                    "fields": sorted(k for k in db if json.dumps(da.get(k)) != json.dumps(db[k]))}
+    if len(got) != len(want):
+        return {"records": len(got), "expected": len(want)}
+    return None
+
+
 def end_to_end_section(inproc: dict[str, Any], sizes: Sizes, workdir: Path) -> dict[str, Any]:
     """Section ``end_to_end``: the in-process run against the same run over Zenoh (the same
     strategy), wall times, per step, and whether the records are identical."""
@@ -546,19 +563,21 @@ def end_to_end_section(inproc: dict[str, Any], sizes: Sizes, workdir: Path) -> d
     if not net["finished"]:
         raise RuntimeError(f"the case study over Zenoh did not finish: exit statuses {net['codes']}; "
                            f"logs in {workdir}")
-    same = [json.dumps(r.comparable(), sort_keys=True) for r in net["records"]] == \
-           [json.dumps(r.comparable(), sort_keys=True) for r in inproc["result"].records]
+    diff = first_difference(net["records"], inproc["result"].records)
     in_step, net_step = _per_step_s(inproc["step_ends"]), _per_step_s(net["step_ends"])
-    return {
+    out = {
         "scenario": sc.name, "steps": sc.steps, "agents": sc.n,
         "inproc_wall_s": inproc["wall_s"], "zenoh_wall_s": net["wall_s"],
         "wall_ratio": net["wall_s"] / inproc["wall_s"],
         "inproc_first_step_s": inproc["first_step_s"], "zenoh_first_step_s": net["first_step_s"],
         "inproc_ms_per_step": in_step * 1e3, "zenoh_ms_per_step": net_step * 1e3,
         "per_step_ratio": net_step / in_step if in_step > 0 else 0.0,
-        "records_identical": bool(same),
+        "records_identical": diff is None,
         "zenoh_peak_rss_mib": stats(list(net["peak_mib"].values())),
     }
+    if diff is not None:        # absent when identical (every figure of the result is a number)
+        out["first_difference"] = diff
+    return out
 
 
 def rounds_section(sizes: Sizes, workdir: Path, strategy: str = "lp-first") -> list[dict[str, Any]]:
@@ -901,7 +920,8 @@ def table(res: dict[str, Any]) -> list[str]:
         ["over Zenoh", e["zenoh_wall_s"], e["zenoh_first_step_s"], e["zenoh_ms_per_step"]],
     ])
     lines.append(f"Zenoh / in process: wall {e['wall_ratio']:.2f}, per step {e['per_step_ratio']:.2f}; "
-                 f"same records: {_fmt(e['records_identical'])}")
+                 f"same records: {_fmt(e['records_identical'])}"
+                 + (f" (first difference: {e['first_difference']})" if "first_difference" in e else ""))
     lines.append(f"python launch.py --steps {e['launch_py_steps']} (as a user runs it: start-up, router, "
                  f"four agent processes, report and plots): {e['launch_py_wall_s']:.1f} s")
     st, g = res["startup"], res["gossip"]

@@ -76,7 +76,7 @@ def test_quick_bench_writes_a_table_of_finite_figures(quick):
     assert rows[0]["cvxpy_binaries"] > rows[0]["ours_binaries"]  # no sharing, a binary per face and time
 
     e = res["end_to_end"]
-    assert e["steps"] == bench.QUICK.case_steps and e["records_identical"]
+    assert e["steps"] == bench.QUICK.case_steps and e["records_identical"], e.get("first_difference")
     assert e["inproc_wall_s"] > 0 and e["zenoh_wall_s"] > 0 and e["launch_py_wall_s"] > 0
 
     sweep = res["controller_vs_n"]

@@ -268,6 +268,7 @@ def test_agents_started_before_their_router_retry_and_the_run_completes(tmp_path
         rec = Recorder(sc, run_id, endpoint, tmp_path / run_id).start()
         finished = rec.wait(RUN_TIMEOUT_S)
         codes = {i: a.finish(RUN_TIMEOUT_S) for i, a in agents.items()}
+        rec.wait_for_ends([i for i, code in codes.items() if code == 0])   # as the launcher waits
     finally:
         for a in agents.values():
             if a.proc.poll() is None:

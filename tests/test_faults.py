@@ -170,7 +170,8 @@ class Run:
             if p.poll() is None:
                 p.kill()
             p.wait()
-        if self.summary is None:
+        if self.summary is None:   # the late ends of agents that exited 0, as the launcher waits for them
+            self.recorder.wait_for_ends([i for i, p in self.procs.items() if p.returncode == 0])
             self.summary = self.recorder.close()
         self.texts = {i: self.log(i) for i in self.logs}
         for f in self.logs.values():

@@ -191,6 +191,8 @@ def test_a_foxglove_client_is_offered_the_channels_and_gets_each_step_while_the_
                                               cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT))
                 log.close()
             assert rec.wait(RUN_TIMEOUT_S)
+            codes = [p.wait(RUN_TIMEOUT_S) for p in procs]
+            rec.wait_for_ends([i for i, code in zip(AGENTS, codes) if code == 0])   # as the launcher waits
         finally:
             rec.close()
         ends = lambda ms: sum(m.topic == "/events" and b"end" in m.payload for m in ms) == len(AGENTS)  # noqa: E731

@@ -124,6 +124,9 @@ class ZenohRun:
         try:
             self.finished = self.recorder.wait(timeout)
             self.codes = [self.procs[i].wait(EXIT_TIMEOUT_S) for i in self.agents]
+            # as the launcher does: the last record and end of an agent that exited 0 may come after
+            # the recorder counted it gone (its token's deletion overtook them)
+            self.recorder.wait_for_ends([i for i, code in zip(self.agents, self.codes) if code == 0])
         finally:
             for p in self.procs.values():
                 if p.poll() is None:
