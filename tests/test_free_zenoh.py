@@ -135,6 +135,8 @@ def test_free_running_agents_ride_out_a_stopped_and_a_killed_agent(router, tmp_p
         start("3-rejoin", 3, "--rejoin")
         finished = rec.wait(max(t0 + STEPS * PERIOD_S - time.time(), 0.0) + 120.0)
         codes = {name: p.wait(EXIT_TIMEOUT_S) for name, p in procs.items() if name != "3"}
+        # as the launcher waits: the late ends of the agents whose (last) process exited 0
+        rec.wait_for_ends([int(name[0]) for name, code in codes.items() if code == 0])
     finally:
         for p in procs.values():
             if p.poll() is None:

@@ -230,6 +230,10 @@ def test_a_bridge_sends_each_step_once_and_keeps_the_latest_valid_pose(router):
         robot.declare_subscriber(f"5/{ros2.output_topic(3).strip('/')}/**",
                                  lambda s: got.put(s.attachment.to_bytes()))
         bridge = ros2.Bridge(agent, 3, 5, 2, 100.0, "/robot3/pose")
+        matched = threading.Event()    # the robot's subscriber is known on the agent's side: a put reaches it
+        listener = bridge.publisher.declare_matching_listener(lambda s: matched.set() if s.matching else None)
+        assert bridge.publisher.matching_status.matching or matched.wait(TIMEOUT_S)
+        listener.undeclare()
         assert [bridge.publish(t, (1.0, 2.0)) for t in (0, 0, 1, 0, 2)] == [True, False, True, False, True]
         assert [struct.unpack("<q", got.get(timeout=TIMEOUT_S)[:8])[0] for _ in range(3)] == [1, 2, 3]
         key, gid = ros2.topic_key(5, "/robot3/pose", ros2.POINT), bytes(16)
@@ -296,6 +300,7 @@ def test_an_agent_publishes_ros2_samples_and_takes_its_state_from_a_robots_pose(
                 puts[fields(key)["entity"]] = key
         assert recorder.wait(TIMEOUT_S), (tmp_path / "agent1.log").read_text()
         assert proc.wait(TIMEOUT_S) == 0, (tmp_path / "agent1.log").read_text()
+        recorder.wait_for_ends([1])   # as the launcher waits: its last record may come after its token went
         got = [samples.get(timeout=TIMEOUT_S) for _ in range(sc.steps)]
         deleted: set[str] = set()
         while deleted != set(puts.values()):   # the tokens go with the process
