@@ -1164,10 +1164,15 @@ def check_feasible(formula: Formula, signal: np.ndarray, margin: Margin, t: int 
                    encoding: str = "standard") -> bool:
     """Whether the encoding of ``formula`` at start ``t`` (or at every start of a sequence, all
     in one model) is feasible on the fixed float signal (T, d): the signal is imposed as column
-    bounds and HiGHS decides. ``encoding``: one of :data:`ENCODINGS`."""
+    bounds and HiGHS decides, to its feasibility tolerance. ``encoding``: one of :data:`ENCODINGS`.
+
+    Subnormal values (below 2.2e-308 in magnitude) are imposed as 0: HiGHS 1.16's presolve
+    finds a feasible model with a column fixed at 5e-324 infeasible (it is optimal with presolve
+    off, and at 1e-300), and 0 is within any tolerance of them."""
     sig = np.asarray(signal, dtype=float)
     if sig.ndim != 2 or not np.isfinite(sig).all():
         raise ValueError(f"signal must be a finite array of shape (T, d), got shape {sig.shape}")
+    sig = np.where(np.abs(sig) < np.finfo(float).tiny, 0.0, sig)
     milp = MILP()
     cols = milp.add_vars(sig.size, sig.ravel(), sig.ravel()).reshape(sig.shape)
     encode(milp, formula, cols, [t] if isinstance(t, int) else list(t), margin, encoding)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from hypothesis import settings
 
 from agents import zenoh_io
 from tests.support import ROOT, RUN_TIMEOUT_S, SMOKE_STEPS, await_exit, comparable, descendants, processes
@@ -32,6 +33,13 @@ SESSION_MARK = "DPMTL_TEST_SESSION"
 #: gets agents.supervise.GRACE_S after SIGTERM); the variable DPMTL_LEFTOVER_WAIT_S sets another
 #: (the check's own test: tests/test_edges.py).
 LEFTOVER_WAIT_S = float(os.environ.get("DPMTL_LEFTOVER_WAIT_S", "5.0"))
+# The property tests draw the same examples on every run (the seed is a hash of the test): the
+# suite's verdict is the code's, not the draw's. HYPOTHESIS_PROFILE=explore draws new examples
+# every run (a search for counterexamples; pin what it finds as a plain test).
+settings.register_profile("check", derandomize=True, database=None)
+settings.register_profile("explore")
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "check"))
+
 #: Helpers of the interpreter that end with it, not processes a test left.
 _INTERPRETER_HELPERS = re.compile(r"multiprocessing\.(resource_tracker|forkserver)")
 #: This checkout's programs: launch.py, python -m agents.

@@ -167,6 +167,17 @@ def test_feasible_iff_robustness_at_least_margin(case, margin, kind):
     assert check_feasible(formula, signal, margin, t, kind) == (rho >= margin)
 
 
+@pytest.mark.parametrize("kind", ENCODINGS)
+def test_a_signal_with_subnormal_values_is_decided_like_zero(kind):
+    """Found by the property above: on a signal fixed at 5e-324, HiGHS' presolve called the
+    logarithmic encoding of this formula infeasible, where its robustness is -5e-324 >= -0.1."""
+    formula = parse("(!(x <= 1.25)) R[3,6) ((x <= 1.25) -> (x <= 0))")
+    signal = np.array([[5e-324]] * 4 + [[2.0]] + [[5e-324]])
+    assert formula.robustness(signal, 0) == -5e-324
+    assert check_feasible(formula, signal, -0.1, 0, kind)
+    assert not check_feasible(formula, signal, 0.1, 0, kind)
+
+
 def test_several_starts_are_feasible_iff_each_is():
     """check_feasible at a sequence of starts is one model that holds iff every start does."""
     formula = parse("F[0,2] x >= 1")
