@@ -9,13 +9,18 @@ import os
 import shutil
 import time
 import subprocess
+import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from agents.runlog import read_run
 from benchmarks.faults import Launched  # noqa: F401  (the launcher as a child process; the fault bench's too)
+
+if TYPE_CHECKING:   # pragma: no cover
+    import zenoh
 
 #: The checkout (``launch.py`` lives here).
 ROOT = Path(__file__).resolve().parent.parent
@@ -129,3 +134,16 @@ def await_exit(pids: set[int], timeout: float) -> set[int]:
         for fd in fds:
             os.close(fd)
     return {pid for pid in pids if running(pid)}
+
+
+def wait_until_matched(entity: "zenoh.Publisher | zenoh.Querier", timeout: float) -> None:
+    """Block until a subscriber (publisher) or queryable (querier) matches ``entity``, at most
+    ``timeout`` s: a put or query before that may reach nobody (a declaration travels apart from
+    the other traffic)."""
+    matched = threading.Event()
+    listener = entity.declare_matching_listener(lambda s: matched.set() if s.matching else None)
+    try:
+        # matching_status is a MatchingStatus, not a bool as the 1.10 stubs say.
+        assert entity.matching_status.matching or matched.wait(timeout), "nothing matched"
+    finally:
+        listener.undeclare()

@@ -27,6 +27,7 @@ from agents.recorder import Recorder
 from dpmtl_core import privacy, scenario, seeding
 from dpmtl_core.agent_core import AgentCore
 from dpmtl_core.setup import Setup
+from tests.support import wait_until_matched
 
 REPO = Path(__file__).resolve().parent.parent
 #: geometry_msgs/msg/PointStamped's RIHS01 hash as ROS 2 (Iron and later) publishes it.
@@ -220,17 +221,6 @@ ROBOT_PERIOD_S = 0.02
 ROBOT_POSE = (12.5, -3.0, 0.75)
 
 
-def wait_matched(publisher: zenoh.Publisher) -> None:
-    """Until a subscriber of ``publisher`` is known to its session: a put before that may reach
-    nobody (the subscriber's declaration travels apart from the test's other traffic)."""
-    matched = threading.Event()
-    listener = publisher.declare_matching_listener(lambda s: matched.set() if s.matching else None)
-    try:
-        assert publisher.matching_status.matching or matched.wait(TIMEOUT_S), "no subscriber matched"
-    finally:
-        listener.undeclare()
-
-
 @pytest.mark.zenoh
 def test_a_bridge_sends_each_step_once_and_keeps_the_latest_valid_pose(router):
     """On a real session: a step's output repeated (a heartbeat) is not sent again, sequence
@@ -241,12 +231,12 @@ def test_a_bridge_sends_each_step_once_and_keeps_the_latest_valid_pose(router):
         robot.declare_subscriber(f"5/{ros2.output_topic(3).strip('/')}/**",
                                  lambda s: got.put(s.attachment.to_bytes()))
         bridge = ros2.Bridge(agent, 3, 5, 2, 100.0, "/robot3/pose")
-        wait_matched(bridge.publisher)
+        wait_until_matched(bridge.publisher, TIMEOUT_S)
         assert [bridge.publish(t, (1.0, 2.0)) for t in (0, 0, 1, 0, 2)] == [True, False, True, False, True]
         assert [struct.unpack("<q", got.get(timeout=TIMEOUT_S)[:8])[0] for _ in range(3)] == [1, 2, 3]
         key, gid = ros2.topic_key(5, "/robot3/pose", ros2.POINT), bytes(16)
         poses = robot.declare_publisher(key)
-        wait_matched(poses)
+        wait_until_matched(poses, TIMEOUT_S)
         for seq, xyz in enumerate(((1.0, 2.0, 0.0), (150.0, 0.0, 0.0), (-4.0, 7.5, 9.0)), start=1):
             poses.put(ros2.encode_point(xyz, 1), attachment=ros2.Attachment(seq, 1, gid).pack())
         deadline = time.monotonic() + TIMEOUT_S

@@ -12,7 +12,6 @@ import json
 import queue
 import re
 import socket
-import threading
 from collections.abc import Iterator
 
 import pytest
@@ -22,6 +21,7 @@ from agents import protocol as P
 from agents import zenoh_io
 from agents.protocol import KeyKind, ProtocolContext
 from dpmtl_core.messages import GossipReply, GossipRequest, Output
+from tests.support import wait_until_matched
 
 RUN = "zenoh-io-test"
 CTX = ProtocolContext.of(3, 2, 50)
@@ -30,17 +30,6 @@ WAIT_S = 5.0
 
 def setting(config: zenoh.Config, key: str):
     return json.loads(config.get_json(key))
-
-
-def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier) -> None:
-    """Block until a subscriber (publisher) or queryable (querier) matches ``entity``."""
-    matched = threading.Event()
-    listener = entity.declare_matching_listener(lambda s: matched.set() if s.matching else None)
-    try:
-        # matching_status is a MatchingStatus, not a bool as the 1.10 stubs say.
-        assert entity.matching_status.matching or matched.wait(WAIT_S), "nothing matched"
-    finally:
-        listener.undeclare()
 
 
 @pytest.fixture
@@ -155,7 +144,7 @@ def test_output_reaches_a_subscriber(clients):
         lambda sample: received.put((str(sample.key_expr), sample.payload.to_bytes())))
     pub = publisher.declare_publisher(P.output_key(RUN, 1))
     try:
-        wait_until_matched(pub)
+        wait_until_matched(pub, WAIT_S)
         sent = Output(sender=1, t=4, y=(0.25, -3.5), partner=2)
         pub.put(P.encode(sent, CTX))
         key, payload = received.get(timeout=WAIT_S)
@@ -175,7 +164,7 @@ def test_gossip_query_reaches_a_queryable_and_the_reply_decodes(clients):
     queryable = responder.declare_queryable(P.gossip_key(RUN, 2), queries.put)
     querier = requester.declare_querier(P.gossip_key(RUN, 2), timeout=WAIT_S)
     try:
-        wait_until_matched(querier)
+        wait_until_matched(querier, WAIT_S)
         request = GossipRequest(sender=1, target=2, t=5, zeta=(1.0, 2.0))
         querier.get(replies.put, payload=P.encode(request, CTX))
         query = queries.get(timeout=WAIT_S)
