@@ -49,7 +49,7 @@ agents as plain data; its wire format and checks live in :mod:`dpmtl_core.setup`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -132,11 +132,14 @@ class AgentCore(AgentBase):
         # the round machine's state for step t (rounds mode only)
         self._round = 0                             # the round being worked on
         self._roles: list[tuple[str, int] | None] = []   # per round: ("ask" | "answer", peer) or None
-        self._work = np.zeros(scenario.dim)         # ζ_i during the rounds
+        # ζ_i during the rounds, as the wire's tuple of floats (an exchange is two float operations
+        # per coordinate, the same IEEE ones as numpy's; a round costs no array)
+        self._work: tuple[float, ...] = (0.0,) * scenario.dim
+        self._y_wire: tuple[float, ...] = ()        # ỹ_i[t] as sent in replies
         self._dz = np.zeros(scenario.dim)           # Δz_i[t]
         self._asked: list[int] = []                 # per round: the peer committed as asker (0: none)
-        self._answered: dict[int, tuple[int, np.ndarray]] = {}   # round -> (asker, what it added)
-        self._contacts: dict[int, np.ndarray] = {}  # peer -> the value shared at the last exchange
+        self._answered: dict[int, tuple[int, tuple[float, ...]]] = {}   # round -> (asker, what it added)
+        self._contacts: dict[int, tuple[float, ...]] = {}  # peer -> the value shared at the last exchange
         self._round_requests: dict[tuple[int, int], GossipRequest] = {}   # (t, round) -> request
         self._asking = False
         self._round_since: float | None = None      # when the wait of this round began
@@ -371,12 +374,13 @@ class AgentCore(AgentBase):
         t = self.t
         z, self._dz = self.estimator.begin_rounds(t, self.s, self.y)
         self._answered, self._contacts, self._asking, self._round_since = {}, {}, False, None
+        self._y_wire = _tup(self.y)
         if t == 0:        # no exchange at t = 0: ζ_i[0] = z_i[0]
-            self._roles, self._work = [], z
+            self._roles, self._work = [], _tup(z)
         else:
             self._roles = self._roles_of(t)
-            zeta = np.array(self.estimator.zeta_tuple())
-            self._work = zeta + self._dz if self._increment_first else zeta
+            zeta = self.estimator.zeta_tuple()
+            self._work = _tup(np.array(zeta) + self._dz) if self._increment_first else zeta
         self._round, self._asked = 0, [0] * len(self._roles)
         for key in [k for k in self._round_requests if k[0] < t]:
             del self._round_requests[key]
@@ -395,7 +399,7 @@ class AgentCore(AgentBase):
                 if not self._asking:
                     self._asking, self._round_since = True, now
                     self._counts["gossip"] += 1
-                    out.append(GossipRequest(self.id, role[1], t, _tup(self._work), round=r))
+                    out.append(GossipRequest(self.id, role[1], t, self._work, round=r))
                 return out
             if request is None:
                 if role is None:
@@ -404,9 +408,9 @@ class AgentCore(AgentBase):
                 if self._round_since is None:
                     self._round_since = now
                 return out
-            out.append(GossipReply(self.id, request.sender, t, _tup(self._work), _tup(self.y), round=r))
-            shared = 0.5 * (self._work + np.array(request.zeta))
-            self._answered[r] = (request.sender, shared - self._work)
+            out.append(GossipReply(self.id, request.sender, t, self._work, self._y_wire, round=r))
+            shared = _average(self._work, request.zeta)
+            self._answered[r] = (request.sender, tuple([a - b for a, b in zip(shared, self._work)]))
             self._contacts.pop(request.sender, None)
             self._contacts[request.sender] = shared
             self._work, self._round, self._round_since = shared, r + 1, None
@@ -450,7 +454,7 @@ class AgentCore(AgentBase):
         if t != self.t or self._published or not self._asking or r != self._round \
                 or msg.sender != self._roles[r][1]:
             return self._refuse(msg, "unexpected gossip reply")
-        shared = 0.5 * (self._work + np.array(msg.zeta))
+        shared = _average(self._work, msg.zeta)
         self._contacts.pop(msg.sender, None)
         self._contacts[msg.sender] = shared
         self._work, self._asked[r] = shared, msg.sender
@@ -464,11 +468,11 @@ class AgentCore(AgentBase):
         return self.schedule.active(t, r) + 1 == sender
 
     def _finish_rounds(self, t: int, outputs: dict[int, Output], heard: dict[int, np.ndarray]) -> StepRecord:
-        zeta = self._work + self._dz if not self._increment_first else self._work.copy()
+        zeta = np.array(self._work) + self._dz if not self._increment_first else np.array(self._work)
         for r, (asker, added) in sorted(self._answered.items()):
             out = outputs.get(asker)
             if out is None or len(out.asked) <= r or out.asked[r] != self.id:
-                zeta = zeta - added
+                zeta = zeta - np.array(added)
                 self._contacts.pop(asker, None)
                 self._events.append(Event("exchange_undone", self.id, t, {"partner": asker, "round": r}))
         est = self.estimator.end_rounds(t, self.s, heard, zeta, self._contacts, self._increment_first)
@@ -494,3 +498,10 @@ class AgentCore(AgentBase):
 
     def _answer(self, request: GossipRequest) -> GossipReply:
         return GossipReply(self.id, request.sender, request.t, self.estimator.zeta_tuple(), _tup(self.y))
+
+
+def _average(a: tuple[float, ...], b: Sequence[float]) -> tuple[float, ...]:
+    """An exchange's pairwise average of ζ values, 0.5 · (a + b) coordinate by coordinate in
+    Python floats: the same IEEE operations as numpy's on arrays, so the same bits, without
+    the arrays (a round is two messages and this)."""
+    return tuple([0.5 * (x + y) for x, y in zip(a, b, strict=True)])

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dpmtl_core import error_bound, gossip, privacy, scenario, sim
+from dpmtl_core import agent_core, error_bound, gossip, privacy, scenario, sim
 from dpmtl_core.estimation import own_filters
 from dpmtl_core.agent_core import AgentCore, Timeouts
 from dpmtl_core.setup import Setup
@@ -158,6 +158,20 @@ def test_round_records_do_not_depend_on_event_order_and_keep_the_sum(changes):
         np.testing.assert_allclose(np.sum([r.zeta for r in step], axis=0), np.sum([r.estimate for r in step], axis=0),
                                    atol=1e-9)
     assert reference.messages["gossip"] > sc.steps      # more than one exchange per step
+
+
+def test_an_exchange_averages_in_floats_with_the_bits_of_numpys_average():
+    """The round machine averages ζ as tuples of Python floats (no arrays in a round); numpy's
+    0.5 · (a + b) gives the same bits, over magnitudes from 1e-30 to 1e30 and both signs."""
+    rng = np.random.default_rng(7)
+    a, b = (rng.standard_normal((5000, 3)) * 10.0 ** rng.integers(-30, 31, (5000, 3)) for _ in range(2))
+    want = 0.5 * (a + b)
+    for x, y, w in zip(a, b, want):
+        got = agent_core._average(tuple(x.tolist()), tuple(y.tolist()))
+        assert type(got) is tuple and got == tuple(w.tolist())
+    assert agent_core._average((1.0, 3.0), [2.0, -1.0]) == (1.5, 1.0)     # a list off the wire too
+    with pytest.raises(ValueError):
+        agent_core._average((1.0, 2.0), (1.0,))      # lengths differ: an error, as numpy's
 
 
 def test_an_exchange_whose_reply_is_lost_is_taken_back_by_the_partner():
