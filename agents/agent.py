@@ -280,6 +280,8 @@ class LockstepDriver:
             self.io.flush_events()
         counts = dict(self.core.counts)
         self.io.publish_event(Event("end", self.me, self.core.t, counts))
+        if self.recorder_gone_at is None:
+            self.io.sync()       # the last record and the end are recorded before the session closes
         log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
                  ", ".join(f"{k} {v}" for k, v in counts.items()))
         if self.recorder_gone_at is not None:   # the last steps went unrecorded: not a success

@@ -163,6 +163,8 @@ class FreeDriver:
             self.handle(event)
             self.io.flush_events()
         self.io.publish_event(Event("end", self.me, core.t, core.stats()))
+        if self.recorder_alive:
+            self.io.sync()       # the last record and the end are recorded before the session closes
         log.info("agent %d: finished %d steps (%s)", self.me, self.sc.steps,
                  ", ".join(f"{k} {v}" for k, v in core.stats().items() if k not in ("ages", "uncertified")))
         return EXIT_OK

@@ -172,8 +172,14 @@ def recorder_alive_key(run: str) -> str:
 
 
 def setup_key(run: str) -> str:
-    """Key of the recorder's setup queryable: a get on it returns the run's setup."""
+    """Key of the recorder's setup queryable: a get on it returns the run's setup; with the
+    parameter :data:`SYNC_PARAMETER`, an empty reply once the recorder has handled everything
+    that arrived before the get (an agent's last records: ``agents.transport.Transport.sync``)."""
     return f"{ROOT}/{validate_run_id(run)}/setup"
+
+
+#: The parameter of a get on :func:`setup_key` that asks for the sync reply instead of the setup.
+SYNC_PARAMETER = "sync"
 
 
 def agent_wildcard(run: str, kind: KeyKind) -> str:

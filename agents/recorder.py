@@ -1,14 +1,17 @@
 """The recorder: a Zenoh client that writes a run's truth stream to its run directory (docs/design.md §7, D10).
 
-It serves the run's setup (:class:`dpmtl_core.setup.Setup`: the gossip design P, V, λ2 and
-the error bound ρ, computed once in this process) on the queryable ``setup``: every agent asks
-for it once the recorder's token is there, so every host runs with the same numbers bit for bit
-and no agent solves the SDP. It holds the ``recorder/alive`` liveliness token (agents start
-only when it is present), subscribes to ``truth/*`` of the run, checks every payload with the wire protocol (a bad one is
-logged, counted and dropped), and appends each step record and event to the run log as it
-arrives (one flushed frame each, so a crash leaves a readable log). It watches the agents'
-liveliness tokens to know who is gone. At the end it writes ``summary.json`` from the records
-with :func:`dpmtl_core.metrics.summarize`, with the message counts the agents reported in their
+It serves the run's setup (:class:`dpmtl_core.setup.Setup`: the gossip design P, V, λ2 and the
+error bound ρ, computed once in this process) on the queryable ``setup``: every agent asks for
+it once the recorder's token is there, so every host runs with the same numbers bit for bit and
+no agent solves the SDP. The same queryable answers a get with the parameter ``sync`` with an
+empty reply once everything that arrived before it is handled: what a finished agent asks before
+it closes (``agents.transport.Transport.sync``, docs/design.md D10). It holds the
+``recorder/alive`` liveliness token (agents start only when it is present), subscribes to
+``truth/*`` of the run, checks every payload with the wire protocol (a bad one is logged,
+counted and dropped), and appends each step record and event to the run log as it arrives (one
+flushed frame each, so a crash leaves a readable log). It watches the agents' liveliness tokens
+to know who is gone. At the end it writes ``summary.json`` from the records with
+:func:`dpmtl_core.metrics.summarize`, with the message counts the agents reported in their
 ``end`` events.
 
 It is meant to live in the launcher's process (beside the embedded router) or in a test::
@@ -335,8 +338,11 @@ class Recorder:
                     self._gone_due[agent] = max(self._gone_due.get(agent, due), due)
 
     def _serve_setup(self, query: zenoh.Query) -> None:
+        """The setup; or, for the sync parameter, an empty reply: this worker handles what
+        arrived in order, so everything the asking agent put before its get is recorded by now."""
+        sync = P.SYNC_PARAMETER in query.parameters
         try:
-            query.reply(P.setup_key(self.run_id), self._setup_reply)
+            query.reply(P.setup_key(self.run_id), b"" if sync else self._setup_reply)
         except zenoh.ZError as e:  # the asking agent is already gone
             log.info("recorder of run %s: could not serve the setup: %s", self.run_id, e)
         finally:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
+import threading
 import time
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
@@ -49,6 +50,13 @@ from dpmtl_core.agent_base import AgentContract
 from dpmtl_core.messages import Event, FreeOutput, FreeReply, FreeRequest, GossipReply, GossipRequest, Output, StepRecord
 from dpmtl_core.scenario import Scenario
 from dpmtl_core.setup import Setup
+
+#: How long a finished agent waits for the recorder to confirm its last records (:meth:`Transport.sync`).
+SYNC_TIMEOUT_S = 10.0
+#: Beyond ``timeout``, for the get's end to come back from Zenoh.
+SYNC_SLACK_S = 1.0
+#: The parameter of the sync get on the setup key (:meth:`Transport.sync`; the recorder answers it empty).
+SYNC_PARAMETER = P.SYNC_PARAMETER
 
 log = logging.getLogger("dpmtl.agent")
 
@@ -149,6 +157,29 @@ class Transport:
         self.entities.append(live.declare_subscriber(P.agent_wildcard(run, KeyKind.ALIVE), on_alive, history=True))
         self.entities.append(live.declare_subscriber(P.recorder_alive_key(run), on_alive, history=True))
         self.token = live.declare_token(P.alive_key(run, self.me))
+
+    def sync(self, timeout: float = SYNC_TIMEOUT_S) -> bool:
+        """Wait until the recorder has everything this agent put before this call: a get on the
+        setup key with the parameter ``sync``, which the recorder answers (empty) once it has
+        handled what arrived before the query. The puts and the get leave on one session, at
+        one priority, through the same router, so they arrive in order. True when it answered
+        within ``timeout`` s (False: no recorder, or none in time).
+
+        Why: a session closed right after its last puts can lose what it still held queued (the
+        last record and ``end`` event of an agent, seen under load on one router and on a mesh);
+        so a finished agent asks this before it closes."""
+        done, answered = threading.Event(), []
+        handler = zenoh.handlers.Callback(lambda reply: answered.append(reply.ok is not None), done.set)
+        try:
+            self.session.get(f"{P.setup_key(self.run_id)}?{SYNC_PARAMETER}", handler, timeout=timeout,
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+        except zenoh.ZError as e:   # pragma: no cover - a broken session: nothing to wait for
+            log.info("agent %d: cannot ask the recorder to confirm the last records: %s", self.me, e)
+            return False
+        done.wait(timeout + SYNC_SLACK_S)
+        if not answered:
+            log.info("agent %d: the recorder did not confirm the last records within %.1f s", self.me, timeout)
+        return any(answered)
 
     def close(self, pending: Iterable[zenoh.Query] = ()) -> None:
         """Drop the ``pending`` queries, then close the session (which undeclares everything)."""

@@ -31,6 +31,7 @@ from agents.agent import EXIT_FAILED, EXIT_OK
 from agents.launcher import agent_command
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
+from agents.transport import Transport
 from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
@@ -478,6 +479,38 @@ def test_an_agent_still_sending_without_its_token_is_waited_for_and_a_silent_one
     print(f"agent 1 (sending, no token): {ended} after {waited_1:.2f} s; agent 2 (silent): {silent} after {waited_2:.2f} s")
     assert ended and waited_1 >= 2.5 * lease_s and len(rec.records) == sent
     assert not silent and waited_2 >= lease_s
+
+
+@pytest.mark.zenoh
+def test_the_recorders_sync_answer_comes_once_everything_put_before_is_recorded(router, tmp_path):
+    """What a finished agent does before it closes its session (``Transport.sync``): a get on
+    the setup key with ``sync``, which the recorder answers once it has handled everything that
+    arrived before it. So right after a burst of 400 records from one session, a True answer
+    means all 400 are recorded; a plain get on the key still gives the setup; and with the
+    recorder gone the sync answers False (nothing to wait for)."""
+    from dpmtl_core import sim
+    from dpmtl_core.agent_core import AgentCore
+
+    sc = scenario.load("case_study").with_run(steps=100)
+    records = sim.simulate(sc).records
+    run_id = "sync"
+    rec = Recorder(sc, run_id, router, tmp_path / run_id).start()
+    session = zenoh.open(zenoh_io.client_config(router))
+    try:
+        io = Transport(session, AgentCore(sc, 1, rec.setup), run_id, sc, P.LOCKSTEP)
+        for r in records:
+            session.put(P.truth_key(run_id, r.agent), P.encode(r), congestion_control=zenoh.CongestionControl.BLOCK)
+        before = len(rec.records)
+        assert io.sync()
+        assert len(rec.records) == len(records), (before, len(rec.records))
+        setup = session.get(P.setup_key(run_id), timeout=RUN_TIMEOUT_S).recv()
+        assert setup.ok.payload.to_bytes() == P.encode_setup(rec.setup)
+        print(f"records recorded when the sync was sent: {before} of {len(records)}")
+        rec.close()
+        assert not io.sync(timeout=2.0)
+    finally:
+        session.close()
+        rec.close()
 
 
 @pytest.mark.zenoh
