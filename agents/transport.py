@@ -55,8 +55,6 @@ from dpmtl_core.setup import Setup
 SYNC_TIMEOUT_S = 10.0
 #: Beyond ``timeout``, for the get's end to come back from Zenoh.
 SYNC_SLACK_S = 1.0
-#: The parameter of the sync get on the setup key (:meth:`Transport.sync`; the recorder answers it empty).
-SYNC_PARAMETER = P.SYNC_PARAMETER
 
 log = logging.getLogger("dpmtl.agent")
 
@@ -171,15 +169,16 @@ class Transport:
         done, answered = threading.Event(), []
         handler = zenoh.handlers.Callback(lambda reply: answered.append(reply.ok is not None), done.set)
         try:
-            self.session.get(f"{P.setup_key(self.run_id)}?{SYNC_PARAMETER}", handler, timeout=timeout,
+            self.session.get(f"{P.setup_key(self.run_id)}?{P.SYNC_PARAMETER}", handler, timeout=timeout,
                              congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as e:   # pragma: no cover - a broken session: nothing to wait for
             log.info("agent %d: cannot ask the recorder to confirm the last records: %s", self.me, e)
             return False
         done.wait(timeout + SYNC_SLACK_S)
-        if not answered:
+        confirmed = any(answered)
+        if not confirmed:
             log.info("agent %d: the recorder did not confirm the last records within %.1f s", self.me, timeout)
-        return any(answered)
+        return confirmed
 
     def close(self, pending: Iterable[zenoh.Query] = ()) -> None:
         """Drop the ``pending`` queries, then close the session (which undeclares everything)."""
