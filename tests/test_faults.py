@@ -31,8 +31,8 @@ from agents.agent import EXIT_FAILED, EXIT_OK
 from agents.launcher import agent_command
 from agents.recorder import Recorder
 from agents.runlog import SUMMARY_FILE, read_run
-from agents.transport import Transport
 from agents.supervise import CLEANUP_DEADLINE_S, ORPHAN_POLL_S
+from agents.transport import Transport
 from dpmtl_core import scenario
 from dpmtl_core.messages import Event
 from tests.support import ROOT, RUN_TIMEOUT_S, Launched
