@@ -107,8 +107,9 @@ not commanded: the plan stays private.
 
 **Exit.** After the last step the agent publishes an ``end`` event whose detail holds its message
 counts (``core.counts``: ``published`` outputs, ``gossip`` requests sent, ``rejected`` incoming
-messages) and returns 0. The session is closed in ``finally`` on every path; held queries are
-dropped first.
+messages), waits until the recorder has confirmed that it has them (``Transport.sync``, at most
+10 s; not once the recorder's token is gone), and returns 0. The session is closed in
+``finally`` on every path; held queries are dropped first.
 
 **Determinism.** The core's result for a step does not depend on the order of that step's
 messages, and the noise and the gossip schedule come from the scenario seed, so the records are

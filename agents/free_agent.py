@@ -41,7 +41,8 @@ decoding, publishing, the setup), and neither inherits the other. What differs:
   exchange that takes any time ends the certificate for the process.
 
 The ``end`` event's detail is the core's :meth:`~dpmtl_core.freerun.FreeCore.stats` (with its
-``certified`` and ``uncertified`` counts).
+``certified`` and ``uncertified`` counts). After it, as the lock-step driver, the agent waits
+until the recorder has confirmed its last records (``Transport.sync``) before it closes.
 """
 
 from __future__ import annotations

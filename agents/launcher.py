@@ -866,7 +866,7 @@ class _ZenohRun:
         self.progress.begin()
         while not self.rec.wait(0.2):
             self._note_exits(tell_recorder=True)
-        self.children.wait(GRACE_S)  # after its end event an agent only closes its session
+        self.children.wait(GRACE_S)  # after its end event an agent only syncs with the recorder and closes
         self._note_exits(tell_recorder=False)
         # An agent that exited with status 0 had published its end event: under load the recorder
         # may have counted it gone before that came. Wait for it, and for the agents of other
