@@ -160,7 +160,7 @@ class Transport:
         """Wait until the recorder has everything this agent put before this call: a get on the
         setup key with the parameter ``sync``, which the recorder answers (empty) once it has
         handled what arrived before the query. The puts and the get leave on one session, at
-        one priority, through the same router, so they arrive in order. True when it answered
+        one priority, through the same routers, so they arrive in order. True when it answered
         within ``timeout`` s (False: no recorder, or none in time).
 
         Why: a session closed right after its last puts can lose what it still held queued (the
