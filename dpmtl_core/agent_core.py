@@ -138,7 +138,8 @@ class AgentCore(AgentBase):
         self._y_wire: tuple[float, ...] = ()        # ỹ_i[t] as sent in replies
         self._dz = np.zeros(scenario.dim)           # Δz_i[t]
         self._asked: list[int] = []                 # per round: the peer committed as asker (0: none)
-        self._answered: dict[int, tuple[int, tuple[float, ...]]] = {}   # round -> (asker, what it added)
+        # round -> (asker, ζ_i after, ζ_i before the exchange): what it added, should it be taken back
+        self._answered: dict[int, tuple[int, tuple[float, ...], tuple[float, ...]]] = {}
         self._contacts: dict[int, tuple[float, ...]] = {}  # peer -> the value shared at the last exchange
         self._round_requests: dict[tuple[int, int], GossipRequest] = {}   # (t, round) -> request
         self._asking = False
@@ -410,7 +411,7 @@ class AgentCore(AgentBase):
                 return out
             out.append(GossipReply(self.id, request.sender, t, self._work, self._y_wire, round=r))
             shared = _average(self._work, request.zeta)
-            self._answered[r] = (request.sender, tuple([a - b for a, b in zip(shared, self._work)]))
+            self._answered[r] = (request.sender, shared, self._work)
             self._contacts.pop(request.sender, None)
             self._contacts[request.sender] = shared
             self._work, self._round, self._round_since = shared, r + 1, None
@@ -469,10 +470,10 @@ class AgentCore(AgentBase):
 
     def _finish_rounds(self, t: int, outputs: dict[int, Output], heard: dict[int, np.ndarray]) -> StepRecord:
         zeta = np.array(self._work) + self._dz if not self._increment_first else np.array(self._work)
-        for r, (asker, added) in sorted(self._answered.items()):
+        for r, (asker, after, before) in sorted(self._answered.items()):
             out = outputs.get(asker)
             if out is None or len(out.asked) <= r or out.asked[r] != self.id:
-                zeta = zeta - np.array(added)
+                zeta = zeta - (np.array(after) - np.array(before))
                 self._contacts.pop(asker, None)
                 self._events.append(Event("exchange_undone", self.id, t, {"partner": asker, "round": r}))
         est = self.estimator.end_rounds(t, self.s, heard, zeta, self._contacts, self._increment_first)
