@@ -26,6 +26,13 @@ from hypothesis import settings
 from agents import zenoh_io
 from tests.support import ROOT, RUN_TIMEOUT_S, SMOKE_STEPS, await_exit, comparable, descendants, processes
 
+try:
+    # matplotlib lists the machine's fonts (fc-list, a process) the first time it is imported
+    # without its font cache: here, once per session, not inside a core test's guard below
+    import matplotlib.font_manager  # noqa: F401
+except ImportError:                 # the plots' extra is not installed: no test draws
+    pass
+
 #: Every process a test starts inherits this variable, set to the pid of its pytest process (an
 #: xdist worker has its own): how the check below finds what a session left, even an orphan.
 SESSION_MARK = "DPMTL_TEST_SESSION"
