@@ -4,17 +4,20 @@
                                     [--time-limit S]                      (figures as JSON)
 
 1. ``approach``: a generated grid swarm (``swarm(64, "grid", rows=8)``; ``--quick`` the 3 × 3
-   grid; ``--grid RxC``) in process for its first steps (4; ``--quick`` 3: the approach, the
-   agents have not reached their goals, and the old model needs a MILP every step), every
-   agent's recorded step problems solved by fresh controllers, one per path, one after the
-   other on each step (same steps, same load): the old model (big-M from the environment bound,
-   ``bounds = "environment"``, fractional steps to HiGHS' MILP solver), and the new one (big-M
-   and the indicators from this step's reachable set, and the cost bounds; ``bounds =
-   "reach"``) with fractional steps branched on the relaxation (:mod:`dpmtl_core.branching`)
-   or given to HiGHS' MILP solver (the path before), with the logarithmic disjunction, and with
-   the MILP updated at every change (the path before the twin held them). Per path: step ms
+   grid; ``--grid RxC``) in process for its first steps (5, ``--steps``; ``--quick`` 3: the
+   approach, the agents have not reached their goals, and the old model needs a MILP every
+   step; the fifth, where most agents' plans first meet the system task's certificate, is the
+   hardest), every agent's recorded step problems solved by fresh controllers, one per path,
+   one after the other on each step (same steps, same load): the old model (big-M from the
+   environment bound, ``bounds = "environment"``, fractional steps to HiGHS' MILP solver), and
+   the new one (big-M and the indicators from this step's reachable set, and the cost bounds;
+   ``bounds = "reach"``) with fractional steps branched on the relaxation
+   (:mod:`dpmtl_core.branching`) with tangent cuts at its nodes, or with cuts at integral
+   points only (the path before), or given to HiGHS' MILP solver (the path before that), with
+   the logarithmic disjunction, and with the MILP updated at every change (the path before the
+   twin held them). Per path: step ms
    (``Controller.solve``, the in-place updates included; wall and CPU) median / p95 / max over
-   every agent and step, MILP solves, and the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
+   every agent and step, the CPU of all of them, MILP solves, and the largest objective difference to the old path, against HiGHS' MIP gap plus the lazy
    tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may differ by it).
 2. ``planning``: three open-loop planning problems with thousands of binaries in the standard
    encoding (a 2-D single integrator, |u_d| <= 1, Σ|u|, the formula at every start of a few,
@@ -62,10 +65,12 @@ from dpmtl_core.swarm import swarm
 
 #: The approach paths: (name, big-M bounds, encoding, the parts of the path before it uses:
 #: "highs", a fractional step goes to HiGHS' MILP solver instead of the branching on the
-#: relaxation; "eager", the MILP twin gets every change as it comes).
-PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard", ("highs",)),
+#: relaxation; "eager", the MILP twin gets every change as it comes; "integral cuts", tangent
+#: cuts only at integral points, not at fractional ones and in the tree).
+PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard", ("highs", "integral cuts")),
          ("reach M + cost bounds, standard", "reach", "standard", ()),
-         ("reach M + cost bounds, standard, HiGHS' MILP", "reach", "standard", ("highs",)),
+         ("the same, cuts at integral points only", "reach", "standard", ("integral cuts",)),
+         ("reach M + cost bounds, standard, HiGHS' MILP", "reach", "standard", ("highs", "integral cuts")),
          ("reach M + cost bounds, log", "reach", "log", ()),
          ("reach M, standard, MILP updated eagerly", "reach", "standard", ("eager",)))
 
@@ -74,14 +79,16 @@ PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard"
 def _old_paths(parts: tuple[str, ...]):
     """The parts named as before, the rest as now, for the block: those of :data:`PATHS`, and
     "estimator", the free-running estimator re-runs its whole window every step."""
-    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, controller.Controller.branch
+    C = controller.Controller
+    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, C.branch, C.node_cuts
     freerun.FreeEstimator.reuse_filters = "estimator" not in parts
     controller._Twin.lazy = "eager" not in parts
-    controller.Controller.branch = "highs" not in parts
+    C.branch = "highs" not in parts
+    C.node_cuts = "integral cuts" not in parts
     try:
         yield
     finally:
-        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, controller.Controller.branch = saved
+        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, C.branch, C.node_cuts = saved
 
 
 def _with_encoding(sc, kind: str):
@@ -129,7 +136,7 @@ def approach(steps: int, rows: int = 2, cols: int = 4) -> dict[str, Any]:
     paths = [{"path": name, "bounds": bounds, "encoding": kind,
               "step_ms": {"median": float(np.median(times[name])), "p95": float(np.percentile(times[name], 95)),
                           "max": float(np.max(times[name]))},
-              "cpu_ms_median": float(np.median(cpu[name])),
+              "cpu_ms_median": float(np.median(cpu[name])), "cpu_ms_total": float(np.sum(cpu[name])),
               "milp_solves": milp[name], "max_objective_diff": worst[name], "same_optimum": same[name],
               "speedup_median": old / float(np.median(times[name])),
               "cpu_speedup_median": float(np.median(cpu[PATHS[0][0]])) / float(np.median(cpu[name]))}
@@ -296,7 +303,7 @@ def planning(time_limit: float, names=None, quick: bool = False) -> list[dict[st
 
 def section(quick: bool) -> dict[str, Any]:
     """Section ``milp`` of the bench."""
-    return {"approach": approach(3, 3, 3) if quick else approach(4, 8, 8), "planning": planning(0.5 if quick else 60.0, quick=quick),
+    return {"approach": approach(3, 3, 3) if quick else approach(5, 8, 8), "planning": planning(0.5 if quick else 60.0, quick=quick),
             "steady": steady(10, rows=3) if quick else steady(20)}
 
 
@@ -305,10 +312,10 @@ def table(res: dict[str, Any], _grid) -> list[str]:
     a = res["approach"]
     lines = [f"9a. The approach MILP: {a['scenario']}, steps 0..{a['steps'] - 1}, every agent's step problem "
              f"({a['problems']}) solved by each path, one after the other"]
-    lines += _grid(["path", "step ms median", "p95", "max", "CPU ms median", "MILP solves", "old / this (median)",
-                    "old / this (CPU)", "max |obj - old|", "same optimum"],
+    lines += _grid(["path", "step ms median", "p95", "max", "CPU ms median", "CPU s, all", "MILP solves",
+                    "old / this (median)", "old / this (CPU)", "max |obj - old|", "same optimum"],
                    [[p["path"], p["step_ms"]["median"], p["step_ms"]["p95"], p["step_ms"]["max"], p["cpu_ms_median"],
-                     p["milp_solves"], p["speedup_median"], p["cpu_speedup_median"], p["max_objective_diff"],
+                     p["cpu_ms_total"] / 1e3, p["milp_solves"], p["speedup_median"], p["cpu_speedup_median"], p["max_objective_diff"],
                      f"{p['same_optimum']}/{a['problems']}"] for p in a["paths"]])
     lines.append(f"same optimum: within HiGHS' MIP gap plus the lazy cuts' N h²/4 = {a['tolerance']:.3g}")
     lines += ["", "9b. Planning problems (formula at every start of a few, Σ|u|), each encoding and path, "
@@ -334,6 +341,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 approach steps; 0.5 s per planning solve, cost-bounded model only; "
                                                          "the steady step of a 3 x 3 grid")
     ap.add_argument("--grid", help="the approach's grid swarm, ROWSxCOLS (default 8x8; 3x3 with --quick)")
+    ap.add_argument("--steps", type=int, help="the approach's steps (default 5, the fifth the hardest; 3 with --quick)")
     ap.add_argument("--only", choices=("approach", "planning", "steady"), help="one part only")
     ap.add_argument("--problem", action="append", choices=tuple(PLANNING), help="this planning problem only (repeatable)")
     ap.add_argument("--time-limit", type=float, help="seconds per planning solve (default 60, 0.5 with --quick)")
@@ -346,7 +354,9 @@ def main() -> None:
         rows, _, cols = grid.partition("x")
         if not (rows.isdigit() and cols.isdigit() and int(rows) * int(cols) >= 2):
             ap.error(f"--grid must be ROWSxCOLS with at least two agents, got {grid!r}")
-        res["approach"] = approach(3 if args.quick else 4, int(rows), int(cols))
+        if args.steps is not None and args.steps < 1:
+            ap.error(f"--steps must be at least 1, got {args.steps}")
+        res["approach"] = approach(args.steps or (3 if args.quick else 5), int(rows), int(cols))
     if args.only in (None, "planning"):
         limit = args.time_limit or (0.5 if args.quick else 60.0)
         res["planning"] = planning(limit, args.problem, args.quick)

@@ -9,9 +9,9 @@ this process's, and each worker's: the busiest one bounds the pool's wall on idl
 solve time), the events and the message counts are equal; and the pool's supersteps (the
 ``deliver`` phases) per step, what routing the messages that cross blocks costs. Before both,
 the serial run of the path before the controller branched on its relaxation
-(``Controller.branch = False``, HiGHS' MILP solver for fractional steps): its wall beside the
-serial and the pool's (records differ from it where a step's tied optima resolve otherwise,
-docs/design.md D14). The load
+(``Controller.branch = False``, HiGHS' MILP solver for fractional steps, and ``node_cuts =
+False``): its wall beside the serial and the pool's (records differ from it where a step's
+tied optima resolve otherwise, docs/design.md D14). The load
 average before and after says how much of the cores the two runs had: on a busy machine the
 pool's CPU seconds stay those of the serial run, and its wall gains only what idle cores give.
 
@@ -56,7 +56,7 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
     load0 = list(os.getloadavg())
     with StdoutToStderr():
         start, cpu = time.perf_counter(), time.process_time()
-        with bench_milp._old_paths(("highs",)):
+        with bench_milp._old_paths(("highs", "integral cuts")):
             sim.simulate(sc, setup=setup)
         before_s, before_cpu = time.perf_counter() - start, time.process_time() - cpu
         start, cpu = time.perf_counter(), time.process_time()

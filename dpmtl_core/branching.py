@@ -15,6 +15,12 @@ within the caller's gap of the incumbent (HiGHS' own criterion, so "optimal" mea
 means); the tree's bound is the least LP cost of its leaves. Past ``node_limit`` nodes the
 search returns its best point for HiGHS' MILP solver to start from: the limit is a count, not
 a time, so a run stays deterministic.
+
+With ``separate`` (the controller's lazy tangent cuts of the quadratic cost) a node is solved
+again until it wants no more cuts. Cuts hold for every point of the MILP, so the costs of the
+nodes before stay lower bounds; without them a node's cost could undercut its subtree's by what
+the missing cuts leave out, and the tree ended at a point that wanted cuts, which cost the
+controller a second round of cuts and another tree (docs/design.md D14).
 """
 
 from __future__ import annotations
@@ -50,11 +56,14 @@ class Tree:
 
 def branch(lp: highspy.Highs, binaries: np.ndarray, root: encoding.SolveResult,
            incumbent: encoding.SolveResult | None, within_gap: Callable[[float, float], bool],
-           node_limit: int = NODE_LIMIT) -> Tree:
+           node_limit: int = NODE_LIMIT, separate: Callable[[np.ndarray], int] | None = None) -> Tree:
     """Solve the MILP whose relaxation is ``lp`` (its optimum ``root``, fractional) with
     ``binaries`` integer, in the order to branch on them, from ``incumbent`` (an integral
     feasible point, or None). ``within_gap(objective, bound)``: whether a point of that cost is
-    optimal given that lower bound. The binaries' bounds are restored after."""
+    optimal given that lower bound. ``separate(x)``: add to ``lp`` rows that every MILP point
+    meets and ``x`` violates, and return how many (the controller's tangent cuts): each node is
+    re-solved until it adds none, so its cost bounds its subtree as tightly as the rows allow
+    (each re-solve counts as a node). The binaries' bounds are restored after."""
     cols = np.asarray(binaries, dtype=np.int32)
     lower, upper = encoding.column_bounds(lp, cols)
     best = incumbent
@@ -90,6 +99,10 @@ def branch(lp: highspy.Highs, binaries: np.ndarray, root: encoding.SolveResult,
             if node.status != "infeasible" and not node.has_solution:
                 lp.clearSolver()                   # HiGHS lost its way from the last basis:
                 node = encoding.solve(lp)          # once more from a fresh one
+                nodes += 1
+            while (separate is not None and node.status == "optimal" and node.has_solution
+                   and nodes < node_limit and separate(node.x)):
+                node = encoding.solve(lp)
                 nodes += 1
             if node.status == "infeasible":
                 node = None

@@ -59,8 +59,11 @@ How a step is solved (``strategy``):
   relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, by branch and bound
   on the relaxation (:mod:`dpmtl_core.branching`, from the cheapest integral point the guesses
   found), and past its node limit by HiGHS' MILP solver (from that point, or the previous plan's
-  binaries shifted by one step, as MIP start). After the steps that reach the goal, a step
-  costs a few LP pivots instead of a MILP solve.
+  binaries shifted by one step, as MIP start). A fractional relaxation gets its violated
+  tangent cuts before the guesses and the tree, and so does every node of the tree
+  (:attr:`Controller.node_cuts`): each LP cost then bounds the quadratic cost as the cuts
+  promise, and the tree's point needs no second round of cuts and tree. After the steps that
+  reach the goal, a step costs a few LP pivots instead of a MILP solve.
 * ``"baseline"``: every round is a MILP solved from scratch (the strategy before ``"lp-first"``,
   kept for the bench's side-by-side figures).
 
@@ -302,6 +305,11 @@ class Controller:
     #: Solve a fractional step by branching on the relaxation (:mod:`dpmtl_core.branching`);
     #: False: by HiGHS' MILP solver (the path before, kept for the bench's side-by-side figures).
     branch = True
+
+    #: Add the violated tangent cuts of a fractional relaxation before its guesses and tree, and
+    #: at every node of the tree (:func:`dpmtl_core.branching.branch`'s ``separate``); False:
+    #: only at integral points (the path before, kept for the bench's side-by-side figures).
+    node_cuts = True
 
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
                  strategy: str = "lp-first", exact: bool = False, bounds: str = "reach") -> None:
@@ -801,6 +809,9 @@ class Controller:
             result = encoding.solve(twin.lp)
             if result.status == "infeasible":
                 return result, solves              # the relaxation is infeasible: so is the MILP
+            while (self.node_cuts and self._cuts is not None and result.status == "optimal"
+                   and not self._integral(result.x) and self._cuts.separate(twin, result.x)):
+                result = encoding.solve(twin.lp)   # a fractional point's cuts first: a tighter bound
             if result.status == "optimal" and not self._integral(result.x):
                 result, found = self._by_guesses(result)
                 if found is not None and (incumbent is None or found.objective < incumbent.objective):
@@ -826,7 +837,9 @@ class Controller:
         with :attr:`branch` off, by HiGHS' MILP solver from the point ``start`` (else the
         previous plan's binaries shifted by one step)."""
         if self.branch and relaxed.status == "optimal":
-            tree = branching.branch(self.highs.lp, self._branch_order, relaxed, incumbent, self._within_gap)
+            separate = (lambda x: self._cuts.separate(self.highs, x)) if self.node_cuts and self._cuts else None
+            tree = branching.branch(self.highs.lp, self._branch_order, relaxed, incumbent, self._within_gap,
+                                    separate=separate)
             if tree.result is not None:
                 # an optimum above the relaxation's cost: no guess could have closed this step
                 self._skip_guesses = tree.result.has_solution and not self._within_gap(

@@ -1119,14 +1119,21 @@ class TangentCuts:
         return (np.concatenate([rows, rows]), np.concatenate([self.cols[scalar], self.w[scalar]]),
                 np.concatenate([2.0 * self.g[point], -np.ones(scalar.size)]))
 
-    def separate(self, highs: highspy.Highs, x: np.ndarray) -> int:
-        """Add the violated cuts for the solution ``x`` to ``highs``; return how many were added."""
+    def wanted(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(scalars, grid points) of the cuts :meth:`separate` adds for the solution ``x``: at
+        the grid point nearest to every scalar whose u² − w exceeds h²/4 (there the most violated
+        cut) that has no cut yet."""
         u, w = np.clip(x[self.cols], -self.u_max, self.u_max), x[self.w]
         point = np.clip(np.rint((u + self.u_max) / self.h).astype(int), 0, self.g.size - 1)
         scalar = np.flatnonzero((u * u - w > self.h ** 2 / 4 + 1e-9) & ~self.present[np.arange(u.size), point])
+        return scalar, point[scalar]
+
+    def separate(self, highs: highspy.Highs, x: np.ndarray) -> int:
+        """Add the violated cuts for the solution ``x`` (:meth:`wanted`) to ``highs``; return how
+        many were added."""
+        scalar, point = self.wanted(x)
         if scalar.size == 0:
             return 0
-        point = point[scalar]
         self.present[scalar, point] = True
         k = scalar.size
         starts = np.arange(0, 2 * k, 2, dtype=np.int32)

@@ -102,3 +102,52 @@ def test_past_the_node_limit_the_tree_hands_over_its_incumbent():
             assert tree.incumbent.objective >= full.result.objective - 1e-7
         handed += 1
     assert handed >= 5
+
+
+def _quadratic(seed: int, initial: int) -> tuple[MILP, encoding.TangentCuts]:
+    """A random mixed binary program with a cost Σ u² by tangent cuts (the controller's
+    encoding.TangentCuts, ``initial`` cuts per scalar to start with): each input |u_k| <= 2
+    only with its binary on, random rows over binaries and inputs, random linear costs."""
+    rng = np.random.default_rng(seed)
+    m = MILP()
+    z = m.add_vars(8, 0.0, 1.0, integer=True, cost=rng.uniform(-3.0, 1.0, 8))
+    u = m.add_vars(6, -2.0, 2.0, cost=rng.uniform(-3.0, 3.0, 6))
+    a = rng.uniform(-1.0, 2.0, (6, 14)) * (rng.random((6, 14)) < 0.6)
+    m.add_rows(-math.inf, rng.uniform(1.0, 4.0, 6), _dense(a))
+    for k in range(6):                     # −2 z_k <= u_k <= 2 z_k
+        row = np.zeros((2, 14))
+        row[0, 8 + k], row[0, k], row[1, 8 + k], row[1, k] = 1.0, -2.0, -1.0, -2.0
+        m.add_rows(-math.inf, [0.0, 0.0], _dense(row))
+    return m, encoding.TangentCuts(m, u, 2.0, grid=33, initial=initial)
+
+
+def test_cuts_separated_at_every_node_keep_the_trees_point_within_the_cuts_guarantee():
+    """30 random programs with a lazily cut quadratic cost: with ``separate`` the tree ends at
+    a point that wants no more cuts (within h²/4 of u² at every scalar, the full grid's
+    guarantee) and costs what HiGHS proves optimal with every cut of the grid, within N h²/4;
+    without it (cuts at the root only) some trees end at points that still want cuts."""
+    short = 0
+    for seed in range(30):
+        full, _ = _quadratic(seed, initial=33)
+        ref = encoding.solve(full.build(options=EXACT))
+        assert ref.status == "optimal", seed
+        ends = {}
+        for with_cuts in (True, False):
+            m, cuts = _quadratic(seed, initial=3)
+            lp = m.build(options=EXACT, relaxed=True)
+            root = encoding.solve(lp)
+            while cuts.separate(lp, root.x):
+                root = encoding.solve(lp)
+            if branching.fractional(root.x[m.integer]) is None:
+                break                      # the root closed it: no tree to compare
+            separate = (lambda x: cuts.separate(lp, x)) if with_cuts else None
+            tree = branching.branch(lp, np.flatnonzero(m.integer), root, None, _exact, 2 ** 12, separate=separate)
+            assert tree.result is not None and tree.result.status == "optimal", seed
+            ends[with_cuts] = (tree.result, cuts.wanted(tree.result.x)[0].size)
+        if not ends:
+            continue
+        got, wanted = ends[True]
+        assert wanted == 0, seed
+        assert abs(got.objective - ref.objective) <= 6 * cuts.h ** 2 / 4 + 1e-7, (seed, got.objective, ref.objective)
+        short += ends[False][1] > 0
+    assert short >= 3, short

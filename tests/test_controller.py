@@ -290,6 +290,44 @@ def test_approach_steps_branched_on_the_relaxation_are_optimal_for_the_old_exact
     assert branched >= 12
 
 
+def test_a_fractional_relaxation_is_cut_before_its_tree_and_at_every_node(monkeypatch):
+    """The 4×4 grid's first five steps, every agent's step problems solved again: every tree the
+    controller starts (dpmtl_core.branching.branch, observed and called through) starts from a
+    relaxation that wants no more tangent cuts and ends at a point that wants none; with
+    ``Controller.node_cuts`` off (cuts at integral points only, the path before) trees start
+    from points that want cuts, and the optima are the same within N h²/4 plus the MIP gap."""
+    sc = swarm.swarm(16, "grid", rows=4)
+    plans: dict[int, list] = {}
+    sim.simulate(sc, steps=5, on_core=lambda core: plans.setdefault(core.id, []).append(core.plan))
+    setup = Setup.of(sc)
+    h = 2 * sc.agents[0].u_max / (sc.cost_grid - 1)
+    tol = 2 * sc.horizon * sc.dim * h * h / 4
+    real_branch = controller.branching.branch
+    current: list = []
+    seen: dict[bool, list] = {True: [], False: []}
+
+    def observed(lp, binaries, root, incumbent, within_gap, node_limit=controller.branching.NODE_LIMIT, separate=None):
+        cuts = current[0]._cuts
+        tree = real_branch(lp, binaries, root, incumbent, within_gap, node_limit, separate=separate)
+        end = None if tree.result is None or not tree.result.has_solution else cuts.wanted(tree.result.x)[0].size
+        seen[Controller.node_cuts].append((cuts.wanted(root.x)[0].size, end, separate is not None))
+        return tree
+
+    monkeypatch.setattr(controller.branching, "branch", observed)
+    objectives: dict[bool, list] = {True: [], False: []}
+    for flag in (True, False):
+        monkeypatch.setattr(Controller, "node_cuts", flag)
+        for agent, own in sorted(plans.items()):
+            c = make_controller(sc, agent, setup.step_V, setup.rho)
+            current[:] = [c]
+            objectives[flag] += [c.solve(plan.problem).objective for plan in own]
+    assert len(seen[True]) >= 20
+    assert all(root == 0 and end == 0 and separate for root, end, separate in seen[True]), seen[True]
+    assert not any(separate for *_, separate in seen[False])
+    assert sum(root > 0 for root, *_ in seen[False]) >= 5
+    np.testing.assert_allclose(objectives[True], objectives[False], rtol=1e-4, atol=tol)
+
+
 def test_reach_box_holds_every_trajectory_and_is_attained():
     """The per-step column bounds contain ŝ and ζ̂ under any admissible inputs (random bang-bang
     inputs), and for ŝ the box is attained (all inputs at +u_max)."""
