@@ -541,3 +541,31 @@ def test_a_session_that_leaves_a_process_behind_fails(tmp_path):
     named = re.findall(r"the tests left (\d+) process\(es\) running: pid (\d+): ", out)
     assert set(named) == {("1", str(orphan))}, out
     assert "2 passed" in out and not running(orphan), out
+
+
+_BLAS_THREADS = ("import os, sys\n"
+                 "if sys.argv[1] == 'runtime':\n"
+                 "    import agents\n"
+                 "import numpy as np\n"
+                 "a = np.random.default_rng(0).random((600, 600))\n"
+                 "a @ a\n"
+                 "print(len(os.listdir('/proc/self/task')))\n")
+
+
+@pytest.mark.zenoh
+def test_a_process_of_the_runtime_runs_one_blas_thread_unless_told_otherwise():
+    """Importing the runtime (what every entry point does first: the launcher, an agent, a pool
+    worker, the bench) sets one BLAS thread before numpy loads BLAS, so a process that multiplies
+    large matrices has no other thread; a value the user set is kept; and without the runtime,
+    numpy's BLAS starts a thread per core (the control, on a machine with more than one)."""
+    def threads(mode: str, **env: str) -> int:
+        clean = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        proc = subprocess.run([sys.executable, "-c", _BLAS_THREADS, mode], cwd=ROOT, env={**clean, **env},
+                              capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+        assert proc.returncode == 0, proc.stderr
+        return int(proc.stdout.strip())
+
+    assert threads("runtime") == 1
+    assert threads("runtime", OPENBLAS_NUM_THREADS="2") == 2
+    if (os.cpu_count() or 1) > 1:
+        assert threads("numpy alone") > 1
