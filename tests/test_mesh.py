@@ -308,11 +308,10 @@ def test_three_routers_run_48_agents_and_the_run_survives_losing_one(lan, swarm_
     run exits 3 (incomplete). The records up to the kill and the survival after it are checked in
     one run: 48 processes start in about 10-30 s on two cores.
 
-    Every survivor finishes every step (its own log says so). Their records reach the coordinator,
-    except, now and then, a survivor's record of the last step with its end event: in 2 of 7 runs
-    of this test within the suite, one agent of host b lost both, and the coordinator counted it
-    gone once its token went (docs/design.md D10; not explained yet). The run says what it
-    missed: such an agent is named gone in the summary, and its earlier records are there."""
+    Every survivor finishes every step (its own log says so), and all its records and its end
+    event reach the coordinator: a finished agent closes its session only once the recorder has
+    confirmed them (docs/design.md D10). Before that, in 2 of 7 runs of this test within the
+    suite, one agent of host b lost its last record and its end, and was counted gone."""
     sc, where = swarm_files[0], swarm_files[3]
     mesh = _Mesh(lan, swarm_files, MESH_STEPS, tmp_path)
     try:
@@ -340,13 +339,10 @@ def test_three_routers_run_48_agents_and_the_run_survives_losing_one(lan, swarm_
         for i in where[host]:
             log = next((tmp_path / host).glob(f"*/agent-{i}.log")).read_text()
             assert f"agent {i}: finished {MESH_STEPS} steps" in log, log[-2000:]
-    for t in range(MESH_STEPS - 1):
+            assert "did not confirm" not in log, log[-2000:]
+    for t in range(MESH_STEPS):
         assert sorted(r.agent for r in records if r.t == t and r.agent in survivors) == survivors, t
-    last = {r.agent for r in records if r.t == MESH_STEPS - 1}
     ends = {e.agent for e in read_run(run_dir).events if e.kind == "end"}
-    unrecorded = sorted(set(survivors) - last)
-    print(f"survivors whose last record did not reach the coordinator: {unrecorded or 'none'}")
-    assert set(unrecorded) <= set(summary["recorder"]["agents_gone"]) and not set(unrecorded) & ends
-    assert set(survivors) - set(unrecorded) <= ends
+    assert set(survivors) <= ends and not set(survivors) & set(summary["recorder"]["agents_gone"]), summary["recorder"]
     assert not [r for r in records if r.t == MESH_STEPS - 1 and r.agent in where["c"]]
     assert not [e for e in read_run(run_dir).events if e.kind == "end" and e.agent in where["c"]]
