@@ -5,3 +5,5 @@ single-part benchmarks (``python -m benchmarks.bench_controller``, ``.bench_goss
 This package imports the runtime (:mod:`agents`) and the core (:mod:`dpmtl_core`) and is never
 imported by them. It is part of the source checkout, not of the installed wheel.
 """
+
+import agents  # noqa: F401  (first: one BLAS thread per process before numpy loads, docs/design.md D15)

@@ -837,7 +837,8 @@ class Controller:
         with :attr:`branch` off, by HiGHS' MILP solver from the point ``start`` (else the
         previous plan's binaries shifted by one step)."""
         if self.branch and relaxed.status == "optimal":
-            separate = (lambda x: self._cuts.separate(self.highs, x)) if self.node_cuts and self._cuts else None
+            separate = ((lambda x: self._cuts.separate(self.highs, x))
+                        if self.node_cuts and self._cuts is not None else None)
             tree = branching.branch(self.highs.lp, self._branch_order, relaxed, incumbent, self._within_gap,
                                     separate=separate)
             if tree.result is not None:
