@@ -270,7 +270,9 @@ def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     truth = collect(recorder, P.agent_wildcard(RUN, KeyKind.TRUTH))
     own, victim = P.output_key(RUN, 1), P.output_key(RUN, 2)
     put_until_seen(attacker, own, seen, b"warm-up")
+    put_until_seen(attacker, P.truth_key(RUN, 1), truth, b"truth warm-up")   # both subscriptions routed
     drain(seen)
+    drain(truth)
     forged = P.encode(Output(2, 0, (0.0, 0.0), None))  # valid-looking: the sender is agent 2
     block = zenoh.CongestionControl.BLOCK
     attacker.put(victim, forged, congestion_control=block)
@@ -284,6 +286,7 @@ def test_an_agent_cannot_publish_on_another_agents_keys(clients):
     got = [x for x in got if x[1] != b"warm-up"]   # a late copy of the test's own warm-up puts
     assert got == [(own, b"control", zenoh.SampleKind.PUT)], got
     got = wait_for(truth, lambda x: x[1] == b"truth control", "the truth control put")
+    got = [x for x in got if x[1] != b"truth warm-up"]
     assert got == [(P.truth_key(RUN, 1), b"truth control", zenoh.SampleKind.PUT)], got
     # the recorder may not publish on the agents' keys either (a second recorder session, so that
     # what the observing one sees comes from the router). It has no legitimate put of its own, so
