@@ -110,7 +110,7 @@ def _quadratic(seed: int, initial: int) -> tuple[MILP, encoding.TangentCuts]:
     only with its binary on, random rows over binaries and inputs, random linear costs."""
     rng = np.random.default_rng(seed)
     m = MILP()
-    z = m.add_vars(8, 0.0, 1.0, integer=True, cost=rng.uniform(-3.0, 1.0, 8))
+    m.add_vars(8, 0.0, 1.0, integer=True, cost=rng.uniform(-3.0, 1.0, 8))     # the binaries z, columns 0..7
     u = m.add_vars(6, -2.0, 2.0, cost=rng.uniform(-3.0, 3.0, 6))
     a = rng.uniform(-1.0, 2.0, (6, 14)) * (rng.random((6, 14)) < 0.6)
     m.add_rows(-math.inf, rng.uniform(1.0, 4.0, 6), _dense(a))
