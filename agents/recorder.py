@@ -157,12 +157,16 @@ class Recorder:
             self._writer.close()
             raise
         put = self._put
+        # The truth stream and the setup queryable are handled on Zenoh's thread that receives them
+        # (indirect=False: zenoh-python otherwise runs each callback on a Python thread of its
+        # own, and a sync query could then be enqueued ahead of the records that came before it).
+        in_order = lambda f: zenoh.handlers.Callback(f, indirect=False)
         session.declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.TRUTH),
-                                   lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes())))
+                                   in_order(lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes()))))
         session.liveliness().declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.ALIVE),
                                                 lambda s: put(("alive", str(s.key_expr), s.kind)), history=True)
         self._setup_reply = reply
-        session.declare_queryable(P.setup_key(self.run_id), lambda q: put(("setup", q)))
+        session.declare_queryable(P.setup_key(self.run_id), in_order(lambda q: put(("setup", q))))
         # Last: agents start when they see it, and by then the subscriptions above are declared.
         self._token = session.liveliness().declare_token(P.recorder_alive_key(self.run_id))
         self._thread = threading.Thread(target=self._work, name=f"dpmtl-recorder-{self.run_id}", daemon=True)
@@ -339,7 +343,8 @@ class Recorder:
 
     def _serve_setup(self, query: zenoh.Query) -> None:
         """The setup; or, for the sync parameter, an empty reply: this worker handles what
-        arrived in order, so everything the asking agent put before its get is recorded by now."""
+        arrived in order (the truth stream and this queryable enqueue from Zenoh's receiving
+        thread), so everything the asking agent put before its get is recorded by now."""
         sync = P.SYNC_PARAMETER in query.parameters
         try:
             query.reply(P.setup_key(self.run_id), b"" if sync else self._setup_reply)

@@ -485,30 +485,41 @@ def test_an_agent_still_sending_without_its_token_is_waited_for_and_a_silent_one
 def test_the_recorders_sync_answer_comes_once_everything_put_before_is_recorded(router, tmp_path):
     """What a finished agent does before it closes its session (``Transport.sync``): a get on
     the setup key with ``sync``, which the recorder answers once it has handled everything that
-    arrived before it. So right after a burst of 400 records from one session, a True answer
-    means all 400 are recorded; a plain get on the key still gives the setup; and with the
-    recorder gone the sync answers False (nothing to wait for)."""
+    arrived before it. So after each burst of 50 records from one session, a True answer means
+    every record put so far is recorded, and this holds for 20 bursts beside a busy Python thread
+    in the recorder's process (with the truth stream and the queryable on Python threads of their
+    own, about one burst in five was short there); a plain get on the key still gives the setup;
+    and with the recorder gone the sync answers False (nothing to wait for)."""
     from dpmtl_core import sim
     from dpmtl_core.agent_core import AgentCore
 
-    sc = scenario.load("case_study").with_run(steps=100)
+    sc = scenario.load("case_study").with_run(steps=250)
     records = sim.simulate(sc).records
     run_id = "sync"
     rec = Recorder(sc, run_id, router, tmp_path / run_id).start()
     session = zenoh.open(zenoh_io.client_config(router))
+    stop = threading.Event()
+    busy = threading.Thread(target=lambda: [sum(i * i for i in range(20_000)) for _ in iter(stop.is_set, True)],
+                            daemon=True)
+    busy.start()
     try:
         io = Transport(session, AgentCore(sc, 1, rec.setup), run_id, sc, P.LOCKSTEP)
-        for r in records:
-            session.put(P.truth_key(run_id, r.agent), P.encode(r), congestion_control=zenoh.CongestionControl.BLOCK)
-        before = len(rec.records)
-        assert io.sync()
-        assert len(rec.records) == len(records), (before, len(rec.records))
+        short = []
+        for start in range(0, len(records), 50):
+            for r in records[start:start + 50]:
+                session.put(P.truth_key(run_id, r.agent), P.encode(r), congestion_control=zenoh.CongestionControl.BLOCK)
+            assert io.sync()
+            if len(rec.records) != start + 50:
+                short.append((start + 50, len(rec.records)))
+        assert not short, short   # (records put, records recorded) when the sync answered
+        assert len(rec.records) == len(records) == 1000
         setup = session.get(P.setup_key(run_id), timeout=RUN_TIMEOUT_S).recv()
         assert setup.ok.payload.to_bytes() == P.encode_setup(rec.setup)
-        print(f"records recorded when the sync was sent: {before} of {len(records)}")
         rec.close()
         assert not io.sync(timeout=2.0)
     finally:
+        stop.set()
+        busy.join()
         session.close()
         rec.close()
 
