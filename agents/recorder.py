@@ -90,6 +90,13 @@ class Recorder:
     shown every completed step and every event; its methods only enqueue, so the worker stays cheap.
     """
 
+    #: Run the truth subscriber's and the setup queryable's callbacks on the Zenoh thread that
+    #: received them, so the worker sees them in arrival order and a sync answer means what it
+    #: says (False: zenoh-python's default, each callback on a Python thread of its own, where a
+    #: sync query can overtake the records before it: the path before, for the bench's
+    #: side-by-side figures, ``benchmarks/bench_recorder.py``).
+    in_order = True
+
     def __init__(self, scenario: Scenario, run_id: str, connect: str, out_dir: str | os.PathLike[str],
                  on_step: Callable[[int, list[StepRecord]], None] | None = None, *,
                  on_event: Callable[[Event], None] | None = None,
@@ -157,10 +164,8 @@ class Recorder:
             self._writer.close()
             raise
         put = self._put
-        # The truth stream and the setup queryable are handled on Zenoh's thread that receives them
-        # (indirect=False: zenoh-python otherwise runs each callback on a Python thread of its
-        # own, and a sync query could then be enqueued ahead of the records that came before it).
-        in_order = lambda f: zenoh.handlers.Callback(f, indirect=False)
+        # The truth stream and the setup queryable in arrival order (:attr:`in_order`).
+        in_order = lambda f: zenoh.handlers.Callback(f, indirect=not self.in_order)
         session.declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.TRUTH),
                                    in_order(lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes()))))
         session.liveliness().declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.ALIVE),
