@@ -13,7 +13,8 @@ Per size:
 * **steps**: CPU seconds per agent per step, from the process's CPU time between the moments
   step t is complete for every agent (so a step is charged with what ran since the last one:
   in free-running agents drift, so this is an attribution, not a measurement of one agent);
-  the *approach* is t < 4 (the agents far from their goals), the *steady* steps are t >= 8
+  the *approach* is t <= 4 (the agents far from their goals, up to the step where most plans first
+  meet the system task's certificate, the hardest), the *steady* steps are t >= 8
   but the last (it is complete only when the run ends, so it is charged with nothing);
   and the median solve per step (``StepRecord.solve_ms``);
 * **memory**: resident set (VmRSS) after the cores are built, after step 8 and after the last step, minus
@@ -36,9 +37,10 @@ from typing import Any
 
 #: The sizes of the full bench: (rows, cols).
 SIZES = ((8, 8), (16, 16), (25, 40))
-#: Steps of a run: the approach (t < 4) and at least eight steady steps (t >= 8).
+#: Steps of a run: the approach (t <= 4, as bench_milp's approach) and at least eight steady
+#: steps (t >= 8).
 STEPS = 16
-APPROACH, STEADY = 4, 8
+APPROACH, STEADY = 5, 8
 
 
 def proc_status(pid: int) -> dict[str, float]:
