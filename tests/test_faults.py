@@ -499,8 +499,12 @@ def test_the_recorders_sync_answer_comes_once_everything_put_before_is_recorded(
     rec = Recorder(sc, run_id, router, tmp_path / run_id).start()
     session = zenoh.open(zenoh_io.client_config(router))
     stop = threading.Event()
-    busy = threading.Thread(target=lambda: [sum(i * i for i in range(20_000)) for _ in iter(stop.is_set, True)],
-                            daemon=True)
+
+    def hold_the_gil() -> None:   # a loop in Python, as a live view or plotting in the launcher
+        while not stop.is_set():
+            sum(i * i for i in range(20_000))
+
+    busy = threading.Thread(target=hold_the_gil, daemon=True)
     busy.start()
     try:
         io = Transport(session, AgentCore(sc, 1, rec.setup), run_id, sc, P.LOCKSTEP)
