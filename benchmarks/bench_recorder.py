@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -49,8 +50,9 @@ def _busy(stop: threading.Event) -> None:
 def burst(sc: scenario.Scenario, setup: Setup, records: list, endpoint: str, out: Path, run_id: str,
           in_order: bool) -> dict[str, float]:
     """One burst into a fresh recorder: records per second, and those held at the sync's answer."""
-    Recorder.in_order = in_order
-    rec = Recorder(sc, run_id, endpoint, out / run_id, setup=setup).start()
+    rec = Recorder(sc, run_id, endpoint, out / run_id, setup=setup)
+    rec.in_order = in_order
+    rec.start()
     session = zenoh.open(zenoh_io.client_config(endpoint))
     try:
         io = Transport(session, AgentCore(sc, 1, setup), run_id, sc, P.LOCKSTEP)
@@ -67,12 +69,12 @@ def burst(sc: scenario.Scenario, setup: Setup, records: list, endpoint: str, out
     finally:
         session.close()
         rec.close()
-        Recorder.in_order = True
 
 
 def section(records: int = 2000, bursts: int = 3, busy: tuple[int, ...] = (0, 1)) -> list[dict[str, Any]]:
     """Both paths, alternating burst by burst, for each number of busy threads."""
-    sc = scenario.load("case_study").with_run(steps=-(-records // 4))
+    case_study = scenario.load("case_study")
+    sc = case_study.with_run(steps=math.ceil(records / case_study.n))
     recs = sim.simulate(sc).records[:records]
     setup = Setup.of(sc)
     router, endpoint = zenoh_io.open_router()
