@@ -53,8 +53,9 @@ def burst(sc: scenario.Scenario, setup: Setup, records: list, endpoint: str, out
     rec = Recorder(sc, run_id, endpoint, out / run_id, setup=setup)
     rec.in_order = in_order
     rec.start()
-    session = zenoh.open(zenoh_io.client_config(endpoint))
+    session = None
     try:
+        session = zenoh.open(zenoh_io.client_config(endpoint))
         io = Transport(session, AgentCore(sc, 1, setup), run_id, sc, P.LOCKSTEP)
         start = time.perf_counter()
         for r in records:
@@ -67,7 +68,8 @@ def burst(sc: scenario.Scenario, setup: Setup, records: list, endpoint: str, out
         return {"confirmed": confirmed, "at_answer": at_answer, "recorded": len(rec.records),
                 "records_per_s": len(rec.records) / wall}
     finally:
-        session.close()
+        if session is not None:
+            session.close()
         rec.close()
 
 
