@@ -165,13 +165,13 @@ class Recorder:
             raise
         put = self._put
         # The truth stream and the setup queryable in arrival order (:attr:`in_order`).
-        in_order = lambda f: zenoh.handlers.Callback(f, indirect=not self.in_order)
+        ordered = lambda f: zenoh.handlers.Callback(f, indirect=not self.in_order)
         session.declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.TRUTH),
-                                   in_order(lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes()))))
+                                   ordered(lambda s: put(("truth", str(s.key_expr), s.payload.to_bytes()))))
         session.liveliness().declare_subscriber(P.agent_wildcard(self.run_id, KeyKind.ALIVE),
                                                 lambda s: put(("alive", str(s.key_expr), s.kind)), history=True)
         self._setup_reply = reply
-        session.declare_queryable(P.setup_key(self.run_id), in_order(lambda q: put(("setup", q))))
+        session.declare_queryable(P.setup_key(self.run_id), ordered(lambda q: put(("setup", q))))
         # Last: agents start when they see it, and by then the subscriptions above are declared.
         self._token = session.liveliness().declare_token(P.recorder_alive_key(self.run_id))
         self._thread = threading.Thread(target=self._work, name=f"dpmtl-recorder-{self.run_id}", daemon=True)

@@ -77,8 +77,8 @@ def section(records: int = 2000, bursts: int = 3, busy: tuple[int, ...] = (0, 1)
     """Both paths, alternating burst by burst, for each number of busy threads."""
     case_study = scenario.load("case_study")
     sc = case_study.with_run(steps=math.ceil(records / case_study.n))
-    recs = sim.simulate(sc).records[:records]
-    setup = Setup.of(sc)
+    setup = Setup.of(sc)      # once: the simulation and every recorder serve the same one
+    recs = sim.simulate(sc, setup=setup).records[:records]
     router, endpoint = zenoh_io.open_router()
     out = []
     try:
