@@ -36,13 +36,17 @@
    the last path only, 0.5 s per solve.
 
 3. ``steady``: the generated swarm ``swarm(64, "grid", rows=8)`` free-running on virtual time
-   (:func:`dpmtl_core.freesim.simulate_free`) for ``steady_steps`` steps, twice in one process:
-   the path before (every step re-runs the estimator's whole fixed-lag window, and the MILP twin
-   gets every change as it comes) and the current one (the window's filters kept, the MILP's
-   changes held until it is read). Per path: CPU per agent per step (process time, the core's
-   whole step: estimator, messages, model updates and solves) on the steps from 8 on, where the
-   agents are at their goals (and, for comparison, on steps 0..3, the approach, set-up
-   included), and whether the records are the same.
+   (:func:`dpmtl_core.freesim.simulate_free`) for ``steady_steps`` steps, three times in one
+   process: the path before the last two changes (every step re-runs the estimator's whole
+   fixed-lag window, and the MILP twin gets every change as it comes), the path before the
+   last (the guesses fix binaries in the relaxation itself, and the shifted plan's point is an
+   LP) and the current one (the window's filters kept, the MILP's changes held until it is
+   read, the guesses in a copy of the relaxation, the shifted plan's point from the plant's
+   responses). Per path: CPU per agent per step (process time, the core's whole step:
+   estimator, messages, model updates and solves) on the steps from 8 on, where the agents are
+   at their goals (and, for comparison, on steps 0..4, the approach, set-up included), the LP
+   runs and simplex pivots per agent per step on those steps, and whether the records are the
+   current path's (the guesses' LPs may end at another tied plan, D2).
 
 This is section ``milp`` of ``python launch.py bench`` (:mod:`benchmarks.bench`).
 """
@@ -67,7 +71,9 @@ from dpmtl_core.swarm import swarm
 #: The approach paths: (name, big-M bounds, encoding, the parts of the path before it uses:
 #: "highs", a fractional step goes to HiGHS' MILP solver instead of the branching on the
 #: relaxation; "eager", the MILP twin gets every change as it comes; "integral cuts", tangent
-#: cuts only at integral points, not at fractional ones and in the tree).
+#: cuts only at integral points, not at fractional ones and in the tree; and, in the steady
+#: section, "one lp", the guesses fix binaries in the relaxation itself and the shifted plan's
+#: point is an LP).
 PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard", ("highs", "integral cuts")),
          ("reach M + cost bounds, standard", "reach", "standard", ()),
          ("the same, cuts at integral points only", "reach", "standard", ("integral cuts",)),
@@ -80,16 +86,18 @@ PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard"
 def _old_paths(parts: tuple[str, ...]):
     """The parts named as before, the rest as now, for the block: those of :data:`PATHS`, and
     "estimator", the free-running estimator re-runs its whole window every step."""
-    C = controller.Controller
-    saved = freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, C.branch, C.node_cuts
+    C, T = controller.Controller, controller._Twin
+    saved = freerun.FreeEstimator.reuse_filters, T.lazy, T.copy_for_fixing, C.branch, C.node_cuts, C.shift_by_lp
     freerun.FreeEstimator.reuse_filters = "estimator" not in parts
-    controller._Twin.lazy = "eager" not in parts
+    T.lazy = "eager" not in parts
+    T.copy_for_fixing = "one lp" not in parts
     C.branch = "highs" not in parts
     C.node_cuts = "integral cuts" not in parts
+    C.shift_by_lp = "one lp" in parts
     try:
         yield
     finally:
-        freerun.FreeEstimator.reuse_filters, controller._Twin.lazy, C.branch, C.node_cuts = saved
+        freerun.FreeEstimator.reuse_filters, T.lazy, T.copy_for_fixing, C.branch, C.node_cuts, C.shift_by_lp = saved
 
 
 def _with_encoding(sc, kind: str):
@@ -150,21 +158,42 @@ def steady(steps: int, rows: int = 8, first: int = 8) -> dict[str, Any]:
     """Section ``steady`` (module docstring): CPU per agent per step from step ``first`` on."""
     sc = swarm(rows * rows, "grid", rows=rows, steps=steps)
     out, records = [], {}
-    for name, old in (("before: window re-run, MILP updated eagerly", ("estimator", "eager")), ("now", ())):
-        marks: dict[int, float] = {}
-        with _old_paths(old):
-            marks[-1] = time.process_time()
-            run = simulate_free(sc, on_step=lambda t, _recs: marks.__setitem__(t, time.process_time()))
-        per_agent = (marks[steps - 1] - marks[first - 1]) / (sc.n * (steps - first)) * 1e3
+    runs = {"lp": 0, "pivots": 0}
+    real_solve = encoding.solve
+
+    def counted(highs):
+        result = real_solve(highs)
+        runs["lp"] += 1
+        runs["pivots"] += int(highs.getInfoValue("simplex_iteration_count")[1])
+        return result
+
+    paths = (("before: window re-run, MILP updated eagerly, one LP", ("estimator", "eager", "one lp")),
+             ("before: guesses in the relaxation, shifted plan by an LP", ("one lp",)), ("now", ()))
+    for name, old in paths:
+        marks: dict[int, tuple[float, int, int]] = {}
+
+        def mark(t: int, _recs) -> None:
+            marks[t] = (time.process_time(), runs["lp"], runs["pivots"])
+
+        encoding.solve = counted
+        try:
+            with _old_paths(old):
+                mark(-1, None)
+                run = simulate_free(sc, on_step=mark)
+        finally:
+            encoding.solve = real_solve
+        per = sc.n * (steps - first)
+        cpu, lp, pivots = (b - a for a, b in zip(marks[first - 1], marks[steps - 1]))
         records[name] = [repr(r.comparable()) for r in run.records]
         solve = [r.solve_ms for r in run.records if r.t >= first]
-        out.append({"path": name, "cpu_ms_per_agent_step": per_agent, "solve_ms_median": float(np.median(solve)),
-                    "approach_cpu_ms_per_agent_step": (marks[3] - marks[-1]) / (sc.n * 4) * 1e3})
-    same = len(set(map(tuple, records.values()))) == 1
+        out.append({"path": name, "cpu_ms_per_agent_step": cpu / per * 1e3, "solve_ms_median": float(np.median(solve)),
+                    "lp_runs_per_agent_step": lp / per, "pivots_per_agent_step": pivots / per,
+                    "approach_cpu_ms_per_agent_step": (marks[4][0] - marks[-1][0]) / (sc.n * 5) * 1e3})
     for row in out:
         row["old / this"] = out[0]["cpu_ms_per_agent_step"] / row["cpu_ms_per_agent_step"]
+        row["same_records_as_now"] = records[row["path"]] == records["now"]
     return {"scenario": f"swarm({sc.n}, grid {rows}x{rows}), free-running", "steps": steps, "from_step": first,
-            "same_records": same, "paths": out}
+            "paths": out}
 
 
 # ---------------------------------------------------------------------------- planning problems
@@ -328,11 +357,12 @@ def table(res: dict[str, Any], _grid) -> list[str]:
                     for r in res["planning"]])
     st = res["steady"]
     lines += ["", f"9c. The steady step: {st['scenario']}, steps {st['from_step']}..{st['steps'] - 1} "
-                  f"(agents at their goals), CPU per agent per step, the path before and now in one run"]
-    lines += _grid(["path", "CPU ms / agent / step", "solve ms median", "old / this", "steps 0..3: CPU ms / agent / step"],
-                   [[p["path"], p["cpu_ms_per_agent_step"], p["solve_ms_median"], p["old / this"],
-                     p["approach_cpu_ms_per_agent_step"]] for p in st["paths"]])
-    lines.append(f"same records: {'yes' if st['same_records'] else 'NO'}")
+                  f"(agents at their goals), per agent per step, the paths before and now in one run"]
+    lines += _grid(["path", "CPU ms", "solve ms median", "LP runs", "simplex pivots", "first / this",
+                    "steps 0..4: CPU ms", "records as now"],
+                   [[p["path"], p["cpu_ms_per_agent_step"], p["solve_ms_median"], p["lp_runs_per_agent_step"],
+                     p["pivots_per_agent_step"], p["old / this"], p["approach_cpu_ms_per_agent_step"],
+                     "yes" if p["same_records_as_now"] else "no (tied plans)"] for p in st["paths"]])
     return lines
 
 

@@ -10,8 +10,9 @@ solve time), the events and the message counts are equal; and the pool's superst
 ``deliver`` phases) per step, what routing the messages that cross blocks costs. Before both,
 the serial run of the path before the controller branched on its relaxation
 (``Controller.branch = False``, HiGHS' MILP solver for fractional steps, and ``node_cuts =
-False``): its wall beside the serial and the pool's (records differ from it where a step's
-tied optima resolve otherwise, docs/design.md D14). The load
+False``) and fixed the guesses' binaries in a copy of it (``_Twin.copy_for_fixing = False``,
+``Controller.shift_by_lp = True``): its wall beside the serial and the pool's (records differ
+from it where a step's tied optima resolve otherwise, docs/design.md D14). The load
 average before and after says how much of the cores the two runs had: on a busy machine the
 pool's CPU seconds stay those of the serial run, and its wall gains only what idle cores give.
 
@@ -56,7 +57,7 @@ def section(n: int = 64, rows: int = 8, steps: int = 20, workers: int = 2) -> di
     load0 = list(os.getloadavg())
     with StdoutToStderr():
         start, cpu = time.perf_counter(), time.process_time()
-        with bench_milp._old_paths(("highs", "integral cuts")):
+        with bench_milp._old_paths(("highs", "integral cuts", "one lp")):
             sim.simulate(sc, setup=setup)
         before_s, before_cpu = time.perf_counter() - start, time.process_time() - cpu
         start, cpu = time.perf_counter(), time.process_time()
@@ -95,7 +96,8 @@ def lines(res: dict[str, Any]) -> list[str]:
             f"rounds a step), {res['steps']} steps in process: serial {res['serial_s']:.1f} s, on {res['workers']} "
             f"worker processes {res['pool_s']:.1f} s (start-up {res['pool_startup_s']:.1f} s), "
             f"serial / workers {res['ratio']:.2f}",
-            f"the path before (fractional steps to HiGHS' MILP solver), serial: {res['before_s']:.1f} s "
+            f"the path before (fractional steps to HiGHS' MILP solver, guesses in the relaxation), "
+            f"serial: {res['before_s']:.1f} s "
             f"(CPU {res['before_cpu_s']:.1f} s); before / this serial {res['before_s'] / res['serial_s']:.2f}, "
             f"before / workers {res['before_over_pool']:.2f}",
             f"CPU s: serial {res['serial_cpu_s']:.1f}, pool {res['pool_cpu_s']:.1f} (per worker "

@@ -55,8 +55,9 @@ How a step is solved (``strategy``):
   optimum (exact: no gap, no tolerance beyond HiGHS' feasibility tolerances), and when it is
   infeasible so is the MILP. When it is fractional, a few integral guesses (the indicators'
   truth values on its signal or on the shifted previous plan's, rounded-up binaries; see
-  ``_by_guesses``) are tried as LPs with those binaries fixed: one that is integral at the
-  relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, by branch and bound
+  ``_by_guesses``) are tried as LPs with those binaries fixed, in a copy of the relaxation
+  (:attr:`_Twin.fixing`, so that each of the two keeps its own basis from step to step): one
+  that is integral at the relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, by branch and bound
   on the relaxation (:mod:`dpmtl_core.branching`, from the cheapest integral point the guesses
   found), and past its node limit by HiGHS' MILP solver (from that point, or the previous plan's
   binaries shifted by one step, as MIP start). A fractional relaxation gets its violated
@@ -229,19 +230,30 @@ def _unforced_gain(Vp: np.ndarray, powers: np.ndarray, lag: int) -> np.ndarray:
 
 
 class _Twin:
-    """The MILP and its LP relaxation as two HiGHS models that every change goes to.
+    """The MILP and its LP relaxation as HiGHS models that every change goes to: the MILP, the
+    relaxation (:attr:`lp`, also the branching's tree), and a copy of the relaxation for the
+    LPs that fix binaries (:attr:`fixing`: the guesses and the cuts' convergence).
 
-    The relaxation gets each change at once; the MILP's are held, the last value of each bound
+    The relaxations get each change at once; the MILP's are held, the last value of each bound
     and coefficient and the added rows in order, and sent in one call per kind when the MILP is
     next read (:attr:`milp`). Most steps never solve the MILP, and the model it then holds is
-    the same as if every change had been sent as it came."""
+    the same as if every change had been sent as it came.
+
+    Each relaxation keeps the basis its last solve left, so the next step's relaxation starts
+    from this step's optimum, and the next guess from this step's guess: a receding horizon's
+    consecutive problems are close, and then need a few simplex pivots instead of the tens
+    that going back and forth between the two kinds of LP costs (docs/design.md D14)."""
 
     #: Hold the MILP's changes until it is read (False: send each at once, the path before; the
     #: bench's side-by-side figures).
     lazy = True
+    #: Fix binaries in a copy of the relaxation (False: in the relaxation itself, the path
+    #: before; the bench's side-by-side figures).
+    copy_for_fixing = True
 
     def __init__(self, milp: highspy.Highs, lp: highspy.Highs) -> None:
         self._milp, self.lp = milp, lp
+        self._copy: highspy.Highs | None = None     # made when first asked for (:attr:`fixing`)
         self._cols: dict[int, tuple[float, float]] = {}
         self._rows: dict[int, tuple[float, float]] = {}
         self._coeffs: dict[tuple[int, int], float] = {}
@@ -253,6 +265,24 @@ class _Twin:
         if self._added or self._cols or self._rows or self._coeffs:
             self._flush()
         return self._milp
+
+    @property
+    def fixing(self) -> highspy.Highs:
+        """The relaxation to fix binaries in: the copy, made from :attr:`lp` as it is when first
+        asked for (its model, options and basis; agents whose relaxation is always integral
+        never need it), or :attr:`lp` itself on the path before."""
+        if not self.copy_for_fixing:
+            return self.lp
+        if self._copy is None:
+            copy, ok = highspy.Highs(), highspy.HighsStatus.kOk
+            if (copy.passOptions(self.lp.getOptions()) != ok or copy.passModel(self.lp.getLp()) != ok
+                    or copy.setBasis(self.lp.getBasis()) != ok):
+                raise RuntimeError("HiGHS could not copy the relaxation")
+            self._copy = copy
+        return self._copy
+
+    def _relaxations(self) -> tuple[highspy.Highs, ...]:
+        return (self.lp,) if self._copy is None else (self.lp, self._copy)
 
     def _flush(self) -> None:
         m, ok = self._milp, highspy.HighsStatus.kOk
@@ -273,25 +303,26 @@ class _Twin:
     def changeColsBounds(self, n: int, cols, lower, upper) -> highspy.HighsStatus:   # noqa: N802 (HiGHS' name)
         self._cols.update(zip(np.asarray(cols).tolist(), zip(np.asarray(lower, float).tolist(),
                                                            np.asarray(upper, float).tolist())))
-        return self._sent(self.lp.changeColsBounds(n, cols, lower, upper))
+        return self._sent([lp.changeColsBounds(n, cols, lower, upper) for lp in self._relaxations()])
 
     def changeRowsBounds(self, n: int, rows, lower, upper) -> highspy.HighsStatus:   # noqa: N802
         self._rows.update(zip(np.asarray(rows).tolist(), zip(np.asarray(lower, float).tolist(),
                                                            np.asarray(upper, float).tolist())))
-        return self._sent(self.lp.changeRowsBounds(n, rows, lower, upper))
+        return self._sent([lp.changeRowsBounds(n, rows, lower, upper) for lp in self._relaxations()])
 
     def changeCoeff(self, row: int, col: int, value: float) -> highspy.HighsStatus:   # noqa: N802
         self._coeffs[(row, col)] = value
-        return self._sent(self.lp.changeCoeff(row, col, value))
+        return self._sent([lp.changeCoeff(row, col, value) for lp in self._relaxations()])
 
     def addRows(self, *args) -> highspy.HighsStatus:   # noqa: N802
         self._added.append(args)
-        return self._sent(self.lp.addRows(*args))
+        return self._sent([lp.addRows(*args) for lp in self._relaxations()])
 
-    def _sent(self, status: highspy.HighsStatus) -> highspy.HighsStatus:
+    def _sent(self, statuses: list[highspy.HighsStatus]) -> highspy.HighsStatus:
+        """An error if a relaxation gave one, else the relaxation's status."""
         if not self.lazy:
             self._flush()
-        return status
+        return highspy.HighsStatus.kError if highspy.HighsStatus.kError in statuses else statuses[0]
 
 
 class Controller:
@@ -310,6 +341,11 @@ class Controller:
     #: at every node of the tree (:func:`dpmtl_core.branching.branch`'s ``separate``); False:
     #: only at integral points (the path before, kept for the bench's side-by-side figures).
     node_cuts = True
+
+    #: The shifted previous plan's point (the second guess of :meth:`_by_guesses`) by an LP with
+    #: the planned inputs fixed (True: the path before, kept for the bench's side-by-side
+    #: figures), rather than from the relaxation's point and the plant's impulse responses.
+    shift_by_lp = False
 
     def __init__(self, scenario: Scenario, agent: int, V: np.ndarray, rho: np.ndarray,
                  strategy: str = "lp-first", exact: bool = False, bounds: str = "reach") -> None:
@@ -544,7 +580,7 @@ class Controller:
         linear in the initial values, ŝ_l[k] = a_l^k ŝ_l[0] and ζ̂[k] = V^k ζ̂[0] + G[k] ŝ[0] with
         G[k]_ml = Σ_{q=1..k} (V^{k−q})_ml (a_l^q − a_l^{q−1}); the radius that the planned inputs
         add is the sum of their impulse responses' magnitudes times u_max (Rs, Rz: (kept agents,
-        K+1))."""
+        K+1)). The own row's responses themselves are kept too (:meth:`_shifted_plan`)."""
         n, K, lag = self.sc.n, self.K, self.lag
         Vp = _v_powers(self.V, K)
         powers = _shared(("powers", id(self.V), K, self.a.tobytes()), self.V,
@@ -554,7 +590,10 @@ class Controller:
         # The plant is time-invariant, so u_l[j]'s response is u_l[0]'s delayed by j, and the
         # radius at k sums the magnitudes of u_l[0]'s response at 1..k.
         Rs, Rz = np.zeros((n, K + 1)), np.zeros((n, K + 1))
-        for l in np.flatnonzero(self.planned):
+        # The own row's responses as (K+1, K) maps from a planned agent's inputs (u[j] moves
+        # step k by the response at k − j), for :meth:`_shifted_plan`.
+        own_s, own_z = np.zeros((K + 1, K)), np.zeros((int(np.count_nonzero(self.planned)), K + 1, K))
+        for at, l in enumerate(np.flatnonzero(self.planned)):
             sh, z = np.zeros(K + 1), np.zeros((K + 1, n))
             for k in range(K):        # a unit u_l[0]: ŝ_l[1] = b_l, then ŝ_l[k+1] = a_l ŝ_l[k]
                 sh[k + 1] = self.b[l] if k == 0 else self.a[l] * sh[k]
@@ -567,7 +606,12 @@ class Controller:
                     z[k + 1, l] += sh[k + 1] - sh[k]
             Rs[l] += self.umax[l] * np.cumsum(np.abs(sh))
             Rz += self.umax[l] * np.cumsum(np.abs(z), axis=0).T
+            for j in range(K):
+                own_z[at, j + 1:, j] = z[1:K + 1 - j, self.i]
+                if l == self.i:
+                    own_s[j + 1:, j] = sh[1:K + 1 - j]
         self._unforced = (powers, Vp, G)
+        self._responses = (own_s, own_z)
         self._radius = (Rs[self._kept], Rz[self._kept])
 
     def _reach_box(self, s: np.ndarray, s_hat: np.ndarray, zeta_hat: np.ndarray):
@@ -865,7 +909,7 @@ class Controller:
         b = self._binaries.astype(np.int32)
         with self._fixed(b, np.round(x[b])):
             while True:
-                result = encoding.solve(self.highs.lp)
+                result = encoding.solve(self.highs.fixing)
                 if not result.has_solution or not self._cuts.separate(self.highs, result.x):
                     return result
 
@@ -902,7 +946,7 @@ class Controller:
             return relaxed, None
 
         def on_shifted_plan():
-            shifted = self._shifted_plan()
+            shifted = self._shifted_plan(relaxed.x)
             return None if shifted is None else self._truth_values(shifted)
 
         b = self._binaries.astype(np.int32)
@@ -932,27 +976,40 @@ class Controller:
         keep = np.isin(cols, self._binaries)
         return cols[keep], vals[keep]
 
-    def _shifted_plan(self) -> np.ndarray | None:
-        """The relaxation's point with every planned input fixed to the previous solution's,
-        shifted by one step (zero at the end); None without a previous solution or if that
-        point is not feasible."""
+    def _shifted_plan(self, relaxed: np.ndarray) -> np.ndarray | None:
+        """The relaxation's point ``relaxed`` with every planned input set to the previous
+        solution's, shifted by one step (zero at the end), and the own states and ζ̂_i moved
+        with them; None without a previous solution.
+
+        The plant is linear, so the signal moves by the inputs' change through its impulse
+        responses (:meth:`_reach_maps`): the point an LP with those inputs fixed would find for
+        the signal, without solving it. Only the signal is read (:meth:`_truth_values`); the
+        guess it gives is checked by its own LP. With :attr:`shift_by_lp`, that LP is solved
+        (None if it is infeasible)."""
         if self._previous_x is None:
             return None
         u = self._previous_x[self._inputs]
         shifted = np.concatenate([u[:, 1:], np.zeros_like(u[:, :1])], axis=1)
-        result = self._fixed_lp(self._inputs.ravel(), shifted.ravel())
-        return result.x if result.status == "optimal" else None
+        if self.shift_by_lp:
+            result = self._fixed_lp(self._inputs.ravel(), shifted.ravel())
+            return result.x if result.status == "optimal" else None
+        change = shifted - relaxed[self._inputs]                       # (planned agents, K, d)
+        own_s, own_z = self._responses
+        x = relaxed.copy()
+        x[self._own_s] += own_s @ change[self._own_at]
+        x[self._own_z] += np.einsum("lkj,ljd->kd", own_z, change)
+        return x
 
     def _fixed_lp(self, cols: np.ndarray, vals: np.ndarray) -> encoding.SolveResult:
         """The relaxation re-solved with columns ``cols`` fixed at ``vals``."""
         with self._fixed(cols, vals):
-            return encoding.solve(self.highs.lp)
+            return encoding.solve(self.highs.fixing)
 
     @contextlib.contextmanager
     def _fixed(self, cols: np.ndarray, vals: np.ndarray) -> Iterator[None]:
-        """The LP with columns ``cols`` fixed at ``vals`` (clipped to their bounds) for the
-        block; the bounds are restored after."""
-        lp, cols = self.highs.lp, np.asarray(cols, dtype=np.int32)
+        """The relaxation's copy for fixings (:attr:`_Twin.fixing`) with columns ``cols``
+        fixed at ``vals`` (clipped to their bounds) for the block; the bounds are restored after."""
+        lp, cols = self.highs.fixing, np.asarray(cols, dtype=np.int32)
         lower, upper = encoding.column_bounds(lp, cols)
         vals = np.clip(vals, lower, upper)
         lp.changeColsBounds(cols.size, cols, vals, vals)

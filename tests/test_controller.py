@@ -412,3 +412,104 @@ def test_rows_now_counts_the_lazy_cuts(strategy):
     s_hat = np.array([a.initial for a in sc.agents])
     c.make_step(0, s_hat[0], s_hat, s_hat)
     assert c.rows_now > c.num_rows          # step 0 needs cuts beyond the initial nine per scalar
+
+
+def _iterations(h) -> int:
+    return int(h.getInfoValue("simplex_iteration_count")[1])
+
+
+def _same_model(a, b) -> None:
+    la, lb = a.getLp(), b.getLp()
+    for field in ("col_cost_", "col_lower_", "col_upper_", "row_lower_", "row_upper_"):
+        np.testing.assert_array_equal(getattr(la, field), getattr(lb, field), err_msg=field)
+    for field in ("start_", "index_", "value_"):
+        np.testing.assert_array_equal(getattr(la.a_matrix_, field), getattr(lb.a_matrix_, field), err_msg=field)
+
+
+@pytest.mark.parametrize("copy", [True, False])
+def test_binaries_are_fixed_in_a_copy_of_the_relaxation_that_gets_every_change(monkeypatch, copy):
+    """``_Twin.fixing``: a copy of the relaxation, made from it when first asked for, that gets
+    every change the relaxation gets (column and row bounds, coefficients, added rows). Binaries
+    fixed and solved there leave the relaxation at its own optimum: solving it again takes no
+    simplex pivot. With the copy off (the path before) the fixings are made in the relaxation
+    itself, and solving it again after them takes pivots."""
+    monkeypatch.setattr(controller._Twin, "copy_for_fixing", copy)
+    m = encoding.MILP()
+    z = m.add_vars(3, 0.0, 1.0, integer=True, cost=[-1.0, -1.1, -1.2])
+    y = m.add_vars(1, 0.0, 4.0, cost=[-0.5])
+    m.add_rows(-math.inf, [3.0], ([0, 0, 0], z, [2.0, 2.0, 2.0]))            # 2(z1 + z2 + z3) <= 3
+    m.add_rows(-math.inf, [0.0], ([0, 0], [y[0], z[0]], [1.0, -4.0]))         # y <= 4 z1
+    twin = controller._Twin(m.build(), m.build(relaxed=True))
+    relaxed = encoding.solve(twin.lp)
+    assert relaxed.status == "optimal" and np.any(np.abs(relaxed.x[z] - np.round(relaxed.x[z])) > 1e-6)
+    fixing = twin.fixing
+    assert (fixing is not twin.lp) == copy
+    cols = z.astype(np.int32)
+    lower, upper = encoding.column_bounds(fixing, cols)
+    fixing.changeColsBounds(3, cols, np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+    guess = encoding.solve(fixing)
+    fixing.changeColsBounds(3, cols, lower, upper)
+    assert guess.status == "optimal" and guess.objective > relaxed.objective + 0.1
+    again = encoding.solve(twin.lp)
+    assert again.objective == pytest.approx(relaxed.objective)
+    assert (_iterations(twin.lp) == 0) == copy, _iterations(twin.lp)
+    # every kind of change reaches both relaxations (and the MILP, when it is read)
+    twin.changeColsBounds(1, np.array([y[0]], np.int32), np.array([0.5]), np.array([3.0]))
+    twin.changeRowsBounds(1, np.array([0], np.int32), np.array([-math.inf]), np.array([2.5]))
+    twin.changeCoeff(1, int(z[0]), -3.0)
+    twin.addRows(1, np.array([-math.inf]), np.array([1.5]), 2, np.array([0], np.int32),
+                 np.array([z[1], z[2]], np.int32), np.array([1.0, 1.0]))
+    _same_model(twin.lp, twin.fixing)
+    assert twin.milp.getNumRow() == twin.lp.getNumRow() == 3
+
+
+def test_a_swarms_copy_of_the_relaxation_holds_its_model_after_every_step():
+    """Over the 3×3 grid's first ten steps (reach bounds, margins, cost bounds and tangent cuts
+    change the model every step), after each step every agent's copy for fixings holds the
+    relaxation's model exactly; most agents made one (their relaxations were fractional)."""
+    sc = swarm.swarm(9, "grid", rows=3, steps=12)
+    checked = set()
+
+    def same(core) -> None:
+        twin = core.controller.highs
+        if twin._copy is not None:
+            _same_model(twin.lp, twin._copy)
+            checked.add(core.id)
+
+    sim.simulate(sc, steps=10, on_core=same)
+    assert len(checked) >= 5, checked
+
+
+@pytest.mark.parametrize("name, others", [("own row", None), ("cooperative", "cooperative")])
+def test_the_shifted_plan_moved_through_the_plants_responses_is_the_fixed_input_lps(name, others):
+    """The second guess's point (``Controller._shifted_plan``) without an LP: the relaxation's
+    point with the planned inputs set to the previous plan's shifted by one step, and the own
+    states and ζ̂_i moved by the plant's impulse responses, is what the LP with those inputs
+    fixed finds (``shift_by_lp``, the path before): the same signal within 1e-7 and the same
+    indicator truth values, for the own-row model (a 3×3 grid swarm) and the cooperative one
+    (2×4, every agent's inputs planned, ζ̂ propagated increment first)."""
+    sc = (swarm.swarm(9, "grid", rows=3, steps=12) if others is None
+          else swarm.swarm(8, "grid", rows=2, others=others, steps=12))
+    compared = []
+
+    def check(core) -> None:
+        c = core.controller
+        relaxed = encoding.solve(c.highs.lp)          # the step's last model, at its optimum
+        if c._previous_x is None or not relaxed.has_solution:
+            return
+        moved = c._shifted_plan(relaxed.x)
+        c.shift_by_lp = True
+        try:
+            solved = c._shifted_plan(relaxed.x)
+        finally:
+            del c.shift_by_lp
+        if solved is None:                             # that LP is infeasible: nothing to compare
+            return
+        signal = np.concatenate([c._own_s.ravel(), c._own_z.ravel()])
+        np.testing.assert_allclose(moved[signal], solved[signal], rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(c._truth_values(moved)[1], c._truth_values(solved)[1])
+        compared.append(float(np.max(np.abs(moved[signal] - relaxed.x[signal]))))
+
+    sim.simulate(sc, steps=8, on_core=check)
+    assert len(compared) >= 4 * sc.n
+    assert max(compared) > 0.5        # the shift moved the signal: the maps were exercised
