@@ -57,10 +57,10 @@ How a step is solved (``strategy``):
   truth values on its signal or on the shifted previous plan's, rounded-up binaries; see
   ``_by_guesses``) are tried as LPs with those binaries fixed, in a copy of the relaxation
   (:attr:`_Twin.fixing`, so that each of the two keeps its own basis from step to step): one
-  that is integral at the relaxation's cost is a MILP optimum. Only otherwise is the MILP solved, by branch and bound
-  on the relaxation (:mod:`dpmtl_core.branching`, from the cheapest integral point the guesses
-  found), and past its node limit by HiGHS' MILP solver (from that point, or the previous plan's
-  binaries shifted by one step, as MIP start). A fractional relaxation gets its violated
+  that is integral at the relaxation's cost is a MILP optimum. Only otherwise is the MILP
+  solved, by branch and bound on the relaxation (:mod:`dpmtl_core.branching`, from the
+  cheapest integral point the guesses found), and past its node limit by HiGHS' MILP solver
+  (from that point, or the previous plan's binaries shifted by one step, as MIP start). A fractional relaxation gets its violated
   tangent cuts before the guesses and the tree, and so does every node of the tree
   (:attr:`Controller.node_cuts`): each LP cost then bounds the quadratic cost as the cuts
   promise, and the tree's point needs no second round of cuts and tree. After the steps that
