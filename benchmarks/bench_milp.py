@@ -14,8 +14,8 @@
    ``bounds = "reach"``) with fractional steps branched on the relaxation
    (:mod:`dpmtl_core.branching`) with tangent cuts at its nodes, or with cuts at integral
    points only (the path before), or given to HiGHS' MILP solver (the path before that), with
-   the logarithmic disjunction, and with the MILP updated at every change (the path before the
-   twin held them). Per path: step ms (``Controller.solve``, the in-place updates included;
+   the logarithmic disjunction, with the MILP updated at every change (the path before the
+   twin held them), and with the guesses in the relaxation itself (the path before its copy). Per path: step ms (``Controller.solve``, the in-place updates included;
    wall and CPU) median / p95 / max over every agent and step, the CPU of all of them, MILP
    solves, and the largest objective difference to the old path, against HiGHS' MIP gap plus
    the lazy tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may
@@ -71,15 +71,15 @@ from dpmtl_core.swarm import swarm
 #: The approach paths: (name, big-M bounds, encoding, the parts of the path before it uses:
 #: "highs", a fractional step goes to HiGHS' MILP solver instead of the branching on the
 #: relaxation; "eager", the MILP twin gets every change as it comes; "integral cuts", tangent
-#: cuts only at integral points, not at fractional ones and in the tree; and, in the steady
-#: section, "one lp", the guesses fix binaries in the relaxation itself and the shifted plan's
-#: point is an LP).
+#: cuts only at integral points, not at fractional ones and in the tree; "one lp", the guesses
+#: fix binaries in the relaxation itself and the shifted plan's point is an LP).
 PATHS = (("old: environment M, standard, HiGHS' MILP", "environment", "standard", ("highs", "integral cuts")),
          ("reach M + cost bounds, standard", "reach", "standard", ()),
          ("the same, cuts at integral points only", "reach", "standard", ("integral cuts",)),
          ("reach M + cost bounds, standard, HiGHS' MILP", "reach", "standard", ("highs", "integral cuts")),
          ("reach M + cost bounds, log", "reach", "log", ()),
-         ("reach M, standard, MILP updated eagerly", "reach", "standard", ("eager",)))
+         ("reach M, standard, MILP updated eagerly", "reach", "standard", ("eager",)),
+         ("reach M, standard, guesses in the relaxation", "reach", "standard", ("one lp",)))
 
 
 @contextlib.contextmanager
