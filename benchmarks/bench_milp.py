@@ -15,9 +15,10 @@
    (:mod:`dpmtl_core.branching`) with tangent cuts at its nodes, or with cuts at integral
    points only (the path before), or given to HiGHS' MILP solver (the path before that), with
    the logarithmic disjunction, with the MILP updated at every change (the path before the
-   twin held them), and with the guesses in the relaxation itself (the path before its copy). Per path: step ms (``Controller.solve``, the in-place updates included;
-   wall and CPU) median / p95 / max over every agent and step, the CPU of all of them, MILP
-   solves, and the largest objective difference to the old path, against HiGHS' MIP gap plus
+   twin held them), and with the guesses in the relaxation itself (the path before its copy).
+   Per path: step ms (``Controller.solve``, the in-place updates included; wall and CPU)
+   median / p95 / max over every agent and step, the CPU of all of them, MILP solves, and the
+   largest objective difference to the old path, against HiGHS' MIP gap plus
    the lazy tangent cuts' tolerance N h²/4 (both paths add cuts lazily, so tied plans may
    differ by it).
 2. ``planning``: three open-loop planning problems with thousands of binaries in the standard
