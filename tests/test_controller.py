@@ -10,6 +10,7 @@ import pytest
 from dpmtl_core import controller, encoding, scenario, sim, swarm
 from dpmtl_core.setup import Setup
 from dpmtl_core.controller import Controller, make_controller, reach_bounds
+from tests.test_encoding import lp_arrays
 
 pytestmark = pytest.mark.core
 
@@ -419,11 +420,9 @@ def _iterations(h) -> int:
 
 
 def _same_model(a, b) -> None:
-    la, lb = a.getLp(), b.getLp()
-    for field in ("col_cost_", "col_lower_", "col_upper_", "row_lower_", "row_upper_"):
-        np.testing.assert_array_equal(getattr(la, field), getattr(lb, field), err_msg=field)
-    for field in ("start_", "index_", "value_"):
-        np.testing.assert_array_equal(getattr(la.a_matrix_, field), getattr(lb.a_matrix_, field), err_msg=field)
+    got, want = lp_arrays(a), lp_arrays(b)
+    for field in want:
+        np.testing.assert_array_equal(got[field], want[field], err_msg=field)
 
 
 @pytest.mark.parametrize("copy", [True, False])
